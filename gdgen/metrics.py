@@ -1,0 +1,50 @@
+"""The project's one metric module.
+
+Chamfer distance (pytorch3d / kaolin convention): for point sets P, Q,
+
+    CD(P, Q) = mean_{p in P} min_{q in Q} |p - q|^2 + mean_{q in Q} min_{p in P} |q - p|^2
+
+computed on coordinates divided by the rest bounding-box diagonal ``diag`` (so the value is
+CD / diag^2 in metres), averaged over frames. Tracked L2: mean over points of |p_i - q_i| / diag,
+averaged over frames (needs correspondence).
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+def chamfer(p: np.ndarray, q: np.ndarray, diag: float = 1.0) -> float:
+    """Chamfer distance between (M,3) and (K,3) sets after dividing by ``diag``."""
+    p = np.asarray(p, float) / diag
+    q = np.asarray(q, float) / diag
+    if len(p) == 0 or len(q) == 0:
+        raise ValueError("chamfer: both point sets need at least one point")
+    d_pq, _ = cKDTree(q).query(p, k=1)
+    d_qp, _ = cKDTree(p).query(q, k=1)
+    return float(np.mean(d_pq**2) + np.mean(d_qp**2))
+
+
+def chamfer_sequence(pred, gt, diag: float = 1.0) -> float:
+    """Mean over frames of :func:`chamfer`; pred and gt are sequences of (M_t,3) sets."""
+    if len(pred) != len(gt):
+        raise ValueError(f"chamfer_sequence: {len(pred)} predicted frames vs {len(gt)} ground-truth frames")
+    return float(np.mean([chamfer(a, b, diag) for a, b in zip(pred, gt)]))
+
+
+def tracked_l2(pred: np.ndarray, gt: np.ndarray, diag: float = 1.0) -> float:
+    """Mean point distance |pred - gt| / diag over (T,N,3) (or (N,3)) arrays."""
+    pred = np.asarray(pred, float)
+    gt = np.asarray(gt, float)
+    if pred.shape != gt.shape:
+        raise ValueError(f"tracked_l2: shapes differ {pred.shape} vs {gt.shape}")
+    return float(np.mean(np.linalg.norm(pred - gt, axis=-1)) / diag)
+
+
+def score_segment(pred: np.ndarray, seg, diag: float) -> dict:
+    """{'chamfer': ..., 'l2': ... (tracked only)} of a (T,N,3) prediction against a Segment."""
+    gt = seg.points if seg.tracked else seg.frames
+    out = {"chamfer": chamfer_sequence(list(pred), list(gt), diag)}
+    if seg.tracked:
+        out["l2"] = tracked_l2(pred, seg.points, diag)
+    return out
