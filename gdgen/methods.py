@@ -76,7 +76,10 @@ def method_names() -> list[str]:
 def get_method(name: str) -> Method:
     import importlib
 
-    if name not in _REGISTRY:
-        raise KeyError(f"unknown method '{name}'; choose from {', '.join(_REGISTRY)}")
-    mod, fn = _REGISTRY[name].split(":")
+    if ":" in name:  # an out-of-tree method given as "package.module:Factory"
+        mod, fn = name.split(":")
+    elif name not in _REGISTRY:
+        raise KeyError(f"unknown method '{name}'; choose from {', '.join(_REGISTRY)} (or give module:Factory)")
+    else:
+        mod, fn = _REGISTRY[name].split(":")
     return getattr(importlib.import_module(mod), fn)()

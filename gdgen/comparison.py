@@ -1,0 +1,440 @@
+"""The comparison runner behind ``scripts/compare.py``: every method, one scene, one metric, timed.
+
+Each method runs in its own worker process (``python -m gdgen.comparison worker ...``) so that
+
+- its peak memory is its own (the table's "peak RSS" is the worker's ``ru_maxrss``: Python,
+  Torch and Taichi allocations together),
+- a crash or a Taichi runtime left in a bad state cannot take the other methods down,
+- a finished method's result is on disk (``DIR/methods/<method>/result.json`` plus its
+  predictions) before the next one starts, so an interrupted run loses nothing.
+
+Scoring (``gdgen.metrics``): Chamfer on coordinates divided by the rest bounding-box diagonal
+(sum of the two mean squared NN distances), averaged over frames, and the tracked L2 where
+the segment is tracked. Every rollout is a physics rollout of the fitted system from its initial
+state (``gdgen.methods``). The kinematic fit of per-frame free handles (GDGen's eigenmodes) is
+reported in its own column, never as reconstruction.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+import traceback
+from pathlib import Path
+
+import numpy as np
+
+from gdgen.methods import method_names
+from gdgen.metrics import score_segment
+
+SEGMENTS = ("observed", "future", "novel")
+CACHE_VERSION = 1
+
+
+# --------------------------------------------------------------------------- scenes
+def load_scene(spec: str):
+    """A registry name or a path to an observation HDF5 / geometry file -> Scene."""
+    try:
+        from scenes.registry import load_scene as registry_load
+    except ImportError:
+        registry_load = None
+    if registry_load is not None:
+        return registry_load(spec)
+    if os.path.exists(spec):
+        from scenes.observation import read_observation
+
+        return read_observation(spec)
+    raise KeyError(f"unknown scene '{spec}' (the scene registry is not installed; pass a path to an .h5 file)")
+
+
+def scene_list(spec: str) -> list[str]:
+    if spec == "all":
+        from scenes.registry import TABLE_SCENES
+
+        return list(TABLE_SCENES)
+    return [spec]
+
+
+# --------------------------------------------------------------------------- trivial predictors
+def trivial_predictions(scene) -> dict[str, dict[str, np.ndarray]]:
+    """The table's floor: the static rest shape, and for ``future`` the last observed frame held."""
+    out: dict[str, dict[str, np.ndarray]] = {"static_rest": {}, "hold_last": {}}
+    for name, seg in scene.segments().items():
+        out["static_rest"][name] = np.repeat(scene.rest_points[None], seg.n_frames, axis=0)
+    if scene.future is not None and scene.observed is not None and scene.observed.tracked:
+        out["hold_last"]["future"] = np.repeat(scene.observed.points[-1][None], scene.future.n_frames, axis=0)
+    return out
+
+
+def score_predictions(scene, preds: dict[str, np.ndarray]) -> dict[str, dict]:
+    diag = scene.bbox_diag
+    return {name: score_segment(p, scene.segment(name), diag) for name, p in preds.items()}
+
+
+# --------------------------------------------------------------------------- worker
+def _safe(method: str) -> str:
+    """A method name usable as a file name ("pkg.mod:Factory" -> "pkg.mod_Factory")."""
+    return method.replace(":", "_").replace("/", "_")
+
+
+def _peak_rss_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+
+
+def _write_json_atomic(path: Path, data: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=_json_default))
+    os.replace(tmp, path)
+
+
+def _json_default(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.bool_):
+        return bool(o)
+    return str(o)
+
+
+def write_predictions(path: Path, scene, preds: dict[str, np.ndarray]) -> None:
+    """DIR/predictions/<method>.h5: the scene's rest state plus predicted segments, same shapes
+    and point order as the ground truth (an observation file: `gdgen validate` reads it)."""
+    from dataclasses import replace
+
+    from scenes.observation import write_observation
+
+    segs = {}
+    for name, p in preds.items():
+        gt = scene.segment(name)
+        segs[name] = replace(gt, points=np.asarray(p), frames=None)
+    write_observation(path, scene, segments=segs)
+
+
+def run_worker(method: str, scene_spec: str, out_dir: str, seed: int, arch: str, preset: str) -> dict:
+    """Fit one method and roll out every segment; returns (and writes) its result record."""
+    from gdgen.methods import NotApplicable, check_rollout, get_method
+    from gdgen.ti_runtime import ensure_init
+
+    ensure_init(arch)
+    scene = load_scene(scene_spec)
+    rec: dict = {"method": method, "status": "ok", "reason": "", "segments": {}, "seed": seed, "preset": preset}
+    out = Path(out_dir)
+    preds: dict[str, np.ndarray] = {}
+    try:
+        m = get_method(method)
+        t0 = time.perf_counter()
+        fitted = m.fit(scene, {"preset": preset}, seed)
+        rec["fit_time_s"] = time.perf_counter() - t0
+        rec["info"] = fitted.info
+        for name in SEGMENTS:
+            seg = scene.segment(name)
+            if seg is None:
+                continue
+            if name == "future" and scene.observed is None:
+                continue
+            t0 = time.perf_counter()
+            try:
+                p = check_rollout(m.rollout(fitted, scene, name), scene, name)
+            except NotApplicable as e:
+                rec["segments"][name] = {"status": "n/a", "reason": str(e)}
+                continue
+            except Exception as e:  # a failed rollout: "-" with the reason, others still run
+                rec["segments"][name] = {"status": "failed", "reason": f"{type(e).__name__}: {e}"}
+                continue
+            dt = time.perf_counter() - t0
+            preds[name] = p
+            rec["segments"][name] = {"status": "ok", "rollout_time_s": dt, **score_segment(p, seg, scene.bbox_diag)}
+    except NotApplicable as e:
+        rec.update(status="n/a", reason=str(e))
+    except Exception as e:
+        rec.update(status="failed", reason=f"{type(e).__name__}: {e}", traceback=traceback.format_exc())
+    if preds:
+        write_predictions(out / "predictions" / f"{_safe(method)}.h5", scene, preds)
+        (out / "methods" / _safe(method)).mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(out / "methods" / _safe(method) / "predictions.npz", **preds)  # for snapshots
+    rec["peak_rss_mb"] = _peak_rss_mb()
+    return rec
+
+
+# --------------------------------------------------------------------------- runner
+def _cache_key(method: str, scene, seed: int, preset: str) -> str:
+    h = hashlib.sha256(json.dumps([CACHE_VERSION, method, scene.fingerprint(), scene.name, seed, preset]).encode())
+    return h.hexdigest()[:16]
+
+
+def _versions() -> dict:
+    v = {"python": platform.python_version()}
+    for mod in ("numpy", "torch", "taichi", "scipy", "open3d", "mujoco", "h5py", "trimesh"):
+        try:
+            m = __import__(mod)
+            ver = getattr(m, "__version__", None)
+            v[mod] = ".".join(map(str, ver)) if isinstance(ver, tuple) else str(ver)
+        except Exception:
+            v[mod] = None
+    try:
+        v["gdgen_commit"] = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                           cwd=os.path.dirname(__file__)).stdout.strip() or None
+    except OSError:
+        v["gdgen_commit"] = None
+    return v
+
+
+def _machine() -> dict:
+    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+            "cpu_count": os.cpu_count(), "hostname_hash": hashlib.sha1(platform.node().encode()).hexdigest()[:8]}
+
+
+def scene_needs(scene) -> list[str]:
+    """What the scene does not need, for results.json's ``skipped`` (methods add their own)."""
+    s = []
+    if scene.floor is None:
+        s.append("no floor contact (scene has no floor)")
+    if scene.representation != "gaussians":
+        s.append("no covariance updates (input is not splats)")
+    if scene.observed is None:
+        s.append("no observation: no fitting against trajectories, no material network")
+    elif scene.observed.tracked:
+        s.append("tracked points: L2 loss instead of Chamfer for fitting")
+    if not scene.fixed.any():
+        s.append("no fixed points")
+    return s
+
+
+def run_comparison(scene_spec: str, methods: list[str], out_dir: str | os.PathLike, *, seed: int = 0,
+                   arch: str = "cpu", preset: str = "default", force: bool = False, progress: bool = True) -> dict:
+    """Run ``methods`` on one scene; write results.json, results.md, predictions/, snapshots.png."""
+    from tqdm import tqdm
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    scene = load_scene(scene_spec)
+    results: dict = {
+        "scene": scene.name, "scene_spec": scene_spec, "representation": scene.representation,
+        "n_points": scene.n_points, "frames": {k: s.n_frames for k, s in scene.segments().items()},
+        "bbox_diag_m": scene.bbox_diag, "seed": seed, "preset": preset, "arch": arch,
+        "metric": "Chamfer: sum over both directions of the mean squared NN distance, coordinates / rest bbox "
+                  "diagonal, mean over frames; L2: mean tracked point distance / rest bbox diagonal",
+        "versions": _versions(), "machine": _machine(), "skipped": scene_needs(scene), "methods": {},
+    }
+    # trivial predictors: the floor of every table
+    triv = trivial_predictions(scene)
+    results["trivial"] = {k: score_predictions(scene, v) for k, v in triv.items()}
+    bar = tqdm(total=len(methods), desc=f"{scene.name}", unit="method", disable=not progress)
+    for method in methods:
+        bar.set_postfix_str(method)
+        mdir = out / "methods" / _safe(method)
+        res_path = mdir / "result.json"
+        key = _cache_key(method, scene, seed, preset)
+        rec = None
+        if res_path.exists() and not force:
+            try:
+                cached = json.loads(res_path.read_text())
+                if cached.get("cache_key") == key and cached.get("status") in ("ok", "n/a"):
+                    rec = cached
+                    rec["cached"] = True
+            except (OSError, json.JSONDecodeError):
+                rec = None
+        if rec is None:
+            t0 = time.perf_counter()
+            cmd = [sys.executable, "-m", "gdgen.comparison", "worker", "--method", method, "--scene", scene_spec,
+                   "--out", str(out), "--seed", str(seed), "--arch", arch, "--preset", preset]
+            proc = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=None, text=True)
+            wall = time.perf_counter() - t0
+            if proc.returncode == 0 and res_path.exists():
+                rec = json.loads(res_path.read_text())
+            else:
+                rec = {"method": method, "status": "failed",
+                       "reason": f"worker exited with code {proc.returncode}", "segments": {}}
+            rec["worker_wall_s"] = wall
+            rec["cache_key"] = key
+            _write_json_atomic(res_path, rec)
+        results["methods"][method] = rec
+        _write_json_atomic(out / "results.json", results)  # after every method: nothing lost
+        bar.update(1)
+    bar.close()
+    md = results_markdown(results)
+    (out / "results.md").write_text(md)
+    try:
+        render_snapshots(scene, out, methods)
+        results["snapshots"] = str(out / "snapshots.png")
+    except Exception as e:  # rendering is a report artefact: record why it is missing
+        results["snapshots"] = f"not rendered: {type(e).__name__}: {e}"
+    _write_json_atomic(out / "results.json", results)
+    return results
+
+
+def render_snapshots(scene, out: Path, methods: list[str], n_cols: int = 5) -> None:
+    """DIR/snapshots.png: rows = ground truth + each method, columns = frames of the observed
+    rollout followed by the future and novel ones (shared camera)."""
+    from gdgen.snapshots import snapshot_grid
+
+    segs = [n for n in SEGMENTS if scene.segment(n) is not None and scene.segment(n).tracked]
+    if not segs:
+        raise ValueError("no tracked segment to show")
+    seg = segs[0]
+    T = scene.segment(seg).n_frames
+    ids = sorted(set(np.linspace(0, T - 1, n_cols).round().astype(int).tolist()))
+    rows = {"ground truth": [scene.segment(seg).points[t] for t in ids]}
+    for m in methods:
+        p = out / "methods" / _safe(m) / "predictions.npz"
+        if p.exists():
+            with np.load(p) as z:
+                if seg in z:
+                    rows[m] = [z[seg][t] for t in ids]
+    snapshot_grid(rows, out / "snapshots.png", frame_ids=ids)
+
+
+# --------------------------------------------------------------------------- tables
+def _cell(rec: dict | None, seg: str, metric: str = "chamfer") -> str:
+    if rec is None:
+        return "-"
+    if rec.get("status") != "ok":
+        return f"- ({rec.get('reason', rec.get('status'))[:60]})"
+    s = rec.get("segments", {}).get(seg)
+    if s is None:
+        return "-"
+    if s.get("status") != "ok":
+        return f"- ({s.get('reason', s.get('status'))[:60]})"
+    v = s.get(metric)
+    return "-" if v is None else f"{v:.4f}"
+
+
+def results_markdown(results: dict) -> str:
+    """One scene's tables: Chamfer (and L2) per segment, kinematic fit, times, memory."""
+    segs = [s for s in SEGMENTS if s in results["frames"]]
+    lines = [f"## {results['scene']} [{results['representation']}], N = {results['n_points']}, "
+             f"frames {results['frames']}, seed {results['seed']}, preset {results['preset']}", "",
+             "Chamfer (x1, coordinates / rest bbox diagonal) of physics rollouts; L2 = mean tracked distance / diagonal.", ""]
+    hdr = ["method"] + [f"{s} CD" for s in segs] + [f"{s} L2" for s in segs] + \
+          ["kinematic-fit CD", "fit s", "rollout s", "peak RSS MB"]
+    lines += ["| " + " | ".join(hdr) + " |", "|" + "---|" * len(hdr)]
+    for name, tr in results["trivial"].items():
+        row = [f"*{name}*"]
+        for metric in ("chamfer", "l2"):
+            for s in segs:
+                v = tr.get(s, {}).get(metric)
+                row.append("-" if v is None else f"{v:.4f}")
+        row += ["-", "0", "0", "-"]
+        lines.append("| " + " | ".join(row) + " |")
+    for m, rec in results["methods"].items():
+        row = [m] + [_cell(rec, s) for s in segs] + [_cell(rec, s, "l2") for s in segs]
+        kin = (rec.get("info") or {}).get("kinematic_fit") if rec.get("status") == "ok" else None
+        row.append(f"{kin['chamfer']:.4f}" if isinstance(kin, dict) and "chamfer" in kin else "-")
+        row.append(f"{rec['fit_time_s']:.1f}" if "fit_time_s" in rec else "-")
+        rt = [s.get("rollout_time_s", 0.0) for s in rec.get("segments", {}).values() if s.get("status") == "ok"]
+        row.append(f"{sum(rt):.1f}" if rt else "-")
+        row.append(f"{rec['peak_rss_mb']:.0f}" if "peak_rss_mb" in rec else "-")
+        lines.append("| " + " | ".join(row) + " |")
+    lines.append("")
+    if results.get("skipped"):
+        lines.append("Skipped for this scene: " + "; ".join(results["skipped"]) + ".")
+    for m, rec in results["methods"].items():
+        sk = (rec.get("info") or {}).get("skipped")
+        if sk:
+            lines.append(f"- {m} skipped: " + "; ".join(map(str, sk)))
+    return "\n".join(lines) + "\n"
+
+
+def paper_tables(all_results: list[dict], methods: list[str]) -> str:
+    """Tables 1 and 2 of the paper (reconstruction and future Chamfer, methods x scenes), plus
+    the new-force table and fit times, from several scenes' results."""
+    scenes = [r["scene"] + f" [{r['representation']}]" for r in all_results]
+    out = []
+    for title, seg in (("Table 1: Chamfer of reconstruction (observed window, physics rollout)", "observed"),
+                       ("Table 2: Chamfer of future prediction", "future"),
+                       ("New-force table: Chamfer of the novel segment", "novel")):
+        out += [f"### {title}", "", "| method | " + " | ".join(scenes) + " |", "|---|" + "---|" * len(scenes)]
+        for triv in ("static_rest", "hold_last"):
+            cells = []
+            for r in all_results:
+                v = r["trivial"].get(triv, {}).get(seg, {}).get("chamfer")
+                cells.append("-" if v is None else f"{v:.4f}")
+            out.append(f"| *{triv}* | " + " | ".join(cells) + " |")
+        for m in methods:
+            out.append(f"| {m} | " + " | ".join(_cell(r["methods"].get(m), seg) for r in all_results) + " |")
+        out.append("")
+    out += ["### Fit time (s) / peak RSS (MB)", "", "| method | " + " | ".join(scenes) + " |", "|---|" + "---|" * len(scenes)]
+    for m in methods:
+        cells = []
+        for r in all_results:
+            rec = r["methods"].get(m, {})
+            cells.append(f"{rec['fit_time_s']:.1f} / {rec.get('peak_rss_mb', 0):.0f}" if "fit_time_s" in rec else "-")
+        out.append(f"| {m} | " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"
+
+
+# --------------------------------------------------------------------------- CLI
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="compare.py",
+        description="Fit every method on a scene's observed window, roll each out (reconstruction, future, novel force) "
+                    "as a physics simulation, and score all with one metric (Chamfer / rest bbox diagonal), timed.")
+    p.add_argument("--scene", required=True,
+                   help="a registry name (e.g. cabinet), 'all' (the paper's eight table scenes), or a path to an "
+                        "observation HDF5 file")
+    p.add_argument("--methods", default=",".join(method_names()),
+                   help=f"comma-separated subset of {','.join(method_names())} (default: all); an out-of-tree method "
+                        "can be given as package.module:Factory")
+    p.add_argument("--out", default=None, help="output directory (default runs/<scene>/)")
+    p.add_argument("--seed", type=int, default=0, help="seed for every stochastic step (default 0)")
+    p.add_argument("--arch", default="cpu", help="Taichi arch: cpu (default), cuda, vulkan, ...")
+    p.add_argument("--quick", action="store_true", help="tiny budgets (smoke test; numbers are not the paper's)")
+    p.add_argument("--force", action="store_true", help="recompute methods whose results are cached")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    return p
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] == "worker":
+        wp = argparse.ArgumentParser(prog="gdgen.comparison worker")
+        for a in ("--method", "--scene", "--out", "--arch", "--preset"):
+            wp.add_argument(a, required=True)
+        wp.add_argument("--seed", type=int, required=True)
+        a = wp.parse_args(argv[1:])
+        rec = run_worker(a.method, a.scene, a.out, a.seed, a.arch, a.preset)
+        _write_json_atomic(Path(a.out) / "methods" / _safe(a.method) / "result.json", rec)
+        return 0
+    args = build_parser().parse_args(argv)
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    bad = [m for m in methods if m not in method_names() and ":" not in m]
+    if bad:
+        print(f"error: --methods: unknown method(s) {', '.join(bad)}; choose from {', '.join(method_names())}", file=sys.stderr)
+        return 2
+    preset = "quick" if args.quick else "default"
+    try:
+        specs = scene_list(args.scene)
+        all_results = []
+        for spec in specs:
+            name = Path(spec).stem if os.path.exists(spec) else spec
+            # one scene: --out DIR as given; several: DIR/<scene>/ (default runs/<scene>/)
+            out = args.out if (args.out and len(specs) == 1) else os.path.join(args.out or "runs", name)
+            r = run_comparison(spec, methods, out, seed=args.seed, arch=args.arch, preset=preset, force=args.force)
+            print(results_markdown(r))
+            print(f"wrote {out}/results.json, results.md, predictions/, snapshots.png")
+            all_results.append(r)
+        if len(all_results) > 1:
+            tables = paper_tables(all_results, methods)
+            base = Path(args.out or "runs")
+            base.mkdir(parents=True, exist_ok=True)
+            (base / "tables.md").write_text(tables)
+            print(tables)
+    except (ValueError, KeyError, FileNotFoundError) as e:
+        if args.debug:
+            raise
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
