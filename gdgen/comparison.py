@@ -119,20 +119,24 @@ def write_predictions(path: Path, scene, preds: dict[str, np.ndarray]) -> None:
     write_observation(path, scene, segments=segs)
 
 
-def run_worker(method: str, scene_spec: str, out_dir: str, seed: int, arch: str, preset: str) -> dict:
-    """Fit one method and roll out every segment; returns (and writes) its result record."""
+def run_worker(method: str, scene_spec: str, out_dir: str, seed: int, arch: str, preset: str,
+               overrides: dict | None = None, tag: str | None = None) -> dict:
+    """Fit one method and roll out every segment; returns (and writes) its result record.
+    ``tag`` names the output folder (several configs of one method in a sweep)."""
     from gdgen.methods import NotApplicable, check_rollout, get_method
     from gdgen.ti_runtime import ensure_init
 
     ensure_init(arch)
     scene = load_scene(scene_spec)
-    rec: dict = {"method": method, "status": "ok", "reason": "", "segments": {}, "seed": seed, "preset": preset}
+    config = {"preset": preset, **(overrides or {})}
+    rec: dict = {"method": method, "status": "ok", "reason": "", "segments": {}, "seed": seed, "preset": preset,
+                 "config": config}
     out = Path(out_dir)
     preds: dict[str, np.ndarray] = {}
     try:
         m = get_method(method)
         t0 = time.perf_counter()
-        fitted = m.fit(scene, {"preset": preset}, seed)
+        fitted = m.fit(scene, dict(config), seed)
         rec["fit_time_s"] = time.perf_counter() - t0
         rec["info"] = fitted.info
         for name in SEGMENTS:
@@ -157,17 +161,19 @@ def run_worker(method: str, scene_spec: str, out_dir: str, seed: int, arch: str,
         rec.update(status="n/a", reason=str(e))
     except Exception as e:
         rec.update(status="failed", reason=f"{type(e).__name__}: {e}", traceback=traceback.format_exc())
+    tag = tag or method
     if preds:
-        write_predictions(out / "predictions" / f"{_safe(method)}.h5", scene, preds)
-        (out / "methods" / _safe(method)).mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(out / "methods" / _safe(method) / "predictions.npz", **preds)  # for snapshots
+        write_predictions(out / "predictions" / f"{_safe(tag)}.h5", scene, preds)
+        (out / "methods" / _safe(tag)).mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(out / "methods" / _safe(tag) / "predictions.npz", **preds)  # for snapshots
     rec["peak_rss_mb"] = _peak_rss_mb()
     return rec
 
 
 # --------------------------------------------------------------------------- runner
-def _cache_key(method: str, scene, seed: int, preset: str) -> str:
-    h = hashlib.sha256(json.dumps([CACHE_VERSION, method, scene.fingerprint(), scene.name, seed, preset]).encode())
+def _cache_key(method: str, scene, seed: int, preset: str, overrides: dict | None = None) -> str:
+    h = hashlib.sha256(json.dumps([CACHE_VERSION, method, scene.fingerprint(), scene.name, seed, preset,
+                                   overrides or {}], sort_keys=True).encode())
     return h.hexdigest()[:16]
 
 
@@ -209,6 +215,37 @@ def scene_needs(scene) -> list[str]:
     return s
 
 
+def run_method(scene, scene_spec: str, method: str, out: Path, *, seed: int, arch: str, preset: str,
+               overrides: dict | None = None, force: bool = False, tag: str | None = None) -> dict:
+    """One method on one scene in a worker process, cached in ``out/methods/<tag or method>/``."""
+    tag = tag or method
+    res_path = out / "methods" / _safe(tag) / "result.json"
+    key = _cache_key(method, scene, seed, preset, overrides)
+    if res_path.exists() and not force:
+        try:
+            cached = json.loads(res_path.read_text())
+            if cached.get("cache_key") == key and cached.get("status") in ("ok", "n/a"):
+                cached["cached"] = True
+                return cached
+        except (OSError, json.JSONDecodeError):
+            pass
+    t0 = time.perf_counter()
+    cmd = [sys.executable, "-m", "gdgen.comparison", "worker", "--method", method, "--scene", scene_spec,
+           "--out", str(out), "--seed", str(seed), "--arch", arch, "--preset", preset, "--tag", tag,
+           "--config", json.dumps(overrides or {})]
+    proc = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=None, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode == 0 and res_path.exists():
+        rec = json.loads(res_path.read_text())
+    else:
+        rec = {"method": method, "status": "failed", "reason": f"worker exited with code {proc.returncode}",
+               "segments": {}}
+    rec["worker_wall_s"] = wall
+    rec["cache_key"] = key
+    _write_json_atomic(res_path, rec)
+    return rec
+
+
 def run_comparison(scene_spec: str, methods: list[str], out_dir: str | os.PathLike, *, seed: int = 0,
                    arch: str = "cpu", preset: str = "default", force: bool = False, progress: bool = True) -> dict:
     """Run ``methods`` on one scene; write results.json, results.md, predictions/, snapshots.png."""
@@ -231,33 +268,8 @@ def run_comparison(scene_spec: str, methods: list[str], out_dir: str | os.PathLi
     bar = tqdm(total=len(methods), desc=f"{scene.name}", unit="method", disable=not progress)
     for method in methods:
         bar.set_postfix_str(method)
-        mdir = out / "methods" / _safe(method)
-        res_path = mdir / "result.json"
-        key = _cache_key(method, scene, seed, preset)
-        rec = None
-        if res_path.exists() and not force:
-            try:
-                cached = json.loads(res_path.read_text())
-                if cached.get("cache_key") == key and cached.get("status") in ("ok", "n/a"):
-                    rec = cached
-                    rec["cached"] = True
-            except (OSError, json.JSONDecodeError):
-                rec = None
-        if rec is None:
-            t0 = time.perf_counter()
-            cmd = [sys.executable, "-m", "gdgen.comparison", "worker", "--method", method, "--scene", scene_spec,
-                   "--out", str(out), "--seed", str(seed), "--arch", arch, "--preset", preset]
-            proc = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=None, text=True)
-            wall = time.perf_counter() - t0
-            if proc.returncode == 0 and res_path.exists():
-                rec = json.loads(res_path.read_text())
-            else:
-                rec = {"method": method, "status": "failed",
-                       "reason": f"worker exited with code {proc.returncode}", "segments": {}}
-            rec["worker_wall_s"] = wall
-            rec["cache_key"] = key
-            _write_json_atomic(res_path, rec)
-        results["methods"][method] = rec
+        results["methods"][method] = run_method(scene, scene_spec, method, out, seed=seed, arch=arch, preset=preset,
+                                                force=force)
         _write_json_atomic(out / "results.json", results)  # after every method: nothing lost
         bar.update(1)
     bar.close()
@@ -397,12 +409,13 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv and argv[0] == "worker":
         wp = argparse.ArgumentParser(prog="gdgen.comparison worker")
-        for a in ("--method", "--scene", "--out", "--arch", "--preset"):
+        for a in ("--method", "--scene", "--out", "--arch", "--preset", "--tag"):
             wp.add_argument(a, required=True)
         wp.add_argument("--seed", type=int, required=True)
+        wp.add_argument("--config", default="{}", help="JSON dict of config overrides")
         a = wp.parse_args(argv[1:])
-        rec = run_worker(a.method, a.scene, a.out, a.seed, a.arch, a.preset)
-        _write_json_atomic(Path(a.out) / "methods" / _safe(a.method) / "result.json", rec)
+        rec = run_worker(a.method, a.scene, a.out, a.seed, a.arch, a.preset, json.loads(a.config), tag=a.tag)
+        _write_json_atomic(Path(a.out) / "methods" / _safe(a.tag) / "result.json", rec)
         return 0
     args = build_parser().parse_args(argv)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
