@@ -46,6 +46,9 @@ class Method(Protocol):
 
     def rollout(self, fitted: Fitted, scene, segment: str) -> np.ndarray: ...
 
+    # optional: budget_sweep() -> list[(label, config_overrides)] from cheapest to most
+    # expensive, used by scripts/benchmark.py for the run-time-against-error chart.
+
 
 def check_rollout(pred: np.ndarray, scene, segment: str) -> np.ndarray:
     """Validate a rollout: shape (T,N,3) and finite, else raise Diverged/ValueError."""
