@@ -1,0 +1,156 @@
+"""Per-cubature-point energy density, first Piola stress and 9x9 Hessian in Taichi.
+
+Energy density (the paper's W_total, eq. W_total, plus an optional rest-stability term)::
+
+    W(F) = mu/2 (tr C - 3) + lam/2 (J - 1)^2 - s mu (J - 1) + sum_k alpha_k/2 (a_k^T C a_k - 1)^2
+
+with C = F^T F, J = det F. The paper's form (s = 0) is zero under rigid motion but *not
+stationary* at F = I: dW/dF = mu I there, so an unloaded body would contract until
+lam (J - 1) = -mu (J ~ 0.3 for nu = 0.3). The simulator therefore uses s = 1 by default
+(the "stable Neo-Hookean" linear correction of Smith et al. 2018 / Simplicits): it vanishes
+for every rigid motion (J = 1), so rigid motions still cost zero energy, and makes F = I
+an equilibrium. ``stable=0`` gives exactly the training energy of the paper.
+
+Derivatives (index order F_ab, vec index 3a + b):
+
+    P        = mu F + psi'(J) cof(F) + sum_k 2 alpha_k (I4_k - 1) F a_k a_k^T
+    psi'(J)  = lam (J - 1) - s mu,  cof(F)_ab = dJ/dF_ab
+    H_abcd   = mu d_ac d_bd + lam cof_ab cof_cd + psi'(J) eps_aci eps_bdj F_ij
+               + sum_k [4 alpha_k (F a_k)_a a_kb (F a_k)_c a_kd + 2 alpha_k (I4_k - 1) d_ac a_kb a_kd]
+
+(the anisotropic lines are the appendix's J_aniso and H_aniso).
+
+PSD projection (``mode = 2``), a documented conservative approximation instead of a 9x9
+eigen-decomposition per point: mu I, lam cof cof^T and 4 alpha f f^T are PSD; the term
+psi' H_J has eigenvalues in [-B, B] |psi'| with B = sigma_1 + sigma_2 + sigma_3 >= its
+spectral radius (the twist/flip eigenvalues are +-sigma_k and the scaling block is bounded by
+its row sums), so it is scaled by c = min(1, mu / (|psi'| B)) which keeps mu I + c psi' H_J
+PSD; 2 alpha (I4 - 1) d_ac a_b a_d is dropped where I4 < 1. At rest (F = I) this keeps half of
+the psi' H_J term. ``mode = 1`` returns the exact Hessian (used by the FD tests).
+"""
+
+
+import warnings
+
+import numpy as np
+
+from gdgen.ti_runtime import ensure_init
+
+# the 81-entry Hessian is unrolled on purpose (one compile, cached offline)
+warnings.filterwarnings("ignore", message=".*unrolling more than", category=SyntaxWarning)
+
+ti = ensure_init()
+
+_nd1 = ti.types.ndarray(dtype=ti.f64, ndim=1)
+_nd2 = ti.types.ndarray(dtype=ti.f64, ndim=2)
+_nd3 = ti.types.ndarray(dtype=ti.f64, ndim=3)
+
+
+def _eps(i, j, k):
+    return (i - j) * (j - k) * (k - i) // 2
+
+
+# (a, c) -> (i, sign) with eps_aci = sign != 0 (python-side table unrolled at compile time)
+_EPS2 = {(a, c): [(i, _eps(a, c, i)) for i in range(3) if _eps(a, c, i) != 0] for a in range(3) for c in range(3)}
+
+
+@ti.func
+def _cof(F):
+    # cof_ab = dJ/dF_ab = 1/2 eps_aci eps_bdj F_cd F_ij
+    return ti.Matrix([
+        [F[1, 1] * F[2, 2] - F[1, 2] * F[2, 1], F[1, 2] * F[2, 0] - F[1, 0] * F[2, 2], F[1, 0] * F[2, 1] - F[1, 1] * F[2, 0]],
+        [F[0, 2] * F[2, 1] - F[0, 1] * F[2, 2], F[0, 0] * F[2, 2] - F[0, 2] * F[2, 0], F[0, 1] * F[2, 0] - F[0, 0] * F[2, 1]],
+        [F[0, 1] * F[1, 2] - F[0, 2] * F[1, 1], F[0, 2] * F[1, 0] - F[0, 0] * F[1, 2], F[0, 0] * F[1, 1] - F[0, 1] * F[1, 0]],
+    ], ti.f64)
+
+
+@ti.kernel
+def point_eval(F: _nd3, mu: _nd1, lam: _nd1, alpha: _nd2, axes: _nd2, stable: ti.f64, mode: ti.i32,
+               psi: _nd1, P: _nd3, H: _nd3):
+    """F (N,3,3); mu, lam (N,) Pa; alpha (N,3) Pa; axes (3,3) rows a_k; stable 0/1;
+    mode 0 energy+stress, 1 + exact Hessian, 2 + PSD-projected Hessian.
+    Writes psi (N,) J/m^3, P (N,3,3) Pa, H (N,9,9) Pa (only when mode > 0)."""
+    for n in range(F.shape[0]):
+        Fm = ti.Matrix.zero(ti.f64, 3, 3)
+        for a, b in ti.static(ti.ndrange(3, 3)):
+            Fm[a, b] = F[n, a, b]
+        J = Fm.determinant()
+        g = _cof(Fm)
+        trC = 0.0
+        for a, b in ti.static(ti.ndrange(3, 3)):
+            trC += Fm[a, b] * Fm[a, b]
+        m = mu[n]
+        l = lam[n]
+        e = 0.5 * m * (trC - 3.0) + 0.5 * l * (J - 1.0) ** 2 - stable * m * (J - 1.0)
+        dpsi = l * (J - 1.0) - stable * m
+        Pm = m * Fm + dpsi * g
+        for k in ti.static(range(3)):
+            ak = ti.Vector([axes[k, 0], axes[k, 1], axes[k, 2]], ti.f64)
+            Fa = Fm @ ak
+            I4 = Fa.dot(Fa)
+            e += 0.5 * alpha[n, k] * (I4 - 1.0) ** 2
+            Pm += 2.0 * alpha[n, k] * (I4 - 1.0) * Fa.outer_product(ak)
+        psi[n] = e
+        for a, b in ti.static(ti.ndrange(3, 3)):
+            P[n, a, b] = Pm[a, b]
+        if mode > 0:
+            c = 1.0
+            if mode == 2:
+                U, S, V = ti.svd(Fm, ti.f64)
+                B = ti.abs(S[0, 0]) + ti.abs(S[1, 1]) + ti.abs(S[2, 2])
+                if ti.abs(dpsi) * B > m:
+                    c = m / (ti.abs(dpsi) * B)
+            cd = c * dpsi
+            for a, b, cc, d in ti.static(ti.ndrange(3, 3, 3, 3)):
+                h = l * g[a, b] * g[cc, d]
+                if ti.static(a == cc and b == d):
+                    h += m
+                for i, si in ti.static(_EPS2[(a, cc)]):
+                    for j, sj in ti.static(_EPS2[(b, d)]):
+                        h += cd * (si * sj) * Fm[i, j]
+                H[n, 3 * a + b, 3 * cc + d] = h
+            for k in ti.static(range(3)):
+                ak = ti.Vector([axes[k, 0], axes[k, 1], axes[k, 2]], ti.f64)
+                Fa = Fm @ ak
+                I4 = Fa.dot(Fa)
+                c2 = 2.0 * alpha[n, k] * (I4 - 1.0)
+                if mode == 2 and c2 < 0.0:
+                    c2 = 0.0
+                for a, b, cc, d in ti.static(ti.ndrange(3, 3, 3, 3)):
+                    h = 4.0 * alpha[n, k] * Fa[a] * ak[b] * Fa[cc] * ak[d]
+                    if ti.static(a == cc):
+                        h += c2 * ak[b] * ak[d]
+                    H[n, 3 * a + b, 3 * cc + d] += h
+
+
+def lame(E_iso: np.ndarray, E_aniso: np.ndarray, nu: float):
+    """(mu, lam, alpha) from Young's moduli (Pa): mu = E/(2(1+nu)), lam = E nu/((1+nu)(1-2nu)),
+    alpha_k = E_k/(2(1+nu)) (the paper's relations)."""
+    E_iso = np.asarray(E_iso, np.float64)
+    mu = E_iso / (2.0 * (1.0 + nu))
+    lam = E_iso * nu / ((1.0 + nu) * (1.0 - 2.0 * nu))
+    alpha = np.asarray(E_aniso, np.float64) / (2.0 * (1.0 + nu))
+    return mu, lam, alpha
+
+
+def eval_points(F, mu, lam, alpha, axes=None, stable=True, mode=0):
+    """Numpy wrapper of :func:`point_eval`: returns psi (N,), P (N,3,3), H (N,9,9) or None."""
+    F = np.ascontiguousarray(F, np.float64)
+    n = F.shape[0]
+    axes = np.eye(3) if axes is None else np.ascontiguousarray(axes, np.float64)
+    psi = np.empty(n)
+    P = np.empty((n, 3, 3))
+    H = np.empty((n, 9, 9)) if mode > 0 else np.empty((1, 1, 1))
+    point_eval(F, np.ascontiguousarray(mu, np.float64), np.ascontiguousarray(lam, np.float64),
+               np.ascontiguousarray(alpha, np.float64), axes, float(bool(stable)), int(mode), psi, P, H)
+    return psi, P, (H if mode > 0 else None)
+
+
+def energy_density_numpy(F, mu, lam, alpha, axes=None, stable=True):
+    """Slow NumPy reference of W(F) (N,) for the kernel tests."""
+    axes = np.eye(3) if axes is None else np.asarray(axes)
+    C = np.einsum("nab,nac->nbc", F, F)
+    J = np.linalg.det(F)
+    W = 0.5 * mu * (np.trace(C, axis1=1, axis2=2) - 3) + 0.5 * lam * (J - 1) ** 2 - float(stable) * mu * (J - 1)
+    I4 = np.einsum("ka,nab,kb->nk", axes, C, axes)
+    return W + 0.5 * np.sum(alpha * (I4 - 1) ** 2, axis=1)

@@ -1,0 +1,408 @@
+"""Reduced-order implicit (backward-Euler) Newton simulator over handle DOFs.
+
+DOFs: Z (3,K), K = 4(J+1), Z[a, 4j+c] = z[j,a,c] with z (J+1,3,4) = [A_j - I | b_j] of
+:class:`gdgen.reduced_model.ReducedModel`. Every point moves linearly in Z:
+
+    x_i(Z) = X_i + Z h_i,        h_i[4j+c] = w_ij (X_i, 1)_c                (K,)
+    F_c(Z) = I + Z G_c,          G_c[4j+c', b] = w_cj d_c'b + (X_c, 1)_c' grad w_cj,b   (K,3)
+
+so h_i and G_c are precomputed once per model (dF/dZ is constant).
+
+Step (time step h, state Z_n, V_n): minimise the incremental potential
+
+    E(Z) = 1/(2h^2) |Z - Z_n - h V_n|^2_M + s sum_c vol_c W(F_c(Z)) - <F_ext, Z>
+           + gamma/(2h) |Z - Z_n|^2_{K_n}                      (Rayleigh stiffness damping)
+           + c_fix/(2h^2) sum_{i fixed} m_i |Z h_i|^2          (residual fixed-point penalty)
+           + floor penalty c_floor/(2h^2) m_i max(0, z_f - x_iz)^2 + lagged friction
+
+with the reduced mass matrix M = sum_i m_i h_i h_i^T (K,K) over all sample points,
+F_ext = sum_i (m_i g + f_i) h_i^T, and |X|^2_M = sum_a X_a M X_a^T. The elastic term sums
+over a cubature subset of the sample points with volumes rescaled to the total volume.
+K_n is the PSD elastic Hessian at Z_n (lagged, so rigid motions are undamped: they are in
+its null space). Fixed points: the directions of span{h_i : i fixed} with singular values
+above ``fix_rtol`` of the largest are eliminated exactly (hard constraint on the reduced
+space, "fixed DOFs removed"), the small remainder is penalised. Floor: penalty per sample
+point (stiffness relative to mass, so the static penetration is g h^2 / c_floor) with
+Huber-smoothed Coulomb friction mu lambda_n f(|u_T|) using the normal force lambda_n from
+the start of the step (lagged, as in IPC).
+
+Newton: PSD Hessian (see :mod:`gdgen.sim.kernels`), dense solve in numpy, Armijo
+backtracking; stops when the mass-weighted RMS update is below ``tol`` (m) or the cap
+``max_iter`` is reached; per-step iterations/convergence are recorded in ``stats``. NaN or
+unbounded states raise :class:`gdgen.methods.Diverged`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gdgen.methods import Diverged
+from gdgen.reduced_model import ReducedModel
+from gdgen.sim.kernels import eval_points, lame
+
+
+@dataclass
+class SolverConfig:
+    """Numerical settings of the reduced solver (SI units)."""
+
+    n_cubature: int = 1000          # elastic quadrature points (subset of the sample points)
+    substeps: int = 1               # backward-Euler steps per frame
+    max_iter: int = 30              # Newton iterations cap per step
+    tol: float = 1e-7               # m, RMS mass-weighted Newton update to stop (relative to bbox diag)
+    stiffness_scale: float = 1.0    # s: global multiplier of every modulus
+    damping: float = 0.0            # gamma (s): Rayleigh stiffness-proportional damping
+    stable: bool = True             # rest-stable Neo-Hookean correction (see kernels)
+    project: int = 2                # 2 analytic PSD projection, 3 exact per-point eigen clamp
+    fix_rtol: float = 1e-3          # singular-value ratio above which fixed directions are removed
+    c_fix: float = 1e3              # residual fixed penalty relative to mass / h^2
+    c_floor: float = 1e2            # floor penalty relative to mass / h^2
+    friction_eps: float = 1e-3      # m/s, Huber velocity of the smoothed Coulomb friction
+    max_extent: float = 1e3         # x bbox diag: a state further away is a divergence
+    seed: int = 0
+
+
+@dataclass
+class StepStats:
+    iterations: int
+    converged: bool
+    energy_decrease: float
+    line_search_halvings: int = 0
+
+
+def handle_index(z: np.ndarray) -> np.ndarray:
+    """z (J+1,3,4) -> Z (3,4(J+1))."""
+    return np.ascontiguousarray(np.transpose(z, (1, 0, 2)).reshape(3, -1))
+
+
+def handle_unindex(Z: np.ndarray) -> np.ndarray:
+    """Z (3,4(J+1)) -> z (J+1,3,4)."""
+    return np.ascontiguousarray(np.transpose(Z.reshape(3, -1, 4), (1, 0, 2)))
+
+
+def point_basis(points: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """h (N,K): x(Z) = X + Z h for points X (N,3) with weights w (N,J+1)."""
+    xh = np.concatenate([points, np.ones((len(points), 1))], 1)
+    return np.einsum("nj,nc->njc", w, xh).reshape(len(points), -1)
+
+
+def gradient_basis(points: np.ndarray, w: np.ndarray, grad_w: np.ndarray) -> np.ndarray:
+    """G (N,K,3): F = I + Z G_n."""
+    n, J1 = w.shape
+    xh = np.concatenate([points, np.ones((n, 1))], 1)
+    G = np.einsum("nc,njb->njcb", xh, grad_w)
+    G[:, :, :3, :] += w[:, :, None, None] * np.eye(3)[None, None]
+    return np.ascontiguousarray(G.reshape(n, 4 * J1, 3))
+
+
+class ReducedSolver:
+    """Backward-Euler Newton integrator of a :class:`ReducedModel` (see module docstring).
+
+    fixed (N,) bool mask of the sample points; floor (z, friction) or None.
+    """
+
+    def __init__(self, model: ReducedModel, dt: float, fixed: np.ndarray | None = None,
+                 floor=None, config: SolverConfig | None = None):
+        self.model = model
+        self.cfg = cfg = config or SolverConfig()
+        self.dt = float(dt)
+        self.h = self.dt / max(1, int(cfg.substeps))
+        X = np.asarray(model.rest_points, np.float64)
+        n = len(X)
+        self.X = X
+        self.K = 4 * model.n_handles
+        self.hbasis = point_basis(X, model.w)                    # (N,K)
+        self.mass = np.asarray(model.mass, np.float64)
+        self.M = (self.hbasis * self.mass[:, None]).T @ self.hbasis  # (K,K)
+        self.scale_len = float(np.linalg.norm(X.max(0) - X.min(0))) or 1.0
+        # cubature subset, volumes rescaled so the total volume is kept
+        rng = np.random.default_rng(cfg.seed)
+        nc = min(int(cfg.n_cubature), n)
+        idx = np.sort(rng.choice(n, nc, replace=False)) if nc < n else np.arange(n)
+        self.cub = idx
+        vol = np.asarray(model.volume, np.float64)
+        self.cvol = vol[idx] * (vol.sum() / vol[idx].sum())
+        self.G = gradient_basis(X[idx], model.w[idx], model.grad_w[idx])  # (C,K,3)
+        E = np.asarray(model.E, np.float64)
+        if E.ndim == 1:
+            E = np.stack([E, np.zeros_like(E), np.zeros_like(E), np.zeros_like(E)], 1)
+        self.E = E[idx]
+        self.axes = np.ascontiguousarray(model.axes, np.float64)
+        self.set_stiffness_scale(cfg.stiffness_scale)
+        # fixed points: eliminate dominant directions, penalise the rest
+        self.fixed = np.zeros(n, bool) if fixed is None else np.asarray(fixed, bool)
+        self.basis = np.eye(self.K)                                # (K,r) free directions
+        self.M_fix = np.zeros((self.K, self.K))
+        self.n_removed = 0
+        if self.fixed.any():
+            Hf = self.hbasis[self.fixed] * np.sqrt(self.mass[self.fixed])[:, None]
+            _, sv, Vt = np.linalg.svd(Hf, full_matrices=True)
+            r = int(np.sum(sv > cfg.fix_rtol * sv.max()))
+            self.basis = np.ascontiguousarray(Vt[r:].T)
+            self.n_removed = r
+            self.M_fix = Hf.T @ Hf
+        self.floor = floor
+        self.stats: list[StepStats] = []
+        self.energy_trace: list[list[float]] | None = None
+
+    # ------------------------------------------------------------------ parameters
+    def set_stiffness_scale(self, s: float):
+        self.stiffness_scale = float(s)
+        E = self.E * self.stiffness_scale
+        self.mu, self.lam, self.alpha = lame(E[:, 0], E[:, 1:4], self.model.nu)
+
+    # ------------------------------------------------------------------ energy pieces
+    def positions(self, Z: np.ndarray) -> np.ndarray:
+        """x (N,3) m of the sample points for DOFs Z (3,K)."""
+        return self.X + self.hbasis @ Z.T
+
+    def deformation_gradients(self, Z: np.ndarray) -> np.ndarray:
+        """F (C,3,3) at the cubature points."""
+        return np.eye(3)[None] + np.einsum("ap,cpb->cab", Z, self.G)
+
+    def elastic(self, Z: np.ndarray, order: int = 2, project: int | None = None):
+        """Elastic energy s sum_c vol_c W(F_c) (J), gradient (3,K) and Hessian (3K,3K)."""
+        project = self.cfg.project if project is None else project
+        F = self.deformation_gradients(Z)
+        mode = 0 if order < 2 else (1 if project in (0, 3) else 2)
+        psi, P, H = eval_points(F, self.mu, self.lam, self.alpha, self.axes, self.cfg.stable, mode)
+        e = float(self.cvol @ psi)
+        if order == 0:
+            return e, None, None
+        g = np.einsum("cab,cpb->ap", P * self.cvol[:, None, None], self.G)
+        if order < 2:
+            return e, g, None
+        H = H.reshape(-1, 3, 3, 3, 3)
+        if project == 3:  # exact per-point eigenvalue clamp of the 9x9 Hessian
+            lam_, V = np.linalg.eigh(H.reshape(-1, 9, 9))
+            H = ((V * np.maximum(lam_, 0.0)[:, None, :]) @ np.transpose(V, (0, 2, 1))).reshape(-1, 3, 3, 3, 3)
+        Gv = self.G * self.cvol[:, None, None]
+        T = np.einsum("nabcd,nqd->nabcq", H, self.G, optimize=True)
+        Hs = np.einsum("npb,nabcq->apcq", Gv, T, optimize=True).reshape(3 * self.K, 3 * self.K)
+        return e, g, 0.5 * (Hs + Hs.T)
+
+    def _floor_terms(self, Z, x_start, lam_n, order):
+        """Floor penalty + lagged friction: energy, grad (3,K), Hessian (3K,3K) or zeros."""
+        zf, mu_f = float(self.floor.z), float(self.floor.friction)
+        kc = self.cfg.c_floor / self.h**2
+        x = self.positions(Z)
+        d = zf - x[:, 2]
+        e = 0.0
+        gx = np.zeros_like(x)
+        Hd = np.zeros((len(x), 3, 3))
+        pen = d > 0
+        if pen.any():
+            k = kc * self.mass[pen]
+            e += float(0.5 * np.sum(k * d[pen] ** 2))
+            gx[pen, 2] -= k * d[pen]
+            Hd[pen, 2, 2] += k
+        act = lam_n > 0
+        if act.any() and mu_f > 0:
+            eps = self.cfg.friction_eps * self.h
+            u = (x[act] - x_start[act])[:, :2]
+            s = np.linalg.norm(u, axis=1)
+            c = mu_f * lam_n[act]
+            quad = s < eps
+            e += float(np.sum(np.where(quad, c * s**2 / (2 * eps), c * (s - eps / 2))))
+            sd = np.maximum(s, 1e-300)
+            gu = np.where(quad[:, None], c[:, None] * u / eps, c[:, None] * u / sd[:, None])
+            gx[act, :2] += gu
+            uh = u / sd[:, None]
+            Hq = np.where(quad[:, None, None], (c / eps)[:, None, None] * np.eye(2)[None],
+                          (c / sd)[:, None, None] * (np.eye(2)[None] - uh[:, :, None] * uh[:, None, :]))
+            Hd[np.flatnonzero(act)[:, None, None], np.arange(2)[None, :, None], np.arange(2)[None, None, :]] += Hq
+        if order == 0:
+            return e, None, None
+        g = gx.T @ self.hbasis
+        if order < 2:
+            return e, g, None
+        hb = self.hbasis
+        sel = np.flatnonzero(np.abs(Hd).sum((1, 2)) > 0)
+        if len(sel) == 0:
+            return e, g, np.zeros((3 * self.K, 3 * self.K))
+        Hs = np.einsum("np,nac,nq->apcq", hb[sel], Hd[sel], hb[sel], optimize=True).reshape(3 * self.K, 3 * self.K)
+        return e, g, Hs
+
+    def normal_force(self, Z: np.ndarray) -> np.ndarray:
+        """lambda_n (N,) N: floor penalty force magnitude per sample point."""
+        if self.floor is None:
+            return np.zeros(len(self.X))
+        d = float(self.floor.z) - self.positions(Z)[:, 2]
+        return np.where(d > 0, self.cfg.c_floor / self.h**2 * self.mass * d, 0.0)
+
+    def external_load(self, gravity, forces=None) -> np.ndarray:
+        """F_ext (3,K) = sum_i (m_i g + f_i) h_i^T; gravity (3,) m/s^2, forces (N,3) N."""
+        f = self.mass[:, None] * np.asarray(gravity, np.float64)[None]
+        if forces is not None:
+            f = f + np.asarray(forces, np.float64)
+        return f.T @ self.hbasis
+
+    # ------------------------------------------------------------------ the step
+    def step_energy(self, Z, ctx, order=2):
+        """Total incremental potential at Z for the step context ``ctx`` (see :meth:`step`)."""
+        h = self.h
+        Mk = self.M / h**2
+        dZ = Z - ctx["Zpred"]
+        e_k = 0.5 * float(np.sum((dZ @ Mk) * dZ))
+        e_el, g_el, H_el = self.elastic(Z, order)
+        e = e_k + e_el - float(np.sum(ctx["Fext"] * Z))
+        g = H = None
+        if order >= 1:
+            g = dZ @ Mk + g_el - ctx["Fext"]
+        if order >= 2:
+            H = np.kron(np.eye(3), Mk) + H_el
+        if self.fixed.any():
+            Mf = self.cfg.c_fix / h**2 * self.M_fix
+            e += 0.5 * float(np.sum((Z @ Mf) * Z))
+            if order >= 1:
+                g = g + Z @ Mf
+            if order >= 2:
+                H = H + np.kron(np.eye(3), Mf)
+        if ctx.get("Kd") is not None:
+            D = (Z - ctx["Zn"]).ravel()
+            Kd = ctx["Kd"]
+            e += 0.5 * float(D @ Kd @ D)
+            if order >= 1:
+                g = g + (Kd @ D).reshape(3, -1)
+            if order >= 2:
+                H = H + Kd
+        if self.floor is not None:
+            e_f, g_f, H_f = self._floor_terms(Z, ctx["x_start"], ctx["lam_n"], order)
+            e += e_f
+            if order >= 1:
+                g = g + g_f
+            if order >= 2:
+                H = H + H_f
+        return e, g, H
+
+    def make_context(self, Zn, Vn, Fext):
+        ctx = {"Zn": Zn, "Zpred": Zn + self.h * Vn, "Fext": Fext}
+        gamma = self.cfg.damping
+        ctx["Kd"] = None
+        if gamma > 0:
+            _, _, Hn = self.elastic(Zn, 2)
+            ctx["Kd"] = (gamma / self.h) * Hn
+        if self.floor is not None:
+            ctx["x_start"] = self.positions(Zn)
+            ctx["lam_n"] = self.normal_force(Zn)
+        return ctx
+
+    def _project(self, Z):
+        return (Z @ self.basis) @ self.basis.T
+
+    def step(self, Zn: np.ndarray, Vn: np.ndarray, Fext: np.ndarray, record_energy: bool = False):
+        """One backward-Euler step; returns (Z_{n+1}, V_{n+1}). Raises Diverged."""
+        cfg = self.cfg
+        ctx = self.make_context(Zn, Vn, Fext)
+        B = self.basis
+        Q = None if self.n_removed == 0 else np.kron(np.eye(3), B)   # (3K, 3r)
+        Z = self._project(ctx["Zpred"])
+        e, g, H = self.step_energy(Z, ctx)
+        e0 = e
+        tol = cfg.tol * self.scale_len
+        mtot = float(self.mass.sum())
+        trace = [e] if record_energy else None
+        converged = False
+        halvings = 0
+        it = 0
+        for it in range(1, cfg.max_iter + 1):
+            gr = g.ravel() if Q is None else Q.T @ g.ravel()
+            Hr = H if Q is None else Q.T @ H @ Q
+            try:
+                d = -np.linalg.solve(Hr + 1e-12 * np.trace(Hr) / len(Hr) * np.eye(len(Hr)), gr)
+            except np.linalg.LinAlgError as exc:
+                raise Diverged(f"singular Newton system: {exc}") from exc
+            dZ = (d if Q is None else Q @ d).reshape(3, -1)
+            slope = float(gr @ d)
+            if not np.isfinite(slope):
+                raise Diverged("non-finite Newton direction")
+            if slope >= 0:  # not a descent direction (cannot happen with PSD H); use -g
+                dZ = -(gr if Q is None else Q @ gr).reshape(3, -1)
+                slope = -float(gr @ gr)
+            step_rms = np.sqrt(max(float(np.sum((dZ @ self.M) * dZ)), 0.0) / mtot)
+            alpha = 1.0
+            while True:
+                Zt = Z + alpha * dZ
+                et, _, _ = self.step_energy(Zt, ctx, order=0)
+                if np.isfinite(et) and et <= e + 1e-4 * alpha * slope + 1e-14 * abs(e):
+                    break
+                alpha *= 0.5
+                halvings += 1
+                if alpha < 1e-10:
+                    break
+            if alpha < 1e-10:  # no decrease possible: at the minimum up to round-off
+                converged = step_rms < 1e3 * tol
+                break
+            Z = Zt
+            e, g, H = self.step_energy(Z, ctx)
+            if trace is not None:
+                trace.append(e)
+            if not np.isfinite(e):
+                raise Diverged("non-finite step energy")
+            if alpha * step_rms < tol:
+                converged = True
+                break
+        if not np.isfinite(Z).all():
+            raise Diverged("non-finite DOFs")
+        x = self.positions(Z)
+        ext = np.abs(x - self.X).max()
+        if ext > cfg.max_extent * self.scale_len:
+            raise Diverged(f"state left {cfg.max_extent:g} x the body size (|dx| = {ext:.3g} m)")
+        self.stats.append(StepStats(it, converged, e0 - e, halvings))
+        if trace is not None:
+            if self.energy_trace is None:
+                self.energy_trace = []
+            self.energy_trace.append(trace)
+        V = (Z - Zn) / self.h
+        return Z, V
+
+    # ------------------------------------------------------------------ rollouts
+    def rollout(self, n_frames: int, gravity, forces=None, Z0=None, V0=None, include_start=True,
+                progress: bool = False):
+        """Simulate ``n_frames`` frames; returns (Zs (T,3,K), Vs (T,3,K)).
+
+        include_start: frame 0 is the initial state (observed/novel semantics); otherwise frame
+        0 is one frame after it (future semantics)."""
+        Fext = self.external_load(gravity, forces)
+        Z = np.zeros((3, self.K)) if Z0 is None else np.asarray(Z0, np.float64).copy()
+        V = np.zeros((3, self.K)) if V0 is None else np.asarray(V0, np.float64).copy()
+        Z = self._project(Z)
+        V = self._project(V)
+        Zs, Vs = [], []
+        if include_start:
+            Zs.append(Z.copy())
+            Vs.append(V.copy())
+        n_steps = n_frames - (1 if include_start else 0)
+        it = range(n_steps)
+        if progress:
+            from tqdm import tqdm
+
+            it = tqdm(it, desc="simulate", unit="frame")
+        for _ in it:
+            for _ in range(max(1, int(self.cfg.substeps))):
+                Z, V = self.step(Z, V, Fext)
+            Zs.append(Z.copy())
+            Vs.append(V.copy())
+        return np.array(Zs), np.array(Vs)
+
+    def frames_to_points(self, Zs: np.ndarray, points=None, w=None) -> np.ndarray:
+        """(T,3,K) -> (T,N,3) positions of the sample points (or of ``points`` with ``w``)."""
+        if points is None:
+            return self.X[None] + np.einsum("np,tap->tna", self.hbasis, Zs)
+        hb = point_basis(points, w)
+        return np.asarray(points)[None] + np.einsum("np,tap->tna", hb, Zs)
+
+    def project_points(self, x: np.ndarray) -> np.ndarray:
+        """Z = argmin_Z sum_i m_i |X_i + Z h_i - x_i|^2 within the free (non-fixed) space; x (N,3)."""
+        B = self.basis
+        R = ((x - self.X) * self.mass[:, None]).T @ self.hbasis  # (3,K)
+        Mr = B.T @ self.M @ B
+        Y = np.linalg.solve(Mr + 1e-12 * np.trace(Mr) * np.eye(len(Mr)), (R @ B).T).T
+        return Y @ B.T
+
+    def newton_summary(self) -> dict:
+        if not self.stats:
+            return {"steps": 0}
+        its = np.array([s.iterations for s in self.stats])
+        return {"steps": int(len(its)), "newton_iter_mean": float(its.mean()), "newton_iter_max": int(its.max()),
+                "converged_fraction": float(np.mean([s.converged for s in self.stats]))}
