@@ -1,0 +1,95 @@
+"""Bind mesh vertices to simulation sample points, so methods can output deformed meshes.
+
+Each vertex v follows a weighted least-squares fit of the motion of its k nearest rest
+sample points x_i (weights w_i = 1 / (|v - x_i|^2 + h^2), h = half the median sample
+spacing, so the nearest samples dominate without a singular weight at d = 0):
+
+* ``affine``: displacement u(x) = B (x - xbar) + ubar with xbar, ubar the weighted means and
+  B = U^T W X M^+, M = X^T W X (X, U the centred rest positions / displacements). The vertex
+  moves to v + ubar + B (v - xbar), which is linear in the sample displacements:
+  v' = v + sum_i c_vi u_i with fixed coefficients c (V,k). Exact for every global affine motion
+  x -> A x + b whenever v - xbar lies in the span of the neighbourhood (always for a
+  non-coplanar neighbourhood; M^+ handles flat neighbourhoods on a planar patch).
+* ``rigid``: the weighted Kabsch rotation R of the neighbourhood, v' = R (v - xbar) + ybar.
+  Exact for every rigid motion; never shears or scales the mesh locally.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class MeshBinding:
+    """Precomputed vertex -> sample-point binding (see module docstring).
+
+    vertices (V,3) m rest vertices, rest_points (N,3) m, idx (V,k) neighbour indices,
+    weights (V,k) normalised weights, coeffs (V,k) affine coefficients, mode 'affine'|'rigid'.
+    """
+
+    vertices: np.ndarray
+    rest_points: np.ndarray
+    idx: np.ndarray
+    weights: np.ndarray
+    coeffs: np.ndarray
+    mode: str = "affine"
+
+    @classmethod
+    def fit(cls, rest_points: np.ndarray, vertices: np.ndarray, k: int = 8, mode: str = "affine") -> "MeshBinding":
+        """Bind ``vertices`` (V,3) m to ``rest_points`` (N,3) m via their k nearest samples."""
+        from scipy.spatial import cKDTree
+
+        x = np.asarray(rest_points, float)
+        v = np.asarray(vertices, float)
+        if x.ndim != 2 or x.shape[1] != 3 or len(x) < 2:
+            raise ValueError(f"MeshBinding.fit: rest_points must be (N>=2,3), got {x.shape}")
+        if v.ndim != 2 or v.shape[1] != 3:
+            raise ValueError(f"MeshBinding.fit: vertices must be (V,3), got {v.shape}")
+        if mode not in ("affine", "rigid"):
+            raise ValueError(f"MeshBinding.fit: mode must be 'affine' or 'rigid', got {mode!r}")
+        k = int(min(max(k, 1), len(x)))
+        tree = cKDTree(x)
+        d, idx = tree.query(v, k=k)
+        d, idx = d.reshape(len(v), k), idx.reshape(len(v), k)
+        dnn, _ = tree.query(x, k=2)
+        spacing = np.median(dnn[:, 1][dnn[:, 1] > 0]) if (dnn[:, 1] > 0).any() else 1.0
+        h = 0.5 * spacing
+        w = 1.0 / (d**2 + h**2)
+        w /= w.sum(1, keepdims=True)
+        X = x[idx]  # (V,k,3)
+        xbar = np.einsum("vk,vkc->vc", w, X)
+        Xc = X - xbar[:, None, :]
+        M = np.einsum("vk,vka,vkb->vab", w, Xc, Xc)
+        Mp = np.linalg.pinv(M, rcond=1e-8, hermitian=True)
+        # c_i = w_i + w_i X_i^T M^+ (v - xbar)
+        coeffs = w + w * np.einsum("vka,vab,vb->vk", Xc, Mp, v - xbar)
+        return cls(v.copy(), x.copy(), idx, w, coeffs, mode)
+
+    def deform(self, points: np.ndarray) -> np.ndarray:
+        """Deformed vertices for sample positions ``points`` (T,N,3) -> (T,V,3), or (N,3) -> (V,3)."""
+        p = np.asarray(points, float)
+        single = p.ndim == 2
+        if single:
+            p = p[None]
+        if p.ndim != 3 or p.shape[1:] != self.rest_points.shape:
+            raise ValueError(f"MeshBinding.deform: points must be (T,{len(self.rest_points)},3), got {np.shape(points)}")
+        Y = p[:, self.idx]  # (T,V,k,3)
+        if self.mode == "affine":
+            U = Y - self.rest_points[self.idx][None]
+            out = self.vertices[None] + np.einsum("vk,tvkc->tvc", self.coeffs, U)
+        else:
+            X = self.rest_points[self.idx]
+            w = self.weights
+            xbar = np.einsum("vk,vkc->vc", w, X)
+            ybar = np.einsum("vk,tvkc->tvc", w, Y)
+            Xc = X - xbar[:, None]
+            Yc = Y - ybar[:, :, None]
+            H = np.einsum("vk,vka,tvkb->tvab", w, Xc, Yc)  # sum w x y^T
+            Us, _, Vt = np.linalg.svd(H)
+            D = np.ones(H.shape[:-1])
+            D[..., 2] = np.sign(np.linalg.det(np.swapaxes(Vt, -1, -2) @ np.swapaxes(Us, -1, -2)))
+            D[D[..., 2] == 0, 2] = 1.0
+            R = np.swapaxes(Vt, -1, -2) @ (D[..., :, None] * np.swapaxes(Us, -1, -2))  # R = V D U^T
+            out = np.einsum("tvab,vb->tva", R, self.vertices - xbar) + ybar
+        return out[0] if single else out
