@@ -1,0 +1,113 @@
+"""Typed configuration of the GDGen fit (paper section 4 and appendix A).
+
+All lengths inside the fit are in *normalised* coordinates x~ = (x - c) / s with c the rest
+bounding-box centre and s half its diagonal (so the body fits in the unit ball); the fit
+converts handles back to metres when it reports them. Young's moduli are learned as
+E~ = E / E_scale (dimensionless, ~1 at init) and reported in Pa as E = E~ * E_scale.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Literal
+
+MaterialInputs = Literal["full", "no_w", "no_g", "no_Wprev", "none"]
+Mode = Literal["trajectory", "no_trajectory"]
+
+
+@dataclass
+class FitConfig:
+    """Every knob of :func:`gdgen.fit.fit_gdgen`. Defaults follow the paper's appendix.
+
+    Loss weights (appendix "Experimental details"): recon 1e3, ortho 0.1, energy 1.0,
+    1/E 1e2; ``w_contrast`` weights the 1/W(T_neg) term (the paper gives it weight 1).
+    """
+
+    # --- mode
+    mode: Mode = "trajectory"
+    isotropic: bool = False  # True: E = [E_iso, 0, 0, 0] (no directional stiffness)
+    # --- eigenmode field f(x; theta_w) -> w in R^J
+    n_handles: int = 8  # J learned columns; the constant handle 0 is added on top
+    mlp_layers: int = 6  # linear layers (paper: 6-layer MLP, ELU, width 64)
+    mlp_width: int = 64
+    # --- material field f(x, w, g, W_prev; theta_E) -> E in R^4_+
+    material_inputs: MaterialInputs = "full"  # appendix ablation switches
+    knn: int = 20  # K of the least-squares gradient and of the local attention
+    attn_dim: int = 32
+    attn_layers: int = 2  # local-kNN + global attention blocks
+    n_global_anchors: int = 256  # keys/values of the global attention (seeded subset)
+    E_scale: float = 1e5  # Pa: E = softplus(net) * E_scale, ~E_scale at init
+    nu: float = 0.3
+    axes: tuple = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))  # rows a_k (world)
+    wprev_every: int = 25  # steps per "epoch": W_prev is refreshed this often
+    # --- losses
+    w_recon: float = 1e3
+    w_ortho: float = 0.1
+    w_energy: float = 1.0
+    w_inv_E: float = 1e2
+    w_contrast: float = 1.0
+    contrast_sigma: float = 0.05  # std of eps (zero-mean; the paper's N(1,0) read as N(0, sigma))
+    contrast_gamma: float = 0.1  # alpha_e = 1 - gamma^(e/E_total)
+    contrast_floor: float = 1e-6  # 1/(W_neg + floor): W_neg can approach 0 at alpha_e ~ 0
+    # --- schedule (stage 1: recon + ortho; stage 2: full loss)
+    steps_stage1: int = 1200
+    steps_stage2: int = 600
+    lr: float = 1e-3  # Adam, networks (paper)
+    lr_handles: float = 1e-2  # Adam, handle quaternions/translations
+    lr_decay: float = 0.1  # cosine decay to lr * lr_decay over each stage
+    # --- sub-sampling (per step, seeded)
+    batch_points: int = 512  # points in the reconstruction term
+    batch_frames: int = 8  # frames per step (recon and energy)
+    cubature_points: int = 256  # points in the energy terms
+    chamfer_points: int = 512  # observed points per untracked frame in the Chamfer term
+    # --- no-trajectory (Simplicits-like) mode
+    notraj_sigma: float = 0.1  # std of the random affine handle perturbations (normalised)
+    notraj_w_ortho: float = 1.0
+    steps_notraj: int = 800
+    # --- misc
+    dtype: str = "float32"  # training precision; evaluation for the reduced model is float64
+    threads: int = 1  # torch intra-op threads (1 is fastest on a shared 2-core box)
+    init_w_std: float = 1.0  # std of the last-layer init of the eigenmode MLP
+
+    @staticmethod
+    def preset(name: str = "default", **overrides) -> "FitConfig":
+        """``"default"`` (the paper's setting at this machine's budget) or ``"quick"``
+        (tiny budgets for smoke tests: ~1-3 s on a ~500-point scene)."""
+        if name == "default":
+            cfg = FitConfig()
+        elif name == "quick":
+            cfg = FitConfig(
+                n_handles=4, mlp_layers=4, mlp_width=32, attn_layers=1, attn_dim=16,
+                steps_stage1=150, steps_stage2=60, steps_notraj=100, batch_points=256,
+                cubature_points=128, batch_frames=4, chamfer_points=256, n_global_anchors=64,
+                wprev_every=10, lr=3e-3,
+            )
+        else:
+            raise ValueError(f"unknown FitConfig preset '{name}' (use 'default' or 'quick')")
+        return cfg.update(overrides) if overrides else cfg
+
+    def update(self, overrides: dict) -> "FitConfig":
+        names = {f.name for f in fields(self)}
+        bad = [k for k in overrides if k not in names]
+        if bad:
+            raise ValueError(f"unknown FitConfig field(s) {bad}; known: {sorted(names)}")
+        ov = dict(overrides)
+        if "axes" in ov:
+            ov["axes"] = tuple(tuple(float(v) for v in row) for row in ov["axes"])
+        return replace(self, **ov)
+
+    @staticmethod
+    def coerce(config: "FitConfig | dict | None") -> "FitConfig":
+        """FitConfig from a FitConfig, None (default) or a dict of overrides (key
+        ``"preset"`` picks the base preset)."""
+        if config is None:
+            return FitConfig()
+        if isinstance(config, FitConfig):
+            return config
+        if isinstance(config, dict):
+            ov = dict(config)
+            base = ov.pop("preset", "default")
+            return FitConfig.preset(base, **ov)
+        raise TypeError(f"config must be FitConfig, dict or None, got {type(config).__name__}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)

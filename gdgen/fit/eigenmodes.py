@@ -1,0 +1,121 @@
+"""Neural eigenmode field w = f(x; theta_w) and its exact spatial gradient.
+
+The MLP (default 6 linear layers, width 64, ELU) takes rest positions normalised to the rest
+bounding box, x~ = (x - centre) / scale, and returns J learned weight columns. The constant
+handle 0 (w_0 = 1) is prepended by :meth:`EigenmodeField.weights`, giving (M, J+1).
+
+The gradient d w / d x is computed *exactly* by forward-mode differentiation through the
+network, carried alongside the activations (tangent propagation): for a layer
+h' = sigma(W h + b), dh'/dx = sigma'(W h + b) * (W dh/dx). This costs ~4 forward passes,
+is differentiable w.r.t. theta (so energy terms train the field), and is batched over points.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as Fn
+
+
+def _elu_and_grad(z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """ELU(z) and ELU'(z) (alpha = 1): z>0 -> (z, 1); else (e^z - 1, e^z)."""
+    ez = torch.exp(torch.clamp(z, max=0.0))
+    pos = z > 0
+    return torch.where(pos, z, ez - 1.0), torch.where(pos, torch.ones_like(z), ez)
+
+
+class EigenmodeField(nn.Module):
+    """MLP eigenmode field with built-in rest-bbox normalisation.
+
+    centre (3,) m and scale (m) are buffers: x~ = (x - centre) / scale.
+    """
+
+    def __init__(self, n_handles: int, layers: int = 6, width: int = 64,
+                 centre=(0.0, 0.0, 0.0), scale: float = 1.0):
+        super().__init__()
+        if layers < 2:
+            raise ValueError("eigenmode MLP needs at least 2 layers")
+        self.n_handles = int(n_handles)
+        self.arch = {"n_handles": int(n_handles), "layers": int(layers), "width": int(width)}
+        dims = [3] + [width] * (layers - 1) + [n_handles]
+        self.lins = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
+        self.register_buffer("centre", torch.as_tensor(np.asarray(centre, float)).reshape(3).float())
+        self.register_buffer("scale", torch.tensor(float(scale)).float())
+
+    @torch.no_grad()
+    def data_init(self, x: torch.Tensor, std: float = 1.0) -> None:
+        """Rescale the last layer so each learned column has mean 0 and std ``std`` over
+        the rest points x (M,3) (data-dependent init: the default init gives nearly constant,
+        tiny columns after 6 ELU layers, which makes the first steps slow)."""
+        h = self.normalise(x)
+        for lin in self.lins[:-1]:
+            h = Fn.elu(lin(h))
+        last = self.lins[-1]
+        out = h @ last.weight.T
+        sd = out.std(0).clamp_min(1e-12)
+        last.weight.mul_((std / sd)[:, None])
+        last.bias.copy_(-(out.mean(0) * std / sd))
+
+    def normalise(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.centre.to(x.dtype)) / self.scale.to(x.dtype)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Learned columns w (M,J) at world points x (M,3) m."""
+        h = self.normalise(x)
+        for i, lin in enumerate(self.lins):
+            h = lin(h)
+            if i < len(self.lins) - 1:
+                h = Fn.elu(h)
+        return h
+
+    def forward_with_grad(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """w (M,J) and exact d w / d x (M,J,3) in 1/m at world points x (M,3) m."""
+        h = self.normalise(x)
+        M = h.shape[0]
+        # tangent dh/dx~ (M, width, 3); at the input it is the identity
+        dh = torch.eye(3, dtype=h.dtype, device=h.device).expand(M, 3, 3)
+        for i, lin in enumerate(self.lins):
+            W = lin.weight  # (out, in)
+            h = lin(h)
+            dh = torch.einsum("oi,mid->mod", W, dh)
+            if i < len(self.lins) - 1:
+                h, dsig = _elu_and_grad(h)
+                dh = dh * dsig.unsqueeze(-1)
+        return h, dh / self.scale.to(h.dtype)  # chain rule through x~ = (x - c)/s
+
+    # -------------------------------------------------------------- with handle 0
+    def weights(self, x: torch.Tensor, with_grad: bool = False):
+        """w (M,J+1) with the constant column 0 = 1; with_grad adds grad (M,J+1,3) (col 0 = 0)."""
+        if not with_grad:
+            w = self.forward(x)
+            return torch.cat([torch.ones_like(w[:, :1]), w], 1)
+        w, g = self.forward_with_grad(x)
+        w = torch.cat([torch.ones_like(w[:, :1]), w], 1)
+        g = torch.cat([torch.zeros_like(g[:, :1]), g], 1)
+        return w, g
+
+
+def ortho_loss(w: torch.Tensor) -> torch.Tensor:
+    """Simplicits/paper orthogonality (1/J^2) sum_jj' (w_j . w_j' / N - delta_jj')^2 over the
+    J *learned* columns w (N,J) (the constant handle is not included)."""
+    N, J = w.shape
+    G = w.T @ w / N
+    return ((G - torch.eye(J, dtype=w.dtype, device=w.device)) ** 2).sum() / J**2
+
+
+@torch.no_grad()
+def evaluate(field: EigenmodeField, points: np.ndarray, chunk: int = 8192,
+             dtype=torch.float64) -> tuple[np.ndarray, np.ndarray]:
+    """(w (M,J+1), grad_w (M,J+1,3) 1/m) at points (M,3) m, evaluated in ``dtype``
+    (a float64 copy of the weights: deterministic, and the gradient is exact for the
+    function that is evaluated)."""
+    import copy
+
+    f = copy.deepcopy(field).to(dtype)
+    pts = torch.as_tensor(np.asarray(points, float), dtype=dtype)
+    ws, gs = [], []
+    for s in range(0, len(pts), chunk):
+        w, g = f.weights(pts[s:s + chunk], with_grad=True)
+        ws.append(w)
+        gs.append(g)
+    return torch.cat(ws).numpy(), torch.cat(gs).numpy()

@@ -1,0 +1,72 @@
+"""Saved + loaded GDGen models reproduce predictions bit-for-bit; wrong scenes are refused."""
+import numpy as np
+import pytest
+
+from gdgen.fit import FitConfig, fit_gdgen, load_model, save_model
+from gdgen.fit.handles import handles_to_z
+from scenes.scene import Segment, make_scene
+
+
+def _small_scene(seed=0, n=120, T=6):
+    rng = np.random.default_rng(seed)
+    pts = rng.uniform(-0.05, 0.05, (n, 3))
+    # a slow rigid rotation about z as the observation
+    fr = []
+    for k in range(T):
+        th = 0.2 * k / (T - 1)
+        c, s = np.cos(th), np.sin(th)
+        fr.append(pts @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T)
+    obs = Segment(time=np.arange(T) / 30.0, gravity=np.array([0, 0, -9.81]), points=np.stack(fr))
+    return make_scene("io_test", "points", pts, observed=obs)
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    sc = _small_scene()
+    cfg = FitConfig.preset("quick", steps_stage1=20, steps_stage2=12, wprev_every=5)
+    return sc, fit_gdgen(sc, cfg, seed=3, progress=False)
+
+
+def test_save_load_bit_for_bit(fitted, tmp_path):
+    sc, res = fitted
+    path = tmp_path / "m.pt"
+    save_model(path, res, sc)
+    back = load_model(path, sc)
+    probe = np.random.default_rng(1).uniform(-0.06, 0.06, (50, 3))
+    for pts in (sc.rest_points, probe):
+        w1, g1 = res.eigenmodes(pts)
+        w2, g2 = back.eigenmodes(pts)
+        assert np.array_equal(w1, w2) and np.array_equal(g1, g2)
+    assert np.array_equal(res.E, back.E)
+    assert np.array_equal(res.handles_array, back.handles_array)
+    assert np.array_equal(res.predict(res.handles[0]), back.predict(back.handles[0]))
+    a, b = res.reduced_model(), back.reduced_model()
+    for k in ("w", "grad_w", "E", "volume", "mass", "rest_points", "axes"):
+        assert np.array_equal(getattr(a, k), getattr(b, k)), k
+    assert back.config == res.config and back.kinematic_fit == res.kinematic_fit
+
+
+def test_load_refuses_other_scene(fitted, tmp_path):
+    sc, res = fitted
+    path = tmp_path / "m.pt"
+    save_model(path, res, sc)
+    other = _small_scene(seed=5)
+    with pytest.raises(ValueError, match="fingerprint"):
+        load_model(path, other)
+
+
+def test_reduced_model_contract(fitted):
+    """ReducedModel shapes/units and that it reproduces the fit's own handle predictions."""
+    sc, res = fitted
+    rm = res.reduced_model()
+    N, H = sc.n_points, res.n_handles
+    assert rm.w.shape == (N, H) and rm.grad_w.shape == (N, H, 3) and rm.E.shape == (N, 4)
+    assert np.all(rm.w[:, 0] == 1.0) and np.all(rm.grad_w[:, 0] == 0.0)
+    assert np.all(rm.E[:, 0] > 0)
+    assert res.handles_array.shape == (1, sc.observed.n_frames, H, 7)
+    # frame 0 handles are the identity: rest shape exactly
+    z = handles_to_z(res.handles[0])
+    assert np.array_equal(rm.positions(z[0]), sc.rest_points)
+    pred = res.predict(res.handles[0])
+    for t in range(len(z)):
+        np.testing.assert_allclose(rm.positions(z[t]), pred[t], rtol=0, atol=1e-12)
