@@ -1,0 +1,120 @@
+"""Typed configs of the MLS-MPM solver and its two baselines.
+
+``config`` dicts passed to ``fit`` are overrides of these dataclasses; the special key
+``"preset"`` selects ``"default"`` or ``"quick"`` (tiny budgets for smoke tests) first.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+
+
+@dataclass
+class MPMConfig:
+    """Numerical settings of the solver (shared by both baselines).
+
+    Grid: cell size dx = max(dx_per_spacing * h, extent / (n_grid - 2 pad)) with h the
+    median nearest-neighbour spacing of the rest points, so there are ~dx_per_spacing^3
+    particles per cell for a solid and no axis has more than ``n_grid`` cells. The domain is
+    the bbox of the rest points and the observed frames, grown by ``margin`` (fraction of
+    the rest bbox diagonal, at least 3 cells) and extended down to the floor if there is one.
+    Substeps: dt_sub = cfl * dx / (v_max + c_p), c_p = sqrt((lam + 2 mu) / rho_min) the
+    P-wave speed (>= sqrt(E/rho)), at most ``max_substeps`` per frame (beyond that E is
+    clipped to the stiffest value the budget keeps stable, reported in info).
+    """
+
+    model: str = "fixed_corotated"  # or "neo_hookean"
+    n_grid: int = 40  # max cells along any axis
+    dx_per_spacing: float = 2.0
+    margin: float = 0.5  # fraction of the rest bbox diagonal added on each side
+    bound: int = 3  # node layers of the slip box boundary on each face
+    cfl: float = 0.4
+    max_substeps: int = 64  # per frame
+    min_substeps: int = 1
+    fixed_radius: float = 1.0  # grid nodes within this many cells of a fixed particle are held
+
+
+@dataclass
+class PhysGaussianConfig:
+    """PhysGaussian: a predefined (not fitted) homogeneous elastic material."""
+
+    E: float = 1e5  # Young's modulus, Pa
+    nu: float = 0.3  # Poisson ratio
+    density: float | None = None  # kg/m^3; None = use the scene's per-point mass
+    mpm: MPMConfig = None  # type: ignore[assignment]
+    future_start: str = "observed"  # "observed": state from the last observed frames; "simulated": continue own rollout
+    neighbours: int = 12  # k for the least-squares F / velocity-gradient estimate of the future start
+
+    def __post_init__(self):
+        if self.mpm is None:
+            self.mpm = MPMConfig()
+        elif isinstance(self.mpm, dict):
+            self.mpm = replace(MPMConfig(), **self.mpm)
+
+
+@dataclass
+class DiffMPMConfig:
+    """DiffMPM: global log E (and nu) fitted by differentiable MLS-MPM + Adam."""
+
+    E_init: float = 1e5  # Pa
+    nu_init: float = 0.3
+    fit_nu: bool = True
+    nu_max: float = 0.45
+    E_min: float = 1e2
+    E_max: float = 1e8
+    density: float | None = None
+    iters: int = 40
+    lr: float = 0.1  # Adam step on log E (and on the nu logit)
+    fit_frames: int | None = 30  # observed frames simulated in the fit (None = all)
+    frame_stride: int = 1  # loss on every k-th frame
+    max_loss_points: int | None = 2000  # loss on a random subset of points (seeded)
+    mpm: MPMConfig = None  # type: ignore[assignment]
+    neighbours: int = 12
+    future_start: str = "observed"
+
+    def __post_init__(self):
+        if self.mpm is None:
+            self.mpm = MPMConfig(max_substeps=40)
+        elif isinstance(self.mpm, dict):
+            self.mpm = replace(MPMConfig(max_substeps=40), **self.mpm)
+
+
+_QUICK = {
+    PhysGaussianConfig: {"mpm": {"n_grid": 24, "max_substeps": 12}},
+    DiffMPMConfig: {"iters": 3, "fit_frames": 8, "max_loss_points": 300, "mpm": {"n_grid": 20, "max_substeps": 8}},
+}
+
+
+def resolve_config(cls, config: dict | None):
+    """Build ``cls`` from a preset plus overrides; unknown keys raise ValueError.
+
+    Nested ``mpm`` overrides may be given as a dict ``{"mpm": {"n_grid": 32}}`` or flat with
+    the prefix ``"mpm."`` (``{"mpm.n_grid": 32}``).
+    """
+    config = dict(config or {})
+    preset = config.pop("preset", "default")
+    if preset not in ("default", "quick"):
+        raise ValueError(f"unknown preset '{preset}' (default | quick)")
+    base = dict(_QUICK.get(cls, {})) if preset == "quick" else {}
+    mpm_over = dict(base.pop("mpm", {}))
+    for k in list(config):
+        if k.startswith("mpm."):
+            mpm_over[k[4:]] = config.pop(k)
+    if isinstance(config.get("mpm"), dict):
+        mpm_over.update(config.pop("mpm"))
+    names = {f.name for f in fields(cls)}
+    mpm_names = {f.name for f in fields(MPMConfig)}
+    bad = [k for k in list(config) + list(mpm_over) if k not in names and k not in mpm_names]
+    if bad:
+        raise ValueError(f"{cls.__name__}: unknown config key(s) {bad}")
+    # flat MPM keys are accepted for convenience (e.g. {"n_grid": 32})
+    for k in list(config):
+        if k in mpm_names and k not in names:
+            mpm_over[k] = config.pop(k)
+    base.update(config)
+    obj = cls(**base)
+    obj.mpm = replace(obj.mpm, **mpm_over)
+    return obj
+
+
+def config_dict(cfg) -> dict:
+    return asdict(cfg)

@@ -1,0 +1,263 @@
+"""Taichi kernels of the 3D MLS-MPM solver (no orchestration here: see :mod:`mls_mpm`).
+
+Moving Least Squares MPM (Hu et al. 2018) with APIC transfer and quadratic B-splines, the
+scheme of Taichi's ``mpm3d`` example and of difftaichi's ``diffmpm``, written on
+``ti.ndarray`` arguments so one compiled kernel serves every solver instance (no per-instance
+recompilation, no global fields: ``ti.init`` is never called here).
+
+Arrays (all float64, SI units):
+
+- particle state buffers with a leading *slot* axis (S = 2 ping-pong slots for forward
+  rollouts, S = n_steps + 1 for differentiable rollouts that keep every step):
+  ``x, v`` (S,N) vec3 [m, m/s], ``C`` (S,N) mat3 [1/s] (APIC affine velocity),
+  ``F`` (S,N) mat3 (deformation gradient);
+- per-particle constants: ``mass`` (N,) kg, ``vol`` (N,) m^3, ``fext`` (N,) vec3 N,
+  ``fixed`` (N,) i32, ``x_rest`` (N,) vec3 m;
+- grid (nx,ny,nz): ``grid_mv`` vec3 momentum [kg m/s], ``grid_m`` mass [kg], ``grid_v``
+  vec3 velocity [m/s], ``grid_fixed`` i32 (nodes held at zero velocity by fixed particles);
+- material ``E`` (1,) Pa and ``nu`` (1,): ndarrays so Taichi autodiff accumulates dL/dE, dL/dnu.
+
+The substep is ``p2g`` -> ``grid_update`` -> ``g2p``; each kernel only reads arrays it does
+not write (Taichi's autodiff rule), so ``kernel.grad(...)`` of each is exact once the grid
+has been recomputed (difftaichi's recompute-in-backward scheme).
+
+Out-of-bounds safety: particle positions are clamped into the grid interior in ``g2p``
+(velocity component into the wall zeroed), and ``p2g``/``g2p`` additionally clamp the
+stencil base index, so no write can leave the grid even for NaN or huge positions.
+"""
+
+
+from gdgen.ti_runtime import ensure_init
+
+ti = ensure_init()
+
+FIXED_COROTATED = 0
+NEO_HOOKEAN = 1
+MODELS = {"fixed_corotated": FIXED_COROTATED, "neo_hookean": NEO_HOOKEAN}
+
+vec3 = ti.types.vector(3, ti.f64)
+mat3 = ti.types.matrix(3, 3, ti.f64)
+PV = ti.types.ndarray(dtype=vec3, ndim=2)  # (slots, N) vec3
+PM = ti.types.ndarray(dtype=mat3, ndim=2)  # (slots, N) mat3
+CV = ti.types.ndarray(dtype=vec3, ndim=1)  # (N,) vec3
+CS = ti.types.ndarray(dtype=ti.f64, ndim=1)  # (N,) or (1,) scalars
+CI = ti.types.ndarray(dtype=ti.i32, ndim=1)  # (N,) ints
+GV = ti.types.ndarray(dtype=vec3, ndim=3)  # grid vec3
+GS = ti.types.ndarray(dtype=ti.f64, ndim=3)  # grid scalar
+GI = ti.types.ndarray(dtype=ti.i32, ndim=3)  # grid int
+
+#: log(J) is evaluated at max(J, J_MIN) so an inverted element gives a large finite stress
+J_MIN = 1e-6
+
+
+@ti.func
+def lame(E, nu):
+    """Lame parameters (mu, lambda) [Pa] from Young's modulus E [Pa] and Poisson ratio nu."""
+    return E / (2.0 * (1.0 + nu)), E * nu / ((1.0 + nu) * (1.0 - 2.0 * nu))
+
+
+@ti.func
+def bspline_weights(fx):
+    """Quadratic B-spline weights of the 3 stencil nodes per axis; fx = X/dx - base in [0.5,1.5)."""
+    return [0.5 * (1.5 - fx) ** 2, 0.75 - (fx - 1.0) ** 2, 0.5 * (fx - 0.5) ** 2]
+
+
+@ti.func
+def stencil_base(Xp, n):
+    """Lower stencil node index (vec3 i32) of grid coordinate Xp, clamped so base..base+2 is inside n."""
+    base = ti.cast(ti.floor(Xp - 0.5), ti.i32)
+    return ti.max(0, ti.min(base, n - 3))
+
+
+@ti.func
+def kirchhoff_stress(F, mu, lam, model: ti.template()):
+    """Kirchhoff stress tau = P F^T (Pa) of an isotropic hyperelastic model.
+
+    fixed corotated (Stomakhin et al. 2012): psi = mu |F - R|^2 + lam/2 (J-1)^2,
+        tau = 2 mu (F - R) F^T + lam (J - 1) J I, with F = R S the polar decomposition;
+    Neo-Hookean: psi = mu/2 (tr F^T F - 3) - mu log J + lam/2 log^2 J,
+        tau = mu (F F^T - I) + lam log(J) I.
+    """
+    J = F.determinant()
+    eye = ti.Matrix.identity(ti.f64, 3)
+    tau = ti.Matrix.zero(ti.f64, 3, 3)
+    if ti.static(model == FIXED_COROTATED):
+        U, sig, V = ti.svd(F)
+        R = U @ V.transpose()
+        tau = 2.0 * mu * (F - R) @ F.transpose() + lam * (J - 1.0) * J * eye
+    else:
+        tau = mu * (F @ F.transpose() - eye) + lam * ti.log(ti.max(J, J_MIN)) * eye
+    return tau
+
+
+@ti.kernel
+def p2g(
+    s_in: ti.i32, s_out: ti.i32,
+    x: PV, v: PV, C: PM, F: PM,
+    mass: CS, vol: CS, fext: CV, E: CS, nu: CS,
+    origin: vec3, inv_dx: ti.f64, dt: ti.f64, model: ti.template(),
+    grid_mv: GV, grid_m: GS,
+):
+    """Particle-to-grid: F[s_out] = (I + dt C) F[s_in]; scatter APIC momentum + stress impulse.
+
+    grid momentum_i += w_ip (m_p v_p + dt f_p + (m_p C_p - dt V_p 4/dx^2 tau_p)(x_i - x_p)),
+    grid mass_i += w_ip m_p (MLS-MPM, quadratic B-spline: D_p^-1 = 4/dx^2).
+    """
+    n = ti.Vector([grid_m.shape[0], grid_m.shape[1], grid_m.shape[2]])
+    for p in range(x.shape[1]):
+        dx = 1.0 / inv_dx
+        mu, lam = lame(E[0], nu[0])
+        Xp = (x[s_in, p] - origin) * inv_dx
+        base = stencil_base(Xp, n)
+        fx = Xp - ti.cast(base, ti.f64)
+        w = bspline_weights(fx)
+        new_F = (ti.Matrix.identity(ti.f64, 3) + dt * C[s_in, p]) @ F[s_in, p]
+        F[s_out, p] = new_F
+        tau = kirchhoff_stress(new_F, mu, lam, model)
+        affine = (-dt * vol[p] * 4.0 * inv_dx * inv_dx) * tau + mass[p] * C[s_in, p]
+        mom = mass[p] * v[s_in, p] + dt * fext[p]
+        for off in ti.static(ti.grouped(ti.ndrange(3, 3, 3))):
+            dpos = (ti.cast(off, ti.f64) - fx) * dx
+            weight = w[off[0]][0] * w[off[1]][1] * w[off[2]][2]
+            grid_mv[base + off] += weight * (mom + affine @ dpos)
+            grid_m[base + off] += weight * mass[p]
+
+
+@ti.kernel
+def grid_update(
+    grid_mv: GV, grid_m: GS, grid_fixed: GI, grid_v: GV,
+    origin: vec3, dx: ti.f64, dt: ti.f64, gravity: vec3, bound: ti.i32,
+    has_floor: ti.template(), floor_z: ti.f64, friction: ti.f64,
+):
+    """Grid velocity v_i = p_i / m_i + dt g, then boundary conditions.
+
+    - box walls: the ``bound`` outermost node layers of each face get a slip condition
+      (outward normal velocity set to 0, as in Taichi's mpm3d);
+    - floor (only compiled in when ``has_floor``): nodes at or below z = floor_z with
+      v_z < 0 get v_z = 0 and Coulomb friction on the tangential part,
+      v_t <- v_t max(0, 1 + mu_f v_z / |v_t|);
+    - nodes touched by fixed particles (``grid_fixed``) are held at zero velocity (sticky).
+    """
+    n = ti.Vector([grid_m.shape[0], grid_m.shape[1], grid_m.shape[2]])
+    for I in ti.grouped(grid_m):
+        v = ti.Vector.zero(ti.f64, 3)
+        if grid_m[I] > 0.0:
+            v = grid_mv[I] / grid_m[I] + dt * gravity
+            for d in ti.static(range(3)):
+                if I[d] < bound and v[d] < 0.0:
+                    v[d] = 0.0
+                if I[d] >= n[d] - bound and v[d] > 0.0:
+                    v[d] = 0.0
+            if ti.static(has_floor):
+                zn = origin[2] + ti.cast(I[2], ti.f64) * dx
+                if zn <= floor_z and v[2] < 0.0:
+                    vn = v[2]
+                    vt = ti.Vector([v[0], v[1], 0.0])
+                    vtn = vt.norm()
+                    if vtn > 1e-12:
+                        vt = vt * ti.max(0.0, 1.0 + friction * vn / vtn)
+                    else:
+                        vt = ti.Vector.zero(ti.f64, 3)
+                    v = vt
+            if grid_fixed[I] != 0:
+                v = ti.Vector.zero(ti.f64, 3)
+        grid_v[I] = v
+
+
+@ti.kernel
+def g2p(
+    s_in: ti.i32, s_out: ti.i32,
+    x: PV, v: PV, C: PM,
+    grid_v: GV, fixed: CI, x_rest: CV,
+    origin: vec3, inv_dx: ti.f64, dt: ti.f64,
+):
+    """Grid-to-particle: v_p = sum w v_i, C_p = 4/dx^2 sum w v_i (x_i - x_p)^T, x_p += dt v_p.
+
+    Fixed particles are held kinematically at x_rest (v = 0, C = 0). Positions are clamped
+    to [origin + dx, origin + (n-2) dx] per axis (velocity into the wall zeroed) so the next
+    stencil stays inside the grid.
+    """
+    n = ti.Vector([grid_v.shape[0], grid_v.shape[1], grid_v.shape[2]])
+    for p in range(x.shape[1]):
+        dx = 1.0 / inv_dx
+        Xp = (x[s_in, p] - origin) * inv_dx
+        base = stencil_base(Xp, n)
+        fx = Xp - ti.cast(base, ti.f64)
+        w = bspline_weights(fx)
+        new_v = ti.Vector.zero(ti.f64, 3)
+        new_C = ti.Matrix.zero(ti.f64, 3, 3)
+        for off in ti.static(ti.grouped(ti.ndrange(3, 3, 3))):
+            dpos = (ti.cast(off, ti.f64) - fx) * dx
+            weight = w[off[0]][0] * w[off[1]][1] * w[off[2]][2]
+            g_v = grid_v[base + off]
+            new_v += weight * g_v
+            new_C += (4.0 * inv_dx * inv_dx * weight) * g_v.outer_product(dpos)
+        new_x = x[s_in, p] + dt * new_v
+        if fixed[p] != 0:
+            new_x = x_rest[p]
+            new_v = ti.Vector.zero(ti.f64, 3)
+            new_C = ti.Matrix.zero(ti.f64, 3, 3)
+        for d in ti.static(range(3)):
+            lo = origin[d] + dx
+            hi = origin[d] + ti.cast(n[d] - 2, ti.f64) * dx
+            if not (new_x[d] >= lo):  # also catches NaN
+                new_x[d] = lo
+                if not (new_v[d] >= 0.0):
+                    new_v[d] = 0.0
+            if new_x[d] > hi:
+                new_x[d] = hi
+                if new_v[d] > 0.0:
+                    new_v[d] = 0.0
+        x[s_out, p] = new_x
+        v[s_out, p] = new_v
+        C[s_out, p] = new_C
+
+
+@ti.kernel
+def copy_slot(s_src: ti.i32, s_dst: ti.i32, x: PV, v: PV, C: PM, F: PM):
+    """Copy particle state slot s_src -> s_dst (forward rollouts restarting a buffer)."""
+    for p in range(x.shape[1]):
+        x[s_dst, p] = x[s_src, p]
+        v[s_dst, p] = v[s_src, p]
+        C[s_dst, p] = C[s_src, p]
+        F[s_dst, p] = F[s_src, p]
+
+
+CM = ti.types.ndarray(dtype=mat3, ndim=1)  # (N,) mat3
+
+
+@ti.kernel
+def write_slot(s: ti.i32, x: PV, v: PV, C: PM, F: PM, xs: CV, vs: CV, Cs: CM, Fs: CM):
+    """x[s] = xs, v[s] = vs, C[s] = Cs, F[s] = Fs (one slot of a state buffer)."""
+    for p in range(x.shape[1]):
+        x[s, p] = xs[p]
+        v[s, p] = vs[p]
+        C[s, p] = Cs[p]
+        F[s, p] = Fs[p]
+
+
+@ti.kernel
+def read_slot(s: ti.i32, x: PV, v: PV, C: PM, F: PM, xs: CV, vs: CV, Cs: CM, Fs: CM):
+    """xs = x[s], ... (copy one slot out of a state buffer)."""
+    for p in range(x.shape[1]):
+        xs[p] = x[s, p]
+        vs[p] = v[s, p]
+        Cs[p] = C[s, p]
+        Fs[p] = F[s, p]
+
+
+@ti.kernel
+def clear_grid(grid_mv: GV, grid_m: GS):
+    """Zero the grid accumulators (grid_v is fully overwritten by grid_update)."""
+    for I in ti.grouped(grid_m):
+        grid_mv[I] = ti.Vector.zero(ti.f64, 3)
+        grid_m[I] = 0.0
+
+
+@ti.kernel
+def clear_grid_grad(gmv: GV, gm: GS, gv: GV):
+    """Zero the grid adjoints before a backward substep."""
+    for I in ti.grouped(gm):
+        gmv[I] = ti.Vector.zero(ti.f64, 3)
+        gm[I] = 0.0
+        gv[I] = ti.Vector.zero(ti.f64, 3)
