@@ -55,8 +55,9 @@ def top_cube(scene) -> np.ndarray:
 def with_gravity(scene, g, n_frames):
     from scenes.scene import Segment
 
-    seg = Segment(time=np.arange(n_frames) * scene.dt, gravity=np.asarray(g, float), description=f"gravity {g}")
-    seg.points = np.repeat(scene.rest_points[None], n_frames, 0)  # placeholder ground truth: not scored
+    # no ground truth for these rollouts (nothing is scored): the rest shape stands in for it
+    seg = Segment(time=np.arange(n_frames) * scene.dt, gravity=np.asarray(g, float),
+                  points=np.repeat(scene.rest_points[None], n_frames, 0), description=f"gravity {g}")
     return replace(scene, novel=seg)
 
 
