@@ -1,0 +1,100 @@
+"""Eigenmode field: exact spatial gradient and deformation gradient vs finite differences."""
+import numpy as np
+import torch
+
+from gdgen.fit.eigenmodes import EigenmodeField, ortho_loss
+from gdgen.fit.handles import deform, deform_with_F, quat_to_matrix
+from gdgen.fit.material_field import knn_indices, lsq_gradient, lsq_gradient_operator, local_variance
+
+
+def _field(seed=0, J=5):
+    torch.manual_seed(seed)
+    f = EigenmodeField(J, 6, 64, centre=(0.1, -0.2, 0.3), scale=0.7).double()
+    f.data_init(torch.randn(200, 3, dtype=torch.float64) * 0.5)
+    return f
+
+
+def test_grad_w_matches_central_differences_and_autograd():
+    """Forward-mode d w/d x vs (a) reverse-mode autograd (exact, round-off) and (b) central FD.
+
+    FD error: O(h^2 * third derivative) + O(eps/h) at smooth points (~1e-9 at h = 1e-5), but ELU
+    is only C^1 (its second derivative jumps at 0), so a point whose pre-activation lies within
+    h of 0 has an O(h * jump) error: the median error gets the smooth bound, the maximum O(h).
+    """
+    f = _field()
+    x = torch.randn(40, 3, dtype=torch.float64) * 0.5
+    w, g = f.forward_with_grad(x)
+    xa = x.clone().requires_grad_(True)
+    wa = f(xa)
+    ga = torch.stack([torch.autograd.grad(wa[:, j].sum(), xa, retain_graph=True)[0] for j in range(wa.shape[1])], 1)
+    np.testing.assert_allclose(g.detach().numpy(), ga.numpy(), rtol=1e-12, atol=1e-12)
+    h = 1e-5
+    fd = torch.stack([(f(x + h * e) - f(x - h * e)) / (2 * h) for e in torch.eye(3, dtype=torch.float64)], -1)
+    err = (g - fd).abs().detach()
+    assert err.median().item() < 1e-8
+    assert err.max().item() < 10 * h
+    np.testing.assert_allclose(w.detach().numpy(), f(x).detach().numpy(), rtol=0, atol=1e-13)
+
+
+def test_deformation_gradient_matches_central_differences():
+    """F = d phi/d x from w, grad w (exact) vs central differences of phi on random handles."""
+    rng = np.random.default_rng(0)
+    f = _field(1)
+    x = torch.as_tensor(rng.normal(size=(30, 3)) * 0.5)
+    B, H = 4, f.n_handles + 1
+    R = quat_to_matrix(torch.as_tensor(rng.normal(size=(B, H, 4))))
+    t = torch.as_tensor(rng.normal(size=(B, H, 3)) * 0.3)
+    w, gw = f.weights(x, with_grad=True)
+    pos, F = deform_with_F(x, w, gw, R, t)
+    np.testing.assert_allclose(pos.detach().numpy(), deform(x, w, R, t).detach().numpy(), atol=1e-13)
+    h = 1e-5
+    cols = []
+    for e in torch.eye(3, dtype=torch.float64):
+        pp = deform(x + h * e, f.weights(x + h * e), R, t)
+        pm = deform(x - h * e, f.weights(x - h * e), R, t)
+        cols.append((pp - pm) / (2 * h))
+    F_fd = torch.stack(cols, -1)  # (B,M,3,3): column d = d phi / d x_d
+    # same error budget as the grad-w test (smooth points O(h^2), ELU kinks O(h))
+    err = (F - F_fd).abs().detach()
+    assert err.median().item() < 1e-8
+    assert err.max().item() < 10 * h
+    # and against reverse-mode autograd of phi (exact up to round-off)
+    xa = x.clone().requires_grad_(True)
+    pa = deform(xa, f.weights(xa), R, t)
+    Fa = torch.stack([torch.stack([torch.autograd.grad(pa[b, :, i].sum(), xa, retain_graph=True)[0]
+                                   for i in range(3)], 1) for b in range(B)])
+    np.testing.assert_allclose(F.detach().numpy(), Fa.numpy(), rtol=1e-11, atol=1e-11)
+
+
+def test_identity_handles_give_rest_shape_exactly():
+    f = _field(2)
+    x = torch.randn(25, 3, dtype=torch.float64)
+    H = f.n_handles + 1
+    pos, F = deform_with_F(x, *f.weights(x, with_grad=True), torch.eye(3, dtype=torch.float64).repeat(1, H, 1, 1),
+                           torch.zeros(1, H, 3, dtype=torch.float64))
+    assert torch.equal(pos[0], x)
+    assert torch.equal(F[0], torch.eye(3, dtype=torch.float64).expand(25, 3, 3))
+
+
+def test_ortho_loss_zero_for_orthonormal_columns():
+    """(1/J^2) sum (w_j.w_j'/N - delta)^2 = 0 for columns with w^T w / N = I."""
+    N, J = 64, 4
+    Q, _ = torch.linalg.qr(torch.randn(N, J, dtype=torch.float64))
+    assert ortho_loss(Q * np.sqrt(N)).item() < 1e-24
+    assert abs(ortho_loss(torch.zeros(N, J, dtype=torch.float64)).item() - J / J**2) < 1e-15
+
+
+def test_knn_lsq_gradient_exact_for_linear_field():
+    """g = argmin sum_j |(f_j - f_i) - g (x_j - x_i)|^2 recovers A exactly for f = A x + c."""
+    rng = np.random.default_rng(4)
+    x = rng.uniform(-1, 1, (300, 3))
+    A = rng.normal(size=(6, 3))
+    fvals = x @ A.T + rng.normal(size=6)
+    idx = knn_indices(x, 20)
+    assert idx.shape == (300, 20) and not (idx == np.arange(300)[:, None]).any()
+    L = torch.as_tensor(lsq_gradient_operator(x, idx))
+    g = lsq_gradient(torch.as_tensor(fvals), torch.as_tensor(idx), L)
+    np.testing.assert_allclose(g.numpy(), np.broadcast_to(A, (300, 6, 3)), rtol=0, atol=1e-10)
+    # constant field: zero variance
+    v = local_variance(torch.ones(300, 2, dtype=torch.float64), torch.as_tensor(idx))
+    assert v.abs().max().item() == 0.0
