@@ -1,0 +1,298 @@
+"""Headless Open3D snapshots: point clouds, meshes and splat centres to images / PNG grids.
+
+Rendering uses ``open3d.visualization.rendering.OffscreenRenderer`` (Filament over EGL;
+on a machine without a GPU Mesa's llvmpipe renders via ``EGL_PLATFORM=surfaceless``, set
+here before open3d is imported if unset). Debian/Ubuntu packages: ``libegl1 libgl1 libgomp1``
+(``libgl1`` pulls the llvmpipe driver ``libgl1-mesa-dri`` through ``libglx-mesa0``).
+
+Conventions: z up, world units metres; one camera frames the union of every frame shown
+so motion is comparable across rows/columns. Everything is drawn with the unlit shader and
+Open3D's post-processing off, so a colour given is the colour rendered (meshes are shaded
+here with a Lambert headlight, computed in NumPy, for a deterministic look).
+
+One renderer per image size is created lazily and reused for every frame (creating a
+Filament renderer costs ~1 s; a frame ~50 ms at 320x240 on 2 CPU cores). A renderer that
+cannot start, or a render that comes out uniform although geometry was given, raises
+:class:`SnapshotError`: a blank image is never returned silently.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+DEFAULT_COLOUR = (0.12, 0.35, 0.85)
+BACKGROUND = (1.0, 1.0, 1.0)
+
+
+class SnapshotError(RuntimeError):
+    """The offscreen renderer could not start or produced an empty image."""
+
+
+@dataclass
+class Camera:
+    """Pinhole camera: look from ``eye`` (3,) m at ``center`` (3,) m, ``up`` (3,), vertical
+    field of view ``fov`` degrees."""
+
+    center: np.ndarray
+    eye: np.ndarray
+    up: np.ndarray = None
+    fov: float = 35.0
+    radius: float | None = None  # bounding-sphere radius (m) of what is framed: fixes depth shading
+
+
+    def __post_init__(self):
+        self.center = np.asarray(self.center, float)
+        self.eye = np.asarray(self.eye, float)
+        self.up = np.array([0.0, 0.0, 1.0]) if self.up is None else np.asarray(self.up, float)
+
+    @property
+    def forward(self) -> np.ndarray:
+        d = self.center - self.eye
+        return d / np.linalg.norm(d)
+
+
+def camera_for(frames, *, azimuth: float = -60.0, elevation: float = 20.0, fov: float = 35.0,
+               aspect: float = 4 / 3, margin: float = 1.1) -> Camera:
+    """Camera framing the union of ``frames`` (list of (N_t,3) arrays, m), z up.
+
+    The eye sits at ``azimuth`` degrees around z from +x and ``elevation`` degrees above the
+    horizontal, far enough that the bounding sphere (times ``margin``) fits the narrower of
+    the vertical fov and the horizontal fov (from ``aspect`` = width/height).
+    """
+    pts = np.concatenate([np.asarray(f, float).reshape(-1, 3) for f in frames])
+    pts = pts[np.isfinite(pts).all(1)]
+    if len(pts) == 0:
+        raise SnapshotError("camera_for: no finite points to frame")
+    lo, hi = pts.min(0), pts.max(0)
+    c = 0.5 * (lo + hi)
+    r = max(0.5 * float(np.linalg.norm(hi - lo)), 1e-6)
+    half_v = np.radians(fov) / 2
+    half_h = np.arctan(np.tan(half_v) * aspect)
+    dist = margin * r / np.sin(min(half_v, half_h))
+    az, el = np.radians(azimuth), np.radians(elevation)
+    d = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    return Camera(center=c, eye=c + dist * d, fov=fov, radius=r)
+
+
+# ---------------------------------------------------------------------------- renderer
+_RENDERER: dict = {"size": None, "r": None}
+
+
+def _o3d():
+    os.environ.setdefault("EGL_PLATFORM", "surfaceless")
+    try:
+        import open3d as o3d
+        from open3d.visualization import rendering
+    except Exception as e:  # missing wheel or missing system GL libraries
+        raise SnapshotError(f"open3d could not be imported ({type(e).__name__}: {e}); "
+                            "install open3d and the system packages libegl1 libgl1 libgomp1") from e
+    return o3d, rendering
+
+
+def get_renderer(width: int, height: int):
+    """The process's one OffscreenRenderer, at this size (created once, reused).
+
+    Only one renderer is ever alive: two live Filament renderers abort the interpreter at exit
+    (open3d 0.19, "Trying to destroy nonexistent resource"), so a new size replaces the old one.
+    """
+    key = (int(width), int(height))
+    if _RENDERER["size"] != key:
+        o3d, rendering = _o3d()
+        release_renderer()
+        try:
+            r = rendering.OffscreenRenderer(*key)
+        except Exception as e:
+            raise SnapshotError(f"Open3D OffscreenRenderer({key[0]}x{key[1]}) could not start "
+                                f"({type(e).__name__}: {e}); headless rendering needs EGL "
+                                "(EGL_PLATFORM=surfaceless, packages libegl1 libgl1 libgomp1)") from e
+        r.scene.view.set_post_processing(False)  # exact colours: no tone mapping / colour grading
+        r.scene.set_background([*BACKGROUND, 1.0])
+        _RENDERER.update(size=key, r=r)
+    return _RENDERER["r"]
+
+
+def release_renderer() -> None:
+    """Destroy the shared renderer (a later render creates a new one)."""
+    import gc
+
+    r = _RENDERER["r"]
+    if r is not None:
+        r.scene.clear_geometry()
+        _RENDERER.update(size=None, r=None)
+        del r
+        gc.collect()
+
+
+def _colours(colours, n) -> np.ndarray:
+    if colours is None:
+        colours = DEFAULT_COLOUR
+    c = np.asarray(colours, float)
+    if c.ndim == 1:
+        c = np.broadcast_to(c, (n, 3))
+    if c.shape != (n, 3):
+        raise ValueError(f"colours must be (3,) or ({n},3) in [0,1], got {c.shape}")
+    return np.clip(np.nan_to_num(c, nan=0.5), 0.0, 1.0)
+
+
+def _finish(r, camera: Camera, width: int, height: int) -> np.ndarray:
+    r.setup_camera(float(camera.fov), camera.center.tolist(), camera.eye.tolist(), camera.up.tolist())
+    img = np.array(r.render_to_image(), copy=True)
+    if img.ndim != 3 or img.shape[:2] != (height, width):
+        raise SnapshotError(f"Open3D returned an image of shape {img.shape}, expected ({height},{width},3)")
+    img = img[..., :3].astype(np.uint8)
+    if (img == img.reshape(-1, img.shape[-1])[0]).all():
+        raise SnapshotError("the render came out uniform although geometry was given "
+                            "(broken GL context or geometry outside the camera)")
+    return img
+
+
+def _point_size(width: int) -> float:
+    return max(2.0, width / 110.0)
+
+
+def render_points(points: np.ndarray, colours=None, *, width: int = 320, height: int = 240,
+                  camera: Camera | None = None, point_size: float | None = None,
+                  depth_shade: float = 0.35) -> np.ndarray:
+    """Render points (N,3) m with colours (N,3)/(3,) in [0,1] -> (H,W,3) uint8 image.
+
+    ``camera`` defaults to :func:`camera_for` of these points. Non-finite points are skipped.
+    Depth cue: colours are scaled by 1 - depth_shade * s, s in [0,1] from the nearest to the
+    farthest point of the camera's bounding sphere (0 disables it).
+    """
+    o3d, rendering = _o3d()
+    pts = np.asarray(points, float).reshape(-1, 3)
+    col = _colours(colours, len(pts))
+    ok = np.isfinite(pts).all(1)
+    pts, col = pts[ok], col[ok]
+    if len(pts) == 0:
+        raise SnapshotError("render_points: no finite points")
+    camera = camera or camera_for([pts], aspect=width / height)
+    if depth_shade:
+        z = (pts - camera.eye) @ camera.forward
+        dist = float(np.linalg.norm(camera.center - camera.eye))
+        rad = camera.radius if camera.radius else max(float(np.ptp(z)) / 2, 1e-12)
+        s = np.clip((z - (dist - rad)) / (2 * rad), 0.0, 1.0)
+        col = col * (1.0 - depth_shade * s)[:, None]
+    r = get_renderer(width, height)
+    r.scene.clear_geometry()
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pc.colors = o3d.utility.Vector3dVector(col)
+    m = rendering.MaterialRecord()
+    m.shader = "defaultUnlit"
+    m.point_size = float(point_size or _point_size(width))
+    r.scene.add_geometry("points", pc, m)
+    return _finish(r, camera, width, height)
+
+
+def render_mesh(vertices: np.ndarray, faces: np.ndarray, colours=None, *, width: int = 320, height: int = 240,
+                camera: Camera | None = None, ambient: float = 0.35) -> np.ndarray:
+    """Render a triangle mesh (vertices (V,3) m, faces (F,3) int) -> (H,W,3) uint8.
+
+    Colours (V,3)/(3,) in [0,1], shaded per vertex as c (ambient + (1-ambient) |n . l|)
+    with l the viewing direction (a headlight; |.| so either winding lights up).
+    """
+    o3d, rendering = _o3d()
+    v = np.asarray(vertices, float).reshape(-1, 3)
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
+    if len(f) == 0 or not np.isfinite(v).all():
+        raise SnapshotError("render_mesh: need finite vertices and at least one face")
+    camera = camera or camera_for([v], aspect=width / height)
+    tm = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(f.astype(np.int32)))
+    tm.compute_vertex_normals()
+    n = np.asarray(tm.vertex_normals)
+    shade = ambient + (1 - ambient) * np.abs(n @ camera.forward)
+    tm.vertex_colors = o3d.utility.Vector3dVector(_colours(colours, len(v)) * shade[:, None])
+    r = get_renderer(width, height)
+    r.scene.clear_geometry()
+    m = rendering.MaterialRecord()
+    m.shader = "defaultUnlit"
+    r.scene.add_geometry("mesh", tm, m)
+    return _finish(r, camera, width, height)
+
+
+def render_frame(frame, colours=None, *, faces=None, width=320, height=240, camera=None) -> np.ndarray:
+    """Points (or mesh vertices when ``faces`` is given) of one frame -> image."""
+    if faces is not None:
+        return render_mesh(frame, faces, colours, width=width, height=height, camera=camera)
+    return render_points(frame, colours, width=width, height=height, camera=camera)
+
+
+def frame_strip(frames: list, colours=None, *, faces=None, width: int = 320, height: int = 240,
+                camera: Camera | None = None) -> np.ndarray:
+    """Frames (list of (N_t,3) m) side by side under one camera -> (H, W*T, 3) uint8."""
+    frames = [np.asarray(f, float) for f in frames]
+    if not frames:
+        raise ValueError("frame_strip: no frames")
+    camera = camera or camera_for(frames, aspect=width / height)
+    return np.concatenate([render_frame(f, colours, faces=faces, width=width, height=height, camera=camera)
+                           for f in frames], axis=1)
+
+
+def snapshot_grid(rows: dict, path, *, frame_ids=None, labels: bool = True, colours=None, faces=None,
+                  width: int = 320, height: int = 240, camera: Camera | None = None, title: str | None = None):
+    """Write a PNG grid (atomically): one row per entry of ``rows`` (e.g. 'ground truth' then
+    each method), one column per frame.
+
+    rows: {name: list of frames (N_t,3) m}, every row with len(frame_ids) frames (the frames
+    already selected); frame_ids: the frame index of each column, used as column labels
+    (default 0..T-1). colours: None, one (3,)/(N,3) array for all rows, or {name: array}.
+    faces: None, (F,3) for every row, or {name: (F,3)} (rows whose frames are mesh vertices).
+    One camera frames the union of all frames. Returns the rendered grid (H_img, W_img, 3).
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from scenes.observation import atomic_path
+
+    if not rows:
+        raise ValueError("snapshot_grid: no rows")
+    rows = {k: [np.asarray(f, float) for f in v] for k, v in rows.items()}
+    n_cols = max(len(v) for v in rows.values())
+    frame_ids = list(range(n_cols)) if frame_ids is None else list(frame_ids)
+    for k, v in rows.items():
+        if len(v) != len(frame_ids):
+            raise ValueError(f"snapshot_grid: row {k!r} has {len(v)} frames, expected {len(frame_ids)} (frame_ids)")
+    camera = camera or camera_for([f for v in rows.values() for f in v], aspect=width / height)
+    pick = lambda x, k: x.get(k) if isinstance(x, dict) else x  # noqa: E731
+    cells = {k: [render_frame(f, pick(colours, k), faces=pick(faces, k), width=width, height=height, camera=camera)
+                 for f in v] for k, v in rows.items()}
+    nr, nc = len(rows), len(frame_ids)
+    dpi = 100
+    lab_w = 1.3 if labels else 0.0
+    top = 0.35 if labels else 0.0
+    top += 0.35 if title else 0.0
+    fig = Figure(figsize=(lab_w + nc * width / dpi, top + nr * height / dpi), dpi=dpi)
+    FigureCanvasAgg(fig)
+    W, H = fig.get_size_inches()
+    for i, (name, imgs) in enumerate(cells.items()):
+        for j, img in enumerate(imgs):
+            ax = fig.add_axes([(lab_w + j * width / dpi) / W, 1 - (top + (i + 1) * height / dpi) / H,
+                               width / dpi / W, height / dpi / H])
+            ax.imshow(img, interpolation="nearest")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            for s in ax.spines.values():
+                s.set_color("0.8")
+            if labels and i == 0:
+                ax.set_title(f"frame {frame_ids[j]}", fontsize=9, pad=3)
+        if labels:
+            y = 1 - (top + (i + 0.5) * height / dpi) / H
+            fig.text(0.1 / W, y, name, ha="left", va="center", fontsize=9, wrap=True)
+    if title:
+        fig.suptitle(title, fontsize=10, y=1 - 0.05 / H, va="top")
+    fig.set_facecolor("white")
+    fig.canvas.draw()
+    grid = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    tmp, commit = atomic_path(path)
+    try:
+        from PIL import Image
+
+        Image.fromarray(grid).save(tmp, format="PNG")
+        commit()
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+    return grid

@@ -1,0 +1,140 @@
+"""Open3D headless snapshots: geometry lands where a pinhole camera puts it."""
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from gdgen.snapshots import Camera, SnapshotError, camera_for, frame_strip, render_mesh, render_points, snapshot_grid
+
+W, H = 320, 240
+# camera on -y looking at the origin: image right = +x, image up = +z
+CAM = Camera(center=[0.0, 0.0, 0.0], eye=[0.0, -1.0, 0.0], fov=40.0)
+
+
+def _project(p, cam=CAM, w=W, h=H):
+    """Pinhole projection (row, col) of points p (N,3) for CAM: f = (H/2) / tan(fov/2),
+    col = W/2 + f x/depth, row = H/2 - f z/depth (depth along +y)."""
+    f = (h / 2) / np.tan(np.radians(cam.fov) / 2)
+    depth = p[:, 1] - cam.eye[1]
+    return np.c_[h / 2 - f * p[:, 2] / depth, w / 2 + f * p[:, 0] / depth]
+
+
+def _blob(c, n=300, r=0.02, seed=0):
+    return np.asarray(c) + np.random.default_rng(seed).uniform(-r, r, size=(n, 3))
+
+
+def _mask(img, rgb):
+    """Pixels close to a pure colour (depth shading only darkens the dominant channel)."""
+    img = img.astype(int)
+    on = np.array(rgb) > 0
+    return (img[..., on] > 120).all(-1) & (img[..., ~on] < 60).all(-1)
+
+
+def test_points_render_where_projected():
+    red, green, blue = _blob([-0.15, 0, 0]), _blob([0.15, 0, 0], seed=1), _blob([0, 0, 0.1], seed=2)
+    pts = np.vstack([red, green, blue])
+    col = np.repeat([[1, 0, 0], [0, 1, 0], [0, 0, 1]], 300, axis=0).astype(float)
+    img = render_points(pts, col, camera=CAM)
+    assert img.shape == (H, W, 3) and img.dtype == np.uint8
+    assert len(np.unique(img.reshape(-1, 3), axis=0)) > 2  # not uniform, not two-tone
+    assert (img[0, 0] == 255).all()  # white background (post-processing off)
+    for blob, rgb in [(red, (1, 0, 0)), (green, (0, 1, 0)), (blue, (0, 0, 1))]:
+        m = _mask(img, rgb)
+        assert m.sum() > 50
+        got = np.argwhere(m).mean(0)
+        want = _project(blob.mean(0, keepdims=True))[0]
+        # blob +-0.02 m at ~1 m depth with f ~ 330 px: splats spread ~ +-7 px; centroids agree to a few px
+        np.testing.assert_allclose(got, want, atol=4.0)
+
+
+def test_default_camera_centres_the_cloud_and_strip():
+    cloud = _blob([1.0, 2.0, 3.0], n=400, r=0.1)
+    img = render_points(cloud, (1, 0, 0))
+    m = _mask(img, (1, 0, 0))
+    assert m.mean() > 0.02
+    np.testing.assert_allclose(np.argwhere(m).mean(0), [H / 2, W / 2], atol=12)
+    frames = [cloud + [0.3 * t, 0, 0] for t in range(3)]
+    strip = frame_strip(frames, (1, 0, 0), camera=Camera([1.3, 2, 3], [1.3, 0, 3], fov=50))
+    assert strip.shape == (H, 3 * W, 3)
+    cols = [np.argwhere(_mask(strip[:, t * W:(t + 1) * W], (1, 0, 0)))[:, 1].mean() for t in range(3)]
+    assert cols[0] < cols[1] < cols[2]  # moving towards +x moves right in the image
+
+
+def test_mesh_render_shaded_colour():
+    import trimesh
+
+    s = trimesh.creation.icosphere(subdivisions=3, radius=0.1)
+    img = render_mesh(s.vertices, s.faces, (0.2, 0.4, 0.9), camera=CAM)
+    # the sphere's centre faces the camera: headlight shade ambient + (1-ambient)|n.l| ~ 1
+    np.testing.assert_allclose(img[H // 2, W // 2], np.array([0.2, 0.4, 0.9]) * 255, atol=8)
+    # silhouette radius ~ f r / d (r = 0.1 m at d = 1 m)
+    f = (H / 2) / np.tan(np.radians(CAM.fov) / 2)
+    inside = (np.abs(img.astype(int) - 255).sum(-1) > 30)
+    radius_px = np.sqrt(inside.sum() / np.pi)
+    assert abs(radius_px - f * 0.1 / np.sqrt(1 - 0.1**2)) < 4
+
+
+def test_blank_render_raises():
+    away = Camera(center=[0, -2, 0], eye=[0, -1, 0])  # looking away from the points
+    with pytest.raises(SnapshotError, match="uniform"):
+        render_points(_blob([0, 0, 0]), camera=away)
+
+
+def test_snapshot_grid_png(tmp_path):
+    from PIL import Image
+
+    x = _blob([0, 0, 0.5], n=200, r=0.1)
+    rows = {"ground truth": [x - [0, 0, 0.1 * t] for t in range(3)],
+            "method": [x * 1.2 - [0, 0, 0.1 * t] for t in range(3)]}
+    p = tmp_path / "grid.png"
+    grid = snapshot_grid(rows, p, frame_ids=[0, 5, 10], colours={"ground truth": (1, 0, 0)})
+    back = np.asarray(Image.open(p).convert("RGB"))
+    np.testing.assert_array_equal(back, grid)
+    assert _mask(back, (1, 0, 0)).sum() > 100  # the ground-truth row is red
+    blue = (back[..., 2].astype(int) - back[..., 0] > 80)
+    rows_red = np.argwhere(_mask(back, (1, 0, 0)))[:, 0]
+    assert rows_red.max() < np.argwhere(blue)[:, 0].min()  # ground truth above the method row
+    with pytest.raises(ValueError, match="frames"):
+        snapshot_grid({"a": [x]}, p, frame_ids=[0, 1])
+
+
+def test_camera_frames_union():
+    a, b = _blob([0, 0, 0]), _blob([2, 0, 0])
+    cam = camera_for([a, b])
+    np.testing.assert_allclose(cam.center, [1.0, 0, 0], atol=0.03)
+    assert np.linalg.norm(cam.eye - cam.center) > cam.radius
+
+
+def test_render_after_torch_and_taichi_in_fresh_process():
+    """Import order that failing GL stacks are sensitive to: torch + taichi (own LLVM) first."""
+    code = textwrap.dedent("""
+        import numpy as np, torch, taichi as ti
+        from gdgen.ti_runtime import ensure_init
+        ensure_init()
+        from gdgen.snapshots import render_points
+        pts = np.random.default_rng(0).uniform(-0.1, 0.1, (300, 3))
+        img = render_points(pts, (1, 0, 0))
+        red = (img[..., 0] > 120) & (img[..., 1] < 60) & (img[..., 2] < 60)
+        rc = np.argwhere(red).mean(0)
+        print("RESULT", red.mean(), rc[0], rc[1])
+    """)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    line = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT")][0]
+    frac, row, col = map(float, line.split()[1:])
+    assert frac > 0.01
+    assert abs(row - H / 2) < 15 and abs(col - W / 2) < 15
+
+
+def test_render_in_process_after_torch_and_taichi():
+    import taichi  # noqa: F401
+    import torch  # noqa: F401
+
+    from gdgen.ti_runtime import ensure_init
+
+    ensure_init()
+    img = render_points(_blob([0, 0, 0]), (0, 1, 0), camera=CAM)
+    m = _mask(img, (0, 1, 0))
+    np.testing.assert_allclose(np.argwhere(m).mean(0), [H / 2, W / 2], atol=4)
