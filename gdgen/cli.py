@@ -2,8 +2,9 @@
 
 Each subcommand lives with its concept and registers itself here:
 ``scenes.cli`` (validate), ``gdgen.fit.cli`` (fit), ``gdgen.sim.cli`` (simulate).
-Bad input prints one line ``error: FILE: FIELD: expected ...`` and exits 2; ``--debug``
-shows the traceback.
+Bad input (``ValueError`` incl. :class:`scenes.errors.SceneError`, ``FileNotFoundError``,
+``KeyError``) prints one line ``error: FILE: FIELD: expected ...`` and exits 2; any other
+exception is an internal error: one line, exit 1. ``--debug`` shows the traceback.
 """
 from __future__ import annotations
 
@@ -35,11 +36,27 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError, KeyError) as e:
+    except (ValueError, FileNotFoundError, KeyError, IsADirectoryError, PermissionError) as e:
+        # bad input (SceneError is a ValueError): one line naming file, field, expectation
         if args.debug:
             raise
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {_one_line(e)}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # a bug, not bad input: still one line, the traceback with --debug
+        if args.debug:
+            raise
+        print(f"error: internal error {type(e).__name__}: {_one_line(e)} (rerun with --debug for the traceback)",
+              file=sys.stderr)
+        return 1
+
+
+def _one_line(e: BaseException) -> str:
+    """The exception message on one line (KeyError's repr quotes dropped)."""
+    msg = e.args[0] if isinstance(e, KeyError) and len(e.args) == 1 else str(e)
+    return " ".join(str(msg).split()) or type(e).__name__
 
 
 if __name__ == "__main__":

@@ -1,0 +1,279 @@
+"""Issue 7 bad-input battery: every entry point answers bad input with ONE line naming the
+file, the field and the expectation, and exit code 2 (no traceback unless ``--debug``).
+
+Entry points: the loaders (``scenes.loaders.load_scene_file``, ``scenes.gaussians.read_gs_ply``),
+``gdgen validate`` / ``gdgen fit`` (in-process through ``gdgen.cli.main``), ``scripts/compare.py``
+(subprocess), and the method interface's ``fit(scene, config)`` for nonsense configs. The cases
+and the error/accept decisions are in :mod:`badinputs`.
+
+Entries marked ``xfail(strict=True)`` are known failures of code owned by other areas (listed
+in the report); ``run=False`` where the failure mode is a full (slow) fit instead of an error.
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from badinputs import ACCEPT_CASES, CASES, ERROR_CASES, N, OBS_ERROR_CASES, base_scene, write_base_h5
+from scenes.errors import SceneError
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+#: case id -> why it is a known failure of another area's code
+KNOWN_LOADER_FAILURES = {
+    "duplicate_points": "scenes.observation.read_observation accepts exact duplicate rest points "
+                        "(scenes.loaders rejects them)",
+    "collinear_points": "scenes.observation.read_observation accepts collinear rest points "
+                        "(scenes.loaders rejects them)",
+    "gs_missing_scales": "scenes.loaders.load_geometry reads a PLY with partial 3DGS attributes as a plain "
+                         "point cloud instead of reporting the missing splat attributes",
+    "gs_missing_opacity": "scenes.loaders.load_geometry reads a PLY with partial 3DGS attributes as a plain "
+                          "point cloud instead of reporting the missing splat attributes",
+}
+
+
+def _param(cases, known=KNOWN_LOADER_FAILURES):
+    out = []
+    for c in cases:
+        marks = [pytest.mark.xfail(strict=True, reason=known[c.id])] if c.id in known else []
+        out.append(pytest.param(c, id=c.id, marks=marks))
+    return out
+
+
+def _assert_one_line(err: str, path: str, field: str):
+    """stderr is exactly one line 'error: PATH: FIELD...' with no traceback."""
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1, f"expected one error line, got:\n{err}"
+    assert lines[0].startswith("error: "), lines[0]
+    assert "Traceback" not in err
+    assert os.path.basename(path) in lines[0], lines[0]
+    assert field in lines[0], f"field '{field}' not named in: {lines[0]}"
+
+
+# ---------------------------------------------------------------------------- loaders
+@pytest.mark.parametrize("case", _param(ERROR_CASES))
+def test_loader_rejects_with_scene_error(case, tmp_path):
+    from scenes.loaders import load_scene_file
+
+    p = case.build(str(tmp_path))
+    with pytest.raises(SceneError) as ei:
+        load_scene_file(p)
+    msg = str(ei.value)
+    assert "\n" not in msg and msg.startswith(str(p)) and case.field in msg, msg
+
+
+@pytest.mark.parametrize("case", _param(ACCEPT_CASES))
+def test_loader_accepts_valid_borderline_inputs(case, tmp_path):
+    """Coplanar points (thin shell) and an open zero-volume mesh are valid inputs."""
+    from scenes.loaders import load_scene_file
+
+    s = load_scene_file(case.build(str(tmp_path)))
+    assert s.n_points >= 2 and np.isfinite(s.rest_points).all()
+    assert (s.volume > 0).all() and np.isfinite(s.volume).all() and (s.mass > 0).all()
+    if case.id == "obj_no_volume":
+        assert s.kind == "surface mesh" and not s.attrs["watertight"]
+
+
+@pytest.mark.parametrize("case", [c for c in ERROR_CASES if c.id.startswith("gs_")], ids=lambda c: c.id)
+def test_gs_reader_rejects_bad_splats(case, tmp_path):
+    """read_gs_ply itself (used by the scene registry for splat scenes) names the splat field."""
+    from scenes.gaussians import read_gs_ply
+
+    p = case.build(str(tmp_path))
+    with pytest.raises(SceneError) as ei:
+        read_gs_ply(p)
+    assert case.field in str(ei.value) and "\n" not in str(ei.value)
+
+
+# ---------------------------------------------------------------------------- gdgen validate
+@pytest.mark.parametrize("case", _param(ERROR_CASES))
+def test_validate_cli_one_line_exit_2(case, tmp_path, capsys):
+    from gdgen.cli import main
+
+    p = case.build(str(tmp_path))
+    rc = main(["validate", p])
+    out, err = capsys.readouterr()
+    assert rc == 2
+    _assert_one_line(err, p, case.field)
+
+
+def test_validate_cli_keeps_going_and_debug_shows_traceback(tmp_path, capsys):
+    """Several files: the good one is summarised, the bad one is one error line; --debug raises."""
+    from gdgen.cli import main
+
+    good = write_base_h5(str(tmp_path / "good.h5"))
+    bad = next(c for c in CASES if c.id == "dt_nan").build(str(tmp_path))
+    assert main(["validate", good, bad]) == 2
+    out, err = capsys.readouterr()
+    assert "N=64 points" in out and len(err.strip().splitlines()) == 1
+    with pytest.raises(SceneError):
+        main(["--debug", "validate", bad])
+
+
+# ---------------------------------------------------------------------------- gdgen fit
+@pytest.mark.parametrize("case", _param(OBS_ERROR_CASES))
+def test_fit_cli_rejects_bad_observation(case, tmp_path, capsys):
+    from gdgen.cli import main
+
+    p = case.build(str(tmp_path))
+    field = case.field
+    if case.id == "wrong_extension":
+        field = "<"  # the registry reports '<scene>' or '<file>' for a non-.h5 path
+    rc = main(["fit", p, "--preset", "quick", "--out", str(tmp_path / "m.pt")])
+    out, err = capsys.readouterr()
+    assert rc == 2
+    _assert_one_line(err, p, field)
+    assert not (tmp_path / "m.pt").exists()
+
+
+_FIT_ARG_CASES = [
+    pytest.param(["--handles", "0"], "handles", id="J_zero",
+                 marks=pytest.mark.xfail(strict=True, run=False, reason="gdgen.fit: J = 0 is not rejected "
+                                         "(fails late with 'cannot reshape array of size 0')")),
+    pytest.param(["--handles", "-1"], "handles", id="J_negative",
+                 marks=pytest.mark.xfail(strict=True, reason="gdgen.fit: J < 0 reaches torch (RuntimeError: "
+                                         "negative dimension)")),
+    pytest.param(["--handles", str(N + 5)], "handles", id="J_above_N",
+                 marks=pytest.mark.xfail(strict=True, run=False, reason="gdgen.fit: J > N is not rejected; it "
+                                         "fails late with \"'x' must be finite\"")),
+    pytest.param(["--steps", "-5"], "steps", id="steps_negative",
+                 marks=pytest.mark.xfail(strict=True, reason="gdgen.fit: negative step counts are accepted")),
+    pytest.param(["--handles", "abc"], "handles", id="J_not_int"),
+    pytest.param(["--preset", "bogus"], "preset", id="unknown_preset"),
+]
+
+
+@pytest.mark.parametrize("args,field", _FIT_ARG_CASES)
+def test_fit_cli_rejects_nonsense_arguments(args, field, tmp_path, capsys):
+    from gdgen.cli import main
+
+    p = write_base_h5(str(tmp_path / "ok.h5"))
+    try:
+        rc = main(["fit", p, "--preset", "quick", "--out", str(tmp_path / "m.pt"), *args])
+    except SystemExit as e:  # argparse's own usage errors exit 2 with 'error: argument ...'
+        rc = e.code
+    out, err = capsys.readouterr()
+    assert rc == 2
+    last = [ln for ln in err.splitlines() if ln.strip()][-1]
+    assert "error" in last and field in last and "Traceback" not in err, err
+    assert not (tmp_path / "m.pt").exists()
+
+
+def test_cli_internal_error_is_one_line_without_traceback(monkeypatch, capsys):
+    """An unexpected exception in a subcommand is one line (exit 1) unless --debug."""
+    import gdgen.cli as cli
+
+    def boom(args):
+        raise RuntimeError("simulated internal failure")
+
+    parser = cli.build_parser()
+    monkeypatch.setattr(cli, "build_parser", lambda: parser)
+    sub = next(a for a in parser._actions if a.dest == "command")
+    sub.choices["validate"].set_defaults(func=boom)
+    assert cli.main(["validate", "x.h5"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "RuntimeError: simulated internal failure" in err and "Traceback" not in err
+    with pytest.raises(RuntimeError):
+        cli.main(["--debug", "validate", "x.h5"])
+
+
+def test_simulate_cli_bad_inputs(tmp_path, capsys):
+    """gdgen simulate: a missing model file and a bad scene are one error line, exit 2."""
+    from gdgen.cli import build_parser, main
+
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    if "simulate" not in sub.choices:
+        pytest.skip("gdgen simulate (gdgen.sim.cli) is not written yet")
+    good = write_base_h5(str(tmp_path / "ok.h5"))
+    rc = main(["simulate", str(tmp_path / "missing_model.pt"), good])
+    err = capsys.readouterr().err
+    assert rc == 2 and "missing_model.pt" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+# ---------------------------------------------------------------------------- compare.py
+_COMPARE_CASES = ["missing_file", "corrupt_h5", "dt_nan", "observed_N_mismatch", "wrong_extension"]
+
+
+def _compare(args, cwd):
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([os.path.join(ROOT, "tests", "reliability"), ROOT]))
+    return subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "compare.py"), *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=300)
+
+
+@pytest.mark.parametrize("cid", _COMPARE_CASES)
+def test_compare_rejects_bad_scene(cid, tmp_path):
+    case = next(c for c in CASES if c.id == cid)
+    p = case.build(str(tmp_path))
+    r = _compare(["--scene", p, "--methods", "physgaussian", "--quick", "--out", str(tmp_path / "run")], tmp_path)
+    assert r.returncode == 2, r.stderr
+    _assert_one_line(r.stderr, p, case.field if cid != "wrong_extension" else "<")
+    assert not (tmp_path / "run" / "results.json").exists()
+
+
+def test_compare_rejects_unknown_method_and_scene_name(tmp_path):
+    r = _compare(["--scene", "no_such_scene", "--methods", "physgaussian"], tmp_path)
+    assert r.returncode == 2 and "no_such_scene" in r.stderr and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    p = write_base_h5(str(tmp_path / "ok.h5"))
+    r = _compare(["--scene", p, "--methods", "physgaussian,bogus"], tmp_path)
+    assert r.returncode == 2 and "bogus" in r.stderr and "Traceback" not in r.stderr
+
+
+# ---------------------------------------------------------------------------- method configs
+#: (method, config overrides, word the ValueError must contain); the fit must refuse the
+#: config up front with ValueError (not run, not crash with another exception type)
+_CONFIG_CASES = [
+    ("gdgen", {"bogus": 1}, "bogus", None),
+    ("gdgen", {"solver": {"bogus": 1}}, "bogus", "gdgen.method: an unknown solver key raises TypeError from the "
+                                                  "SolverConfig constructor, not ValueError"),
+    ("gdgen", {"fit": {"n_handles": -2}}, "n_handles", "gdgen.fit: J < 0 reaches torch (RuntimeError)"),
+    ("gdgen", {"fit": {"lr": -1.0}}, "lr", "gdgen.fit: a negative learning rate is not rejected (fails late "
+                                            "with \"'x' must be finite\")"),
+    ("simplicits", {"bogus": 1}, "bogus", None),
+    ("physgaussian", {"bogus": 1}, "bogus", None),
+    ("physgaussian", {"E": -1.0}, "E", "baselines.mpm: E <= 0 is accepted by fit (rejected only at rollout)"),
+    ("physgaussian", {"nu": 0.7}, "nu", "baselines.mpm: nu >= 0.5 is accepted by fit (rejected only at rollout)"),
+    ("physgaussian", {"max_substeps": 0}, "max_substeps", "baselines.mpm: max_substeps = 0 is accepted "
+                                                          "(ZeroDivisionError at rollout)"),
+    ("spring_gaus", {"bogus": 1}, "bogus", None),
+    ("spring_gaus", {"k_springs": 0}, "k_springs", "baselines.spring_mass: k_springs = 0 crashes with IndexError"),
+    ("spring_gaus", {"max_substeps": -1}, "max_substeps", "baselines.spring_mass: max_substeps < 0 crashes in "
+                                                          "Taichi (TaichiRuntimeError)"),
+]
+
+
+def _SLOW_FAILURE(method, config) -> bool:
+    """Known failures that only surface after a full fit (seconds): not run while they fail."""
+    return method == "gdgen" and ("solver" in config or "lr" in config.get("fit", {}))
+
+
+@pytest.mark.parametrize("method,config,word", [
+    pytest.param(m, c, w, id=f"{m}-{'-'.join(map(str, c))}-{w}",
+                 marks=[pytest.mark.xfail(strict=True, reason=why, run=not _SLOW_FAILURE(m, c))] if why else [])
+    for m, c, w, why in _CONFIG_CASES])
+def test_method_rejects_nonsense_config(method, config, word):
+    from gdgen.methods import get_method
+
+    with pytest.raises(ValueError) as ei:
+        get_method(method).fit(base_scene(), {"preset": "quick", **config}, 0)
+    assert word in str(ei.value)
+
+
+#: nonsense values a fit currently ACCEPTS and runs with (a full fit each, so not run here):
+#: gdgen fit.n_handles = 0, fit.steps_stage1 < 0, solver.max_iter < 0; physgaussian n_grid < 0,
+#: cfl < 0; spring_gaus iters < 0, n_anchors = 0. Listed in the report; pinned below once fixed.
+@pytest.mark.xfail(strict=True, run=False, reason="negative/zero budgets are accepted by gdgen, physgaussian and "
+                                                  "spring_gaus configs (each runs a fit)")
+@pytest.mark.parametrize("method,config", [("gdgen", {"fit": {"n_handles": 0}}),
+                                           ("gdgen", {"fit": {"steps_stage1": -5}}),
+                                           ("physgaussian", {"n_grid": -3}), ("spring_gaus", {"iters": -1}),
+                                           ("spring_gaus", {"n_anchors": 0})])
+def test_method_rejects_nonsense_budgets(method, config):
+    from gdgen.methods import get_method
+
+    with pytest.raises(ValueError):
+        get_method(method).fit(base_scene(), {"preset": "quick", **config}, 0)
