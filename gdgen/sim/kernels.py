@@ -24,7 +24,8 @@ PSD projection (``mode = 2``), a documented conservative approximation instead o
 eigen-decomposition per point: mu I, lam cof cof^T and 4 alpha f f^T are PSD; the term
 psi' H_J has eigenvalues in [-B, B] |psi'| with B = sigma_1 + sigma_2 + sigma_3 >= its
 spectral radius (the twist/flip eigenvalues are +-sigma_k and the scaling block is bounded by
-its row sums), so it is scaled by c = min(1, mu / (|psi'| B)) which keeps mu I + c psi' H_J
+its row sums; computed as sqrt(3 tr C) >= sum sigma_k, no SVD), so it is scaled by
+c = min(1, mu / (|psi'| B)) which keeps mu I + c psi' H_J
 PSD; 2 alpha (I4 - 1) d_ac a_b a_d is dropped where I4 < 1. At rest (F = I) this keeps half of
 the psi' H_J term. ``mode = 1`` returns the exact Hessian (used by the FD tests).
 """
@@ -96,8 +97,8 @@ def point_eval(F: _nd3, mu: _nd1, lam: _nd1, alpha: _nd2, axes: _nd2, stable: ti
         if mode > 0:
             c = 1.0
             if mode == 2:
-                U, S, V = ti.svd(Fm, ti.f64)
-                B = ti.abs(S[0, 0]) + ti.abs(S[1, 1]) + ti.abs(S[2, 2])
+                # sigma_1 + sigma_2 + sigma_3 <= sqrt(3) |F|_F = sqrt(3 tr C) (no SVD needed)
+                B = ti.sqrt(3.0 * trC)
                 if ti.abs(dpsi) * B > m:
                     c = m / (ti.abs(dpsi) * B)
             cd = c * dpsi
@@ -154,3 +155,19 @@ def energy_density_numpy(F, mu, lam, alpha, axes=None, stable=True):
     W = 0.5 * mu * (np.trace(C, axis1=1, axis2=2) - 3) + 0.5 * lam * (J - 1) ** 2 - float(stable) * mu * (J - 1)
     I4 = np.einsum("ka,nab,kb->nk", axes, C, axes)
     return W + 0.5 * np.sum(alpha * (I4 - 1) ** 2, axis=1)
+
+
+_nd5 = ti.types.ndarray(dtype=ti.f64, ndim=5)
+
+
+@ti.kernel
+def hessian_left(H: _nd3, Gv: _nd3, Y: _nd5):
+    """First half of the reduced Hessian assembly, written in GEMM-ready layout:
+    Y[a,p,c,n,d] = sum_b Gv[n,p,b] H[n,3a+b,3c+d]; H (N,9,9), Gv (N,K,3) (volume-weighted
+    dF/dZ), Y (3,K,3,N,3). The reduced Hessian is then Y.reshape(9K, 3N) @ G.reshape(3N, K)."""
+    for n, p in ti.ndrange(H.shape[0], Gv.shape[1]):
+        for a, c, d in ti.static(ti.ndrange(3, 3, 3)):
+            acc = 0.0
+            for b in ti.static(range(3)):
+                acc += Gv[n, p, b] * H[n, 3 * a + b, 3 * c + d]
+            Y[a, p, c, n, d] = acc

@@ -39,7 +39,7 @@ import numpy as np
 
 from gdgen.methods import Diverged
 from gdgen.reduced_model import ReducedModel
-from gdgen.sim.kernels import eval_points, lame
+from gdgen.sim.kernels import eval_points, hessian_left, lame
 
 
 @dataclass
@@ -49,11 +49,11 @@ class SolverConfig:
     n_cubature: int = 1000          # elastic quadrature points (subset of the sample points)
     substeps: int = 1               # backward-Euler steps per frame
     max_iter: int = 30              # Newton iterations cap per step
-    tol: float = 1e-7               # m, RMS mass-weighted Newton update to stop (relative to bbox diag)
+    tol: float = 1e-5               # RMS mass-weighted Newton update to stop, x bbox diag
     stiffness_scale: float = 1.0    # s: global multiplier of every modulus
     damping: float = 0.0            # gamma (s): Rayleigh stiffness-proportional damping
     stable: bool = True             # rest-stable Neo-Hookean correction (see kernels)
-    project: int = 2                # 2 analytic PSD projection, 3 exact per-point eigen clamp
+    project: int = 3                # 3 exact per-point 9x9 eigenvalue clamp (numpy), 2 cheap analytic bound (slow convergence), 0 none
     fix_rtol: float = 1e-3          # singular-value ratio above which fixed directions are removed
     c_fix: float = 1e3              # residual fixed penalty relative to mass / h^2
     c_floor: float = 1e2            # floor penalty relative to mass / h^2
@@ -123,6 +123,9 @@ class ReducedSolver:
         vol = np.asarray(model.volume, np.float64)
         self.cvol = vol[idx] * (vol.sum() / vol[idx].sum())
         self.G = gradient_basis(X[idx], model.w[idx], model.grad_w[idx])  # (C,K,3)
+        self.Gv = self.G * self.cvol[:, None, None]
+        self._Y = None
+        self.Gt = np.ascontiguousarray(self.G.transpose(0, 2, 1).reshape(-1, self.K))  # [(n,d), q]
         E = np.asarray(model.E, np.float64)
         if E.ndim == 1:
             E = np.stack([E, np.zeros_like(E), np.zeros_like(E), np.zeros_like(E)], 1)
@@ -158,7 +161,7 @@ class ReducedSolver:
 
     def deformation_gradients(self, Z: np.ndarray) -> np.ndarray:
         """F (C,3,3) at the cubature points."""
-        return np.eye(3)[None] + np.einsum("ap,cpb->cab", Z, self.G)
+        return np.eye(3)[None] + np.matmul(Z, self.G)
 
     def elastic(self, Z: np.ndarray, order: int = 2, project: int | None = None):
         """Elastic energy s sum_c vol_c W(F_c) (J), gradient (3,K) and Hessian (3K,3K)."""
@@ -169,16 +172,20 @@ class ReducedSolver:
         e = float(self.cvol @ psi)
         if order == 0:
             return e, None, None
-        g = np.einsum("cab,cpb->ap", P * self.cvol[:, None, None], self.G)
+        Pv = (P * self.cvol[:, None, None]).transpose(1, 0, 2).reshape(3, -1)   # [a,(n,b)]
+        g = Pv @ self.Gt
         if order < 2:
             return e, g, None
-        H = H.reshape(-1, 3, 3, 3, 3)
         if project == 3:  # exact per-point eigenvalue clamp of the 9x9 Hessian
-            lam_, V = np.linalg.eigh(H.reshape(-1, 9, 9))
-            H = ((V * np.maximum(lam_, 0.0)[:, None, :]) @ np.transpose(V, (0, 2, 1))).reshape(-1, 3, 3, 3, 3)
-        Gv = self.G * self.cvol[:, None, None]
-        T = np.einsum("nabcd,nqd->nabcq", H, self.G, optimize=True)
-        Hs = np.einsum("npb,nabcq->apcq", Gv, T, optimize=True).reshape(3 * self.K, 3 * self.K)
+            lam_, V = np.linalg.eigh(H)
+            H = (V * np.maximum(lam_, 0.0)[:, None, :]) @ np.transpose(V, (0, 2, 1))
+        # Hs[(a,p),(c,q)] = sum_n vol_n sum_{b,d} G[n,p,b] H[n,(a,b),(c,d)] G[n,q,d]: the Taichi
+        # kernel forms Y[(a,p,c),(n,d)] = sum_b Gv[n,p,b] H[n,a,b,c,d], then one GEMM with G
+        n, K = self.G.shape[0], self.K
+        if self._Y is None:
+            self._Y = np.empty((3, K, 3, n, 3))
+        hessian_left(np.ascontiguousarray(H), self.Gv, self._Y)
+        Hs = (self._Y.reshape(9 * K, 3 * n) @ self.Gt).reshape(3 * K, 3 * K)   # [(a,p),(c,q)]
         return e, g, 0.5 * (Hs + Hs.T)
 
     def _floor_terms(self, Z, x_start, lam_n, order):

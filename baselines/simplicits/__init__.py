@@ -1,0 +1,57 @@
+"""Simplicits baseline (Modi et al. 2024) in this codebase.
+
+What the original does: trains a neural skinning-weight field w(x) from geometry alone by
+minimising the (stable Neo-Hookean) elastic energy of random handle transforms plus an
+orthogonality loss, with one user-given constant isotropic Young's modulus; it then
+simulates with 12 DOFs per handle (affine), implicit Euler + Newton over cubature points.
+
+What we changed, and why:
+- weights: :func:`gdgen.fit.fit_eigenmodes_geometry_only` (the shared geometry-only trainer:
+  random affine perturbations, the paper's Neo-Hookean energy, ortho loss), so the only
+  differences from GDGen are the observation-driven eigenmodes and the anisotropic field;
+- simulation: the shared reduced solver :mod:`gdgen.sim.reduced_solver` (same integrator,
+  contact, damping, fixed points), isotropic constant E, no anisotropic term;
+- material: the original takes E from the user; here its single global stiffness (and the
+  Rayleigh damping) are calibrated on the observed window exactly as GDGen's scalars are
+  (:mod:`gdgen.sim.calibrate`), so the comparison is fair on 3D point supervision.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from gdgen.method import ReducedMethodConfig, fit_reduced, rollout_reduced
+from gdgen.methods import Fitted
+
+
+class SimplicitsMethod:
+    """Geometry-only eigenmodes, one isotropic E, shared reduced solver (see module doc)."""
+
+    name = "simplicits"
+
+    def fit(self, scene, config: dict | None = None, seed: int = 0) -> Fitted:
+        from gdgen.fit import fit_eigenmodes_geometry_only
+
+        cfg = ReducedMethodConfig.from_dict(config)
+        t0 = time.perf_counter()
+        fit_over = dict(cfg.fit, preset=cfg.preset)
+        fit_over.setdefault("isotropic", True)
+        res = fit_eigenmodes_geometry_only(scene, fit_over, seed=seed, progress=cfg.progress)
+        model = res.reduced_model()
+        E = np.asarray(model.E, float).copy()
+        E[:, 1:] = 0.0  # isotropic only
+        model.E = E
+        info = {"fit_time_s": time.perf_counter() - t0, "skipped": list(res.info.get("skipped", [])) +
+                ["no anisotropic stiffness (isotropic constant E)"],
+                "final_losses": res.info.get("final_losses", {})}
+        fitted = fit_reduced(self.name, scene, model, cfg, info, seed)
+        fitted.payload["fit"] = res
+        fitted.info["total_fit_time_s"] = time.perf_counter() - t0
+        return fitted
+
+    def rollout(self, fitted: Fitted, scene, segment: str) -> np.ndarray:
+        return rollout_reduced(fitted, scene, segment)
+
+
+__all__ = ["SimplicitsMethod"]

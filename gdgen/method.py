@@ -1,0 +1,130 @@
+"""GDGen as a :mod:`gdgen.methods` method: fit (``gdgen.fit.fit_gdgen``), calibrate, simulate.
+
+fit: observation-driven eigenmodes + anisotropic material field (Torch, :mod:`gdgen.fit`),
+then the global stiffness scale and Rayleigh damping calibrated on the observed window
+(:mod:`gdgen.sim.calibrate`). rollout: the reduced anisotropic backward-Euler Newton
+simulator (:mod:`gdgen.sim.reduced_solver`) on the scene's sample points.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field, fields, replace
+
+import numpy as np
+
+from gdgen.methods import Fitted, check_rollout
+
+
+@dataclass
+class ReducedMethodConfig:
+    """Typed config of :class:`GDGenMethod` / SimplicitsMethod.
+
+    ``fit``: overrides of :class:`gdgen.fit.FitConfig` (its ``preset`` follows ours);
+    ``solver``: overrides of :class:`gdgen.sim.SolverConfig`; ``calib``: overrides of
+    :class:`gdgen.sim.calibrate.CalibConfig`; ``calibrate``: False keeps s = 1, gamma = 0
+    (s = stiffness_scale, gamma = damping then)."""
+
+    preset: str = "default"
+    fit: dict = field(default_factory=dict)
+    solver: dict = field(default_factory=dict)
+    calib: dict = field(default_factory=dict)
+    calibrate: bool = True
+    stiffness_scale: float = 1.0
+    damping: float = 0.0
+    progress: bool = False
+
+    @classmethod
+    def from_dict(cls, config: dict | None) -> "ReducedMethodConfig":
+        config = dict(config or {})
+        names = {f.name for f in fields(cls)}
+        bad = [k for k in config if k not in names]
+        if bad:
+            raise ValueError(f"unknown config key(s) {bad}; known: {sorted(names)}")
+        cfg = cls(**config)
+        if cfg.preset not in ("default", "quick"):
+            raise ValueError(f"unknown preset '{cfg.preset}' (use 'default' or 'quick')")
+        return cfg
+
+
+def solver_and_calib_configs(cfg: ReducedMethodConfig):
+    from gdgen.sim.calibrate import CalibConfig
+    from gdgen.sim.reduced_solver import SolverConfig
+
+    if cfg.preset == "quick":
+        sc = SolverConfig(n_cubature=200, max_iter=15)
+        cc = CalibConfig(n_grid=5, n_golden=2, damping_grid=(0.0, 0.3), calib_cubature=100, calib_max_iter=8)
+    else:
+        sc = SolverConfig(n_cubature=600)
+        cc = CalibConfig()
+    return replace(sc, **cfg.solver), replace(cc, **cfg.calib)
+
+
+def fit_reduced(name: str, scene, model, cfg: ReducedMethodConfig, info: dict, seed: int) -> Fitted:
+    """Calibrate a ReducedModel on the scene's observed window and package the Fitted."""
+    from gdgen.sim.calibrate import calibrate
+
+    solver_cfg, calib_cfg = solver_and_calib_configs(cfg)
+    solver_cfg = replace(solver_cfg, seed=int(seed))
+    skipped = list(info.get("skipped", []))
+    if scene.floor is None:
+        skipped.append("no floor contact (scene has no floor)")
+    if not np.asarray(scene.fixed).any():
+        skipped.append("no fixed DOFs (no fixed points)")
+    if cfg.calibrate and scene.observed is not None:
+        cal = calibrate(model, scene, solver_cfg, calib_cfg)
+    else:
+        cal = {"stiffness_scale": cfg.stiffness_scale, "damping": cfg.damping, "loss": float("nan")}
+        skipped.append("no calibration (disabled or no observed window)")
+    solver_cfg = replace(solver_cfg, stiffness_scale=cal["stiffness_scale"], damping=cal["damping"])
+    from gdgen.sim.calibrate import make_solver
+
+    probe = make_solver(model, scene, solver_cfg)
+    if probe.n_removed:
+        skipped.append(f"fixed DOFs removed ({probe.n_removed} of {probe.K} per axis)")
+    if scene.representation != "gaussians":
+        skipped.append("no covariance update (input is not splats)")
+    info = dict(info)
+    info.update({
+        "stiffness_scale": cal["stiffness_scale"],
+        "E_iso_median_Pa": float(np.median(np.asarray(model.E)[:, 0]) * cal["stiffness_scale"]),
+        "damping_s": cal["damping"], "calibration_loss": cal["loss"],
+        "calibration": {k: v for k, v in cal.items() if k not in ("stiffness_scale", "damping", "loss")},
+        "J": int(model.n_handles - 1), "skipped": skipped, "solver": asdict(solver_cfg),
+    })
+    payload = {"model": model, "solver_cfg": solver_cfg, "fit": info.pop("_fit", None)}
+    return Fitted(method=name, payload=payload, info=info)
+
+
+def rollout_reduced(fitted: Fitted, scene, segment: str) -> np.ndarray:
+    from gdgen.sim.calibrate import segment_rollout
+
+    t0 = time.perf_counter()
+    pts, solver = segment_rollout(fitted.payload["model"], scene, segment, fitted.payload["solver_cfg"])
+    fitted.info.setdefault("newton", {})[segment] = dict(solver.newton_summary(),
+                                                         time_s=time.perf_counter() - t0)
+    return check_rollout(pts, scene, segment)
+
+
+class GDGenMethod:
+    """GDGen: eigenmodes + anisotropic E fitted to the observed window, reduced Newton simulation."""
+
+    name = "gdgen"
+
+    def fit(self, scene, config: dict | None = None, seed: int = 0) -> Fitted:
+        from gdgen.fit import fit_gdgen
+
+        cfg = ReducedMethodConfig.from_dict(config)
+        t0 = time.perf_counter()
+        res = fit_gdgen(scene, dict(cfg.fit, preset=cfg.preset), seed=seed, progress=cfg.progress)
+        model = res.reduced_model()
+        info = {"kinematic_fit": dict(res.kinematic_fit), "fit_time_s": time.perf_counter() - t0,
+                "skipped": list(res.info.get("skipped", [])),
+                "final_losses": res.info.get("final_losses", {}),
+                "E_median_Pa": [float(v) for v in np.median(model.E, 0)]}
+        fitted = fit_reduced(self.name, scene, model, cfg, info, seed)
+        fitted.payload["fit"] = res
+        fitted.info["total_fit_time_s"] = time.perf_counter() - t0
+        return fitted
+
+    def rollout(self, fitted: Fitted, scene, segment: str) -> np.ndarray:
+        return rollout_reduced(fitted, scene, segment)
