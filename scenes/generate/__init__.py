@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 #: bump when a generator's output changes: it is part of every cache file name
-GENERATOR_VERSION = "1"
+GENERATOR_VERSION = "2"
 
 
 def _point_masses(model, build) -> np.ndarray:

@@ -343,7 +343,8 @@ def two_cube(params: dict, n_points: int, rng, gravity) -> Build:
                   part=part, normals=np.concatenate([nb, nt]), mass=np.full(n_points, mass / n_points),
                   binding=FlexBinding("soft", vid, w), flex_mass=mass)
         b.novel_mask = part == 1
-        b.attrs = {"gt_young": params["young"], "gt_poisson": params["poisson"]}
+        b.attrs = {"gt_young": params["young"], "gt_poisson": params["poisson"], "gt_corner": np.zeros(3),
+                   "gt_edge": s}
         return b
     joint = {"articulated": '<joint name="hinge" type="hinge" axis="0 0 1" pos="0 0 0" '
                             f'damping="{params["damping"]}"/>',
