@@ -69,7 +69,10 @@ def validate_points(path, pts: np.ndarray, field: str = "points") -> None:
         raise SceneError(path, field, "distinct points (remove duplicates)", f"{n - len(u)} duplicates")
     c = pts - pts.mean(0)
     sv = np.linalg.svd(c, compute_uv=False)
-    if n >= 3 and sv[1] <= 1e-9 * sv[0]:
+    # rms distance from the best line vs the coordinate magnitude: 1e-6 is above float32
+    # round-off (6e-8 |x|) so a line stored as float32 still counts as a line
+    scale = max(float(np.abs(pts).max()), float(ext.max()))
+    if n >= 3 and sv[1] / np.sqrt(n) <= 1e-6 * scale:
         raise SceneError(path, field, "points spanning at least a plane", "collinear points")
 
 
