@@ -1,0 +1,575 @@
+"""Taichi spring-mass solver: anchors, springs, binding, symplectic Euler, autodiff.
+
+Model (SI units, z up). A anchors with rest positions ``X0`` (A,3) m and masses ``m`` (A,) kg
+are joined by E springs (a,b) with rest length ``L0`` (E,) m. Spring e has stiffness
+``k_e = exp((theta_k[a] + theta_k[b]) / 2)`` N/m and a dashpot
+``c_e = exp((theta_c[a] + theta_c[b]) / 2)`` N s/m (per-anchor log parameters, geometric mean
+per spring). The force on anchor a from spring e (d = x_b - x_a, n = d/|d|) is
+
+    f_e = (k_e (|d| - L0_e) + c_e (v_b - v_a) . n) n,         f_b = -f_e.
+
+Time integration is semi-implicit (symplectic) Euler with ``n_sub`` substeps per frame:
+
+    v' = (v + h (f(x, v) + f_ext) / m + h g) * exp(-drag h),    x' = x + h v'.
+
+Pinned anchors keep x = X0, v = 0. An optional ground plane z = floor_z (only compiled in
+when the scene has a floor) stops penetration: an anchor whose predicted z falls below it
+with v_z < 0 gets v_z <- -e v_z (restitution e) and its tangential velocity reduced by a
+Coulomb impulse mu (1 + e) |v_z| (clamped at zero), then z is clamped to the plane.
+
+Differentiation: every substep's state (x, v, f) is kept in (S+1, A) ndarrays and the one
+substep kernel is differentiated by Taichi's reverse-mode autodiff (``kernel.grad``), called
+in reverse order, exactly what ``ti.ad.Tape`` does. The loss gradient w.r.t. the recorded
+frame positions is injected into ``x.grad`` at the frame substeps, so any loss computable
+in NumPy (L2, Chamfer) can drive it. Memory: 3 arrays x (S+1, A, 3) f64 plus their
+gradients, i.e. about 6 * 24 * S * A bytes (S = frames * substeps).
+
+Stability: symplectic Euler is stable for h * omega_max < 2. We bound omega_max^2 by the
+Gershgorin bound max_j 2 sum_{e ni j} k_e / m_j and add the dashpot rate
+gamma = max_j 2 sum c_e / m_j, and pick h = cfl * 2 / (omega_max + gamma).
+"""
+
+
+import math
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from gdgen.methods import Diverged
+from gdgen.ti_runtime import ensure_init
+
+ti = ensure_init()
+
+vec3 = ti.types.vector(3, ti.f64)
+
+#: the per-substep autodiff kernel runs its loops serially on CPU: a few thousand springs
+#: take microseconds, far less than waking a thread pool three times per substep
+SERIAL = os.environ.get("GDGEN_ARCH", "cpu") == "cpu"
+
+_ND_V2 = ti.types.ndarray(dtype=vec3, ndim=2)
+_ND_V1 = ti.types.ndarray(dtype=vec3, ndim=1)
+_ND_F1 = ti.types.ndarray(dtype=ti.f64, ndim=1)
+_ND_I2 = ti.types.ndarray(dtype=ti.i32, ndim=2)
+
+
+@ti.func
+def _spring_force(xa, xb, va, vb, L0, k, c):
+    """Force on anchor a (N) of one spring k (N/m) + dashpot c (N s/m)."""
+    d = xb - xa
+    length = ti.sqrt(d.dot(d) + 1e-30)
+    n = d / length
+    return (k * (length - L0) + c * (vb - va).dot(n)) * n
+
+
+@ti.func
+def _advance(xo, vo, fj, im, gx, gy, gz, h, drag_factor, floor_z, friction, restitution, has_floor: ti.template()):
+    """One symplectic Euler update of one anchor -> (x', v'); im = 1/m (0 = pinned)."""
+    xn = xo
+    vn = ti.Vector([0.0, 0.0, 0.0])
+    if im > 0.0:
+        g = ti.Vector([gx, gy, gz])
+        vn = (vo + h * (fj * im + g)) * drag_factor
+        if ti.static(has_floor):
+            # branch-free so reverse mode sees straight-line code
+            vz = -vn[2]
+            vt = ti.sqrt(vn[0] * vn[0] + vn[1] * vn[1] + 1e-24)
+            sc = ti.max(0.0, 1.0 - friction * (1.0 + restitution) * vz / vt)
+            hit = (xo[2] + h * vn[2] < floor_z) and (vn[2] < 0.0)
+            vn = ti.select(hit, ti.Vector([vn[0] * sc, vn[1] * sc, restitution * vz]), vn)
+        xn = xo + h * vn
+        if ti.static(has_floor):
+            xn = ti.Vector([xn[0], xn[1], ti.max(xn[2], floor_z)])
+    return xn, vn
+
+
+@ti.kernel
+def _substep(
+    x: _ND_V2, v: _ND_V2, f: _ND_V2, src: ti.i32, dst: ti.i32, fs: ti.i32,
+    ends: _ND_I2, rest_len: _ND_F1, ks: _ND_F1, cs: _ND_F1, inv_mass: _ND_F1, fext: _ND_V1,
+    gx: ti.f64, gy: ti.f64, gz: ti.f64, h: ti.f64, drag_factor: ti.f64,
+    floor_z: ti.f64, friction: ti.f64, restitution: ti.f64, has_floor: ti.template(),
+):
+    """One substep x[src] -> x[dst]; the kernel Taichi's autodiff differentiates."""
+    # 1) first write of this substep's force slot: the external force (autodiff rule:
+    #    later writes to it are atomic adds, reads come after the accumulation)
+    ti.loop_config(serialize=SERIAL)
+    for j in range(x.shape[1]):
+        f[fs, j] = fext[j]
+    # 2) spring + dashpot forces, accumulated atomically
+    ti.loop_config(serialize=SERIAL)
+    for e in range(ends.shape[0]):
+        a = ends[e, 0]
+        b = ends[e, 1]
+        fe = _spring_force(x[src, a], x[src, b], v[src, a], v[src, b], rest_len[e], ks[e], cs[e])
+        f[fs, a] += fe
+        f[fs, b] -= fe
+    # 3) symplectic Euler update (+ floor contact)
+    ti.loop_config(serialize=SERIAL)
+    for j in range(x.shape[1]):
+        xn, vn = _advance(x[src, j], v[src, j], f[fs, j], inv_mass[j], gx, gy, gz, h, drag_factor,
+                          floor_z, friction, restitution, has_floor)
+        x[dst, j] = xn
+        v[dst, j] = vn
+
+
+@ti.kernel
+def _run(
+    x: _ND_V2, v: _ND_V2, f: _ND_V2, XF: _ND_V2, VF: _ND_V2, n_steps: ti.i32, n_sub: ti.i32, store: ti.template(),
+    ends: _ND_I2, rest_len: _ND_F1, ks: _ND_F1, cs: _ND_F1, inv_mass: _ND_F1, fext: _ND_V1,
+    gx: ti.f64, gy: ti.f64, gz: ti.f64, h: ti.f64, drag_factor: ti.f64,
+    floor_z: ti.f64, friction: ti.f64, restitution: ti.f64, has_floor: ti.template(),
+):
+    """``n_steps`` substeps in ONE launch (serial; launches cost ~0.1-0.5 ms each on a busy
+    CPU). store: x, v (S+1, A), f (S, A) keep every substep (for the adjoint); else they are
+    (2, A)/(1, A) ping-pong buffers. Frames every ``n_sub`` substeps go to XF, VF (T, A)."""
+    A = x.shape[1]
+    E = ends.shape[0]
+    ti.loop_config(serialize=True)
+    for s in range(n_steps):
+        src = s
+        dst = s + 1
+        fs = s
+        if ti.static(not store):
+            src = s % 2
+            dst = 1 - s % 2
+            fs = 0
+        for j in range(A):
+            f[fs, j] = fext[j]
+        for e in range(E):
+            a = ends[e, 0]
+            b = ends[e, 1]
+            fe = _spring_force(x[src, a], x[src, b], v[src, a], v[src, b], rest_len[e], ks[e], cs[e])
+            # serial loop: plain load/store instead of (CAS-loop) f64 atomics
+            f[fs, a] = f[fs, a] + fe
+            f[fs, b] = f[fs, b] - fe
+        frame = (s + 1) // n_sub
+        at_frame = (s + 1) % n_sub == 0
+        for j in range(A):
+            xn, vn = _advance(x[src, j], v[src, j], f[fs, j], inv_mass[j], gx, gy, gz, h, drag_factor,
+                              floor_z, friction, restitution, has_floor)
+            x[dst, j] = xn
+            v[dst, j] = vn
+            if at_frame:
+                XF[frame, j] = xn
+                VF[frame, j] = vn
+
+
+@ti.kernel
+def _adjoint(
+    x: _ND_V2, v: _ND_V2, f: _ND_V2, GX: _ND_V2, gx2: _ND_V2, gv2: _ND_V2, gf: _ND_V1,
+    gks: _ND_F1, gcs: _ND_F1, n_steps: ti.i32, n_sub: ti.i32,
+    ends: _ND_I2, rest_len: _ND_F1, ks: _ND_F1, cs: _ND_F1, inv_mass: _ND_F1,
+    gx: ti.f64, gy: ti.f64, gz: ti.f64, h: ti.f64, drag_factor: ti.f64, floor_z: ti.f64, friction: ti.f64, restitution: ti.f64, has_floor: ti.template(),
+):
+    """Hand-written reverse pass of ``n_steps`` stored substeps in ONE launch.
+
+    GX (T, A): dL/d(frame positions); gx2, gv2 (2, A): adjoint ping-pong of x, v; gf (A,):
+    adjoint of the force slot; gks, gcs (E,): accumulated dL/dk_e, dL/dc_e.
+    Mirrors :func:`_spring_force` and :func:`_advance` line by line (branch choices are
+    taken from the stored primal state, as Taichi's autodiff does); checked against
+    Taichi's autodiff of :func:`_substep` and finite differences in the tests."""
+    A = x.shape[1]
+    E = ends.shape[0]
+    alpha = friction * (1.0 + restitution)
+    ti.loop_config(serialize=True)
+    for it in range(n_steps + 1):
+        if it == 0:
+            for j in range(A):
+                gx2[n_steps % 2, j] = GX[n_steps // n_sub, j]
+                gv2[n_steps % 2, j] = ti.Vector([0.0, 0.0, 0.0])
+        else:
+            s = n_steps - it
+            src = s % 2
+            dst = 1 - src
+            for j in range(A):
+                gx2[src, j] = ti.Vector([0.0, 0.0, 0.0])
+                gv2[src, j] = ti.Vector([0.0, 0.0, 0.0])
+                if s % n_sub == 0:
+                    gx2[src, j] = GX[s // n_sub, j]
+            # --- adjoint of the anchor update
+            for j in range(A):
+                gxn = gx2[dst, j]
+                gvn = gv2[dst, j]
+                im = inv_mass[j]
+                gf[j] = ti.Vector([0.0, 0.0, 0.0])
+                if im > 0.0:
+                    xo = x[s, j]
+                    vo = v[s, j]
+                    g = ti.Vector([gx, gy, gz])
+                    vt = (vo + h * (f[s, j] * im + g)) * drag_factor
+                    vn = vt
+                    hit = 0
+                    sc = 1.0
+                    r = 1.0
+                    if ti.static(has_floor):
+                        vz = -vt[2]
+                        r = ti.sqrt(vt[0] * vt[0] + vt[1] * vt[1] + 1e-24)
+                        sc = ti.max(0.0, 1.0 - alpha * vz / r)
+                        if (xo[2] + h * vt[2] < floor_z) and (vt[2] < 0.0):
+                            hit = 1
+                            vn = ti.Vector([vt[0] * sc, vt[1] * sc, restitution * vz])
+                    gpre = gxn
+                    if ti.static(has_floor):
+                        if xo[2] + h * vn[2] < floor_z:  # clamped: z' = floor_z
+                            gpre[2] = 0.0
+                    gx2[src, j] = gx2[src, j] + gpre
+                    gvtot = gvn + h * gpre
+                    gvt = gvtot
+                    if ti.static(has_floor):
+                        if hit == 1:
+                            vz = -vt[2]
+                            q = gvtot[0] * vt[0] + gvtot[1] * vt[1]
+                            dsx = 0.0
+                            dsy = 0.0
+                            dsz = 0.0
+                            if 1.0 - alpha * vz / r > 0.0:
+                                dsx = alpha * vz * vt[0] / (r * r * r)
+                                dsy = alpha * vz * vt[1] / (r * r * r)
+                                dsz = alpha / r
+                            gvt = ti.Vector([gvtot[0] * sc + q * dsx, gvtot[1] * sc + q * dsy,
+                                             -restitution * gvtot[2] + q * dsz])
+                    gv2[src, j] = gv2[src, j] + drag_factor * gvt
+                    gf[j] = drag_factor * h * im * gvt
+                else:
+                    gx2[src, j] = gx2[src, j] + gxn
+            # --- adjoint of the springs
+            for e in range(E):
+                a = ends[e, 0]
+                b = ends[e, 1]
+                d = x[s, b] - x[s, a]
+                length = ti.sqrt(d.dot(d) + 1e-30)
+                n = d / length
+                k = ks[e]
+                c = cs[e]
+                dv = v[s, b] - v[s, a]
+                dvn = dv.dot(n)
+                mag = k * (length - rest_len[e]) + c * dvn
+                gfe = gf[a] - gf[b]
+                gn = gfe.dot(n)
+                gks[e] = gks[e] + (length - rest_len[e]) * gn
+                gcs[e] = gcs[e] + dvn * gn
+                gdv = c * gn * n
+                gv2[src, b] = gv2[src, b] + gdv
+                gv2[src, a] = gv2[src, a] - gdv
+                gd = gn * (k * n + c * (dv - dvn * n) / length) + mag * (gfe - gn * n) / length
+                gx2[src, b] = gx2[src, b] + gd
+                gx2[src, a] = gx2[src, a] - gd
+
+
+@dataclass
+class SpringSystem:
+    """Static spring network. rest (A,3) m, mass (A,) kg, pinned (A,) bool,
+    springs (E,2) int anchor pairs, rest_len (E,) m."""
+
+    rest: np.ndarray
+    mass: np.ndarray
+    pinned: np.ndarray
+    springs: np.ndarray
+    rest_len: np.ndarray
+
+    @property
+    def n_anchors(self) -> int:
+        return len(self.rest)
+
+    @property
+    def n_springs(self) -> int:
+        return len(self.springs)
+
+    def spring_params(self, theta_k, theta_c):
+        """Per-spring stiffness k (E,) N/m and dashpot c (E,) N s/m."""
+        a, b = self.springs[:, 0], self.springs[:, 1]
+        return np.exp(0.5 * (theta_k[a] + theta_k[b])), np.exp(0.5 * (theta_c[a] + theta_c[b]))
+
+    def max_rates(self, theta_k, theta_c):
+        """(omega_max bound rad/s, gamma_max 1/s) over free anchors (Gershgorin)."""
+        k, c = self.spring_params(theta_k, theta_c)
+        ks = np.zeros(self.n_anchors)
+        cs = np.zeros(self.n_anchors)
+        for col in (0, 1):
+            np.add.at(ks, self.springs[:, col], k)
+            np.add.at(cs, self.springs[:, col], c)
+        free = ~self.pinned
+        if not free.any():
+            return 0.0, 0.0
+        m = self.mass[free]
+        return float(np.sqrt(np.max(2 * ks[free] / m))), float(np.max(2 * cs[free] / m))
+
+    def energy(self, x, v, theta_k, gravity, fext):
+        """Total mechanical energy (J) of states x, v (..., A, 3): kinetic + spring +
+        gravity (-m g.x) + constant external force potential (-F.x). Dissipation (dashpots,
+        drag, friction, inelastic floor) only lowers it."""
+        k, _ = self.spring_params(theta_k, np.zeros(self.n_anchors))
+        d = x[..., self.springs[:, 1], :] - x[..., self.springs[:, 0], :]
+        ext = np.linalg.norm(d, axis=-1) - self.rest_len
+        ke = 0.5 * np.einsum("a,...ai->...", self.mass, v * v)
+        pe = 0.5 * np.sum(k * ext * ext, axis=-1)
+        pg = -np.einsum("a,...ai,i->...", self.mass, x, np.asarray(gravity, float))
+        pf = -np.einsum("ai,...ai->...", fext, x)
+        return ke + pe + pg + pf
+
+
+@dataclass
+class Contact:
+    """Ground plane z = z (m) with Coulomb friction mu and restitution e in [0,1]."""
+
+    z: float = 0.0
+    friction: float = 0.5
+    restitution: float = 0.0
+
+
+class SpringMassSolver:
+    """Runs (and differentiates) the spring network of a :class:`SpringSystem`.
+
+    ``contact=None`` means no floor: the contact code is not even compiled in.
+    """
+
+    def __init__(self, system: SpringSystem, contact: Contact | None = None, drag: float = 0.0,
+                 cfl: float = 0.5, min_substeps: int = 1, max_substeps: int = 2000, max_halvings: int = 4):
+        self.sys = system
+        self.contact = contact
+        self.drag = float(drag)
+        self.cfl = float(cfl)
+        self.min_substeps = int(min_substeps)
+        self.max_substeps = int(max_substeps)
+        self.max_halvings = int(max_halvings)
+        A = system.n_anchors
+        self._ends = ti.ndarray(ti.i32, shape=(max(system.n_springs, 1), 2))
+        self._rest_len = ti.ndarray(ti.f64, shape=(max(system.n_springs, 1),))
+        if system.n_springs:
+            self._ends.from_numpy(system.springs.astype(np.int32))
+            self._rest_len.from_numpy(system.rest_len.astype(np.float64))
+        self._n_springs = system.n_springs
+        inv_m = np.where(system.pinned, 0.0, 1.0 / np.maximum(system.mass, 1e-300))
+        self._inv_mass = ti.ndarray(ti.f64, shape=(A,), needs_grad=True)
+        self._inv_mass.from_numpy(inv_m)
+        self._fext = ti.ndarray(vec3, shape=(A,), needs_grad=True)
+        E1 = max(system.n_springs, 1)
+        self._ks = ti.ndarray(ti.f64, shape=(E1,), needs_grad=True)  # per-spring k (N/m)
+        self._cs = ti.ndarray(ti.f64, shape=(E1,), needs_grad=True)  # per-spring c (N s/m)
+        self._tape = None  # (x, v, f, S, n_sub, n_frames, args, fused) of the last stored run
+        self._buffers = {}
+        self.last_substeps = None
+
+    # ------------------------------------------------------------------ helpers
+    def stable_substeps(self, theta_k, theta_c, frame_dt: float) -> int:
+        """Substeps per frame with h = cfl * 2 / (omega_max + gamma_max)."""
+        w, gam = self.sys.max_rates(theta_k, theta_c)
+        rate = w + gam
+        if rate <= 0:
+            return self.min_substeps
+        n = math.ceil(frame_dt * rate / (2.0 * self.cfl))
+        return int(min(max(n, self.min_substeps), self.max_substeps))
+
+    def local_rates(self, theta_k, theta_c):
+        """Per-anchor rate bound omega_j + gamma_j (1/s): sqrt(2 sum k / m_j) + 2 sum c / m_j."""
+        k, c = self.sys.spring_params(theta_k, theta_c)
+        ks = np.zeros(self.sys.n_anchors)
+        cs = np.zeros(self.sys.n_anchors)
+        for col in (0, 1):
+            np.add.at(ks, self.sys.springs[:, col], k)
+            np.add.at(cs, self.sys.springs[:, col], c)
+        r = np.sqrt(2 * ks / self.sys.mass) + 2 * cs / self.sys.mass
+        r[self.sys.pinned] = 0.0
+        return r
+
+    def project_stable(self, theta_k, theta_c, frame_dt: float, iters: int = 20):
+        """Lower the log parameters of anchors whose local rate needs more than
+        ``max_substeps`` (k by the squared excess, c by the excess) until all fit."""
+        tk = np.array(theta_k, float)
+        tc = np.array(theta_c, float)
+        allowed = 2.0 * self.cfl * self.max_substeps / frame_dt
+        for _ in range(iters):
+            over = self.local_rates(tk, tc) / allowed
+            bad = over > 1.0
+            if not bad.any():
+                break
+            lo = np.log(over[bad]) + 1e-3
+            tk[bad] -= 2 * lo
+            tc[bad] -= lo
+        return tk, tc
+
+    def max_log_stiffness(self, frame_dt: float) -> float:
+        """Largest uniform log k (N/m) that stays stable at ``max_substeps`` (no damping)."""
+        deg = np.zeros(self.sys.n_anchors)
+        for col in (0, 1):
+            np.add.at(deg, self.sys.springs[:, col], 1.0)
+        free = ~self.sys.pinned
+        if not free.any() or self._n_springs == 0:
+            return 30.0
+        omega = 2.0 * self.cfl * self.max_substeps / frame_dt
+        kmax = omega**2 * np.min(self.sys.mass[free] / (2 * np.maximum(deg[free], 1)))
+        return float(np.log(kmax))
+
+    def _args(self, theta_k, theta_c, gravity, fext, h):
+        if self._n_springs:
+            k, c = self.sys.spring_params(np.asarray(theta_k, np.float64), np.asarray(theta_c, np.float64))
+            self._ks.from_numpy(k)
+            self._cs.from_numpy(c)
+            self._last_kc = (k, c)
+        else:
+            self._ks.fill(0.0)
+            self._cs.fill(0.0)
+        self._fext.from_numpy(np.asarray(fext, np.float64).reshape(-1, 3))
+        c = self.contact
+        g = np.asarray(gravity, float)
+        return dict(
+            ends=self._ends, rest_len=self._rest_len, ks=self._ks, cs=self._cs,
+            inv_mass=self._inv_mass, fext=self._fext, gx=float(g[0]), gy=float(g[1]), gz=float(g[2]), h=float(h),
+            drag_factor=float(np.exp(-self.drag * h)),
+            floor_z=float(c.z) if c else 0.0, friction=float(c.friction) if c else 0.0,
+            restitution=float(c.restitution) if c else 0.0, has_floor=c is not None,
+        )
+
+    # ------------------------------------------------------------------ forward
+    def simulate(self, theta_k, theta_c, x0, v0, gravity, fext, n_frames: int, frame_dt: float,
+                 n_sub: int | None = None, store: bool = False, fused: bool = True):
+        """Integrate ``n_frames - 1`` frame intervals from (x0, v0) (A,3) m, m/s.
+
+        gravity (3,) m/s^2, fext (A,3) N constant external force per anchor.
+        Returns (X, V): (n_frames, A, 3) positions (m) and velocities (m/s), frame 0 = x0.
+        ``store=True`` keeps every substep for :meth:`backward`. The substep count is
+        ``n_sub`` or the stable choice; it is recorded in ``self.last_substeps``.
+        ``fused=False`` launches the per-substep autodiff kernel instead of the one-launch
+        :func:`_run` (same arithmetic; used for Taichi-autodiff gradients and as a check).
+        """
+        A = self.sys.n_anchors
+        n_sub = int(n_sub or self.stable_substeps(theta_k, theta_c, frame_dt))
+        h = frame_dt / n_sub
+        S = (n_frames - 1) * n_sub
+        args = self._args(theta_k, theta_c, gravity, fext, h)
+        x0 = np.asarray(x0, np.float64)
+        v0 = np.asarray(v0, np.float64).copy()
+        v0[self.sys.pinned] = 0.0
+        nx = S + 1 if store else 2
+        ng = store and not fused
+        x = self._buffer("x", (nx, A), ng)
+        v = self._buffer("v", (nx, A), ng)
+        f = self._buffer("f", (max(S, 1) if store else 1, A), ng)
+        xs = np.zeros((nx, A, 3))
+        xs[0] = x0
+        vs = np.zeros((nx, A, 3))
+        vs[0] = v0
+        x.from_numpy(xs)
+        v.from_numpy(vs)
+        if fused:
+            XF = self._buffer("XF", (n_frames, A))
+            VF = self._buffer("VF", (n_frames, A))
+            if S > 0:
+                _run(x, v, f, XF, VF, S, n_sub, store, *self._pack(args))
+            X = XF.to_numpy()
+            V = VF.to_numpy()
+            X[0], V[0] = x0, v0
+        else:
+            if not store:
+                raise ValueError("fused=False needs store=True")
+            for s in range(S):
+                _substep(x, v, f, s, s + 1, s, *self._pack(args))
+            X = x.to_numpy()[::n_sub]
+            V = v.to_numpy()[::n_sub]
+        self._tape = (x, v, f, S, n_sub, n_frames, args, fused) if store else None
+        self.last_substeps = n_sub
+        return X, V
+
+    def _buffer(self, name, shape, needs_grad=False, dtype=None):
+        """A reusable ndarray (Taichi does not hand freed ndarray memory back promptly, so a
+        fit that allocated a fresh tape every iteration would grow by S*A*72 bytes each)."""
+        key = (name, tuple(shape), bool(needs_grad))
+        arr = self._buffers.get(key)
+        if arr is None:
+            # one live buffer per name: drop other shapes of it
+            for k in [k for k in self._buffers if k[0] == name]:
+                del self._buffers[k]
+            arr = ti.ndarray(dtype or vec3, shape=tuple(shape), needs_grad=needs_grad)
+            self._buffers[key] = arr
+        return arr
+
+    def _pack(self, args):
+        return (args["ends"], args["rest_len"], args["ks"], args["cs"], args["inv_mass"], args["fext"],
+                args["gx"], args["gy"], args["gz"], args["h"], args["drag_factor"],
+                args["floor_z"], args["friction"], args["restitution"], args["has_floor"])
+
+    def backward(self, dL_dX: np.ndarray):
+        """Gradient (dL/dtheta_k, dL/dtheta_c) (A,), (A,) of a loss given dL/dX
+        (n_frames, A, 3) for the frames of the last ``simulate(store=True)`` call, by
+        reverse mode through every substep: the hand-written one-launch :func:`_adjoint`
+        after a fused run, Taichi autodiff (``_substep.grad`` in reverse order, what
+        ``ti.ad.Tape`` does) after ``fused=False``."""
+        if self._tape is None:
+            raise RuntimeError("backward() needs a preceding simulate(..., store=True)")
+        x, v, f, S, n_sub, n_frames, args, fused = self._tape
+        A = self.sys.n_anchors
+        dL_dX = np.asarray(dL_dX, np.float64).reshape(n_frames, A, 3)
+        if fused:
+            GX = self._buffer("GX", (n_frames, A))
+            GX.from_numpy(dL_dX)
+            gx2 = self._buffer("gx2", (2, A))
+            gv2 = self._buffer("gv2", (2, A))
+            gf = self._buffer("gf", (A,))
+            gks = self._buffer("gks", self._ks.shape, dtype=ti.f64)
+            gcs = self._buffer("gcs", self._cs.shape, dtype=ti.f64)
+            gks.fill(0.0)
+            gcs.fill(0.0)
+            _adjoint(x, v, f, GX, gx2, gv2, gf, gks, gcs, S, n_sub, args["ends"], args["rest_len"], args["ks"],
+                     args["cs"], args["inv_mass"], args["gx"], args["gy"], args["gz"], args["h"],
+                     args["drag_factor"], args["floor_z"], args["friction"], args["restitution"], args["has_floor"])
+            return self._to_anchor(gks.to_numpy(), gcs.to_numpy())
+        gx = np.zeros((S + 1, A, 3))
+        gx[::n_sub] = dL_dX
+        x.grad.from_numpy(gx)
+        v.grad.fill(0.0)
+        f.grad.fill(0.0)
+        for arr in (self._ks, self._cs, self._inv_mass, self._fext):
+            arr.grad.fill(0.0)
+        for s in reversed(range(S)):
+            _substep.grad(x, v, f, s, s + 1, s, *self._pack(args))
+        return self._to_anchor(self._ks.grad.to_numpy(), self._cs.grad.to_numpy())
+
+    def _to_anchor(self, gk_e, gc_e):
+        """Chain rule k_e = exp((theta_a + theta_b)/2): dL/dtheta_a = sum_{e ni a} k_e/2 dL/dk_e."""
+        ga = np.zeros(self.sys.n_anchors)
+        gb = np.zeros(self.sys.n_anchors)
+        E = self._n_springs
+        if E:
+            k, c = self._last_kc
+            for col in (0, 1):
+                np.add.at(ga, self.sys.springs[:, col], 0.5 * k * gk_e[:E])
+                np.add.at(gb, self.sys.springs[:, col], 0.5 * c * gc_e[:E])
+        return ga, gb
+
+    def release(self):
+        """Drop the stored tape and buffers (frees the S*A memory)."""
+        self._tape = None
+        self._buffers = {}
+
+    # ------------------------------------------------------------------ safe run
+    def check(self, X, V, theta_k, gravity, fext, x0_scale: float, blowup: float = 1.0) -> str | None:
+        """None if the run is finite with no energy gain beyond ``blowup`` * E_scale, else why.
+
+        Symplectic Euler's energy error oscillates at O(h) without drift and dissipation only
+        removes energy, so a gain of the order of the scene's own energy scale
+        E_scale = |E_0 - PE_0| + M |g| L + |F| L + E_kin,0 (L = ``x0_scale``) is a blow-up."""
+        if not (np.isfinite(X).all() and np.isfinite(V).all()):
+            return "non-finite state"
+        E = self.sys.energy(X, V, theta_k, gravity, fext)
+        M = float(self.sys.mass[~self.sys.pinned].sum())
+        scale = (M * np.linalg.norm(gravity) * x0_scale + np.linalg.norm(np.sum(fext, 0)) * x0_scale
+                 + abs(E[0]) * 1e-3 + 0.5 * float(np.sum(self.sys.mass[:, None] * V[0] ** 2)) + 1e-12)
+        gain = float(np.max(E - E[0]))
+        if gain > blowup * scale:
+            return f"energy grew by {gain:.3g} J (scale {scale:.3g} J)"
+        return None
+
+    def simulate_safe(self, theta_k, theta_c, x0, v0, gravity, fext, n_frames, frame_dt, x0_scale,
+                      store=False, n_sub=None):
+        """:meth:`simulate` with divergence recovery: on NaN/inf or energy blow-up the substep
+        is halved (Spring-Gaus's recovery) up to ``max_halvings`` times, else :class:`Diverged`."""
+        n_sub = int(n_sub or self.stable_substeps(theta_k, theta_c, frame_dt))
+        why = None
+        for _ in range(self.max_halvings + 1):
+            X, V = self.simulate(theta_k, theta_c, x0, v0, gravity, fext, n_frames, frame_dt, n_sub, store)
+            why = self.check(X, V, theta_k, gravity, fext, x0_scale)
+            if why is None:
+                return X, V
+            n_sub *= 2
+        raise Diverged(f"spring-mass rollout diverged ({why}) even at {n_sub // 2} substeps per frame")
