@@ -288,3 +288,34 @@ def test_two_cube_soft_novel_only(cache):
 def test_every_scene_from_scratch(tmp_path, monkeypatch, name):
     monkeypatch.setenv("GDGEN_CACHE", str(tmp_path))
     check_scene(name)
+
+
+def test_novel_force_accelerates_free_body_by_f_over_m():
+    """The novel force is applied as Segment.external_force says (total F over the masked
+    points) and rest/mass is MuJoCo's body mass: a free cube with no gravity moves its
+    centre by x = F t^2 / (2 m) (semi-implicit Euler error F h t / (2 m))."""
+    from scenes.generate import generate
+
+    spec = dataclasses.replace(SCENES["two_cube_discontinuum"], n_observed=0, n_future=0, n_novel=20,
+                               novel_gravity=(0.0, 0.0, 0.0), novel_force=(0.0, 3.0, -1.0))
+    s = generate(spec)
+    top = s.novel.force_mask
+    assert np.array_equal(top, s.part == 1)
+    m = s.mass[top].sum()
+    assert np.isclose(m, 500.0 * 0.2**3, rtol=1e-9)  # density x cube volume
+    a = np.asarray(spec.novel_force) / m
+    t = s.novel.time
+    h = spec.dt / spec.params["substeps"]
+    # the force acts at the points' centroid, off the COM: the cube also turns, so track the
+    # COM (cube centre (e/2, e/2, e/2)) through the best rigid fit of each frame
+    X = s.rest_points[top]
+    com0 = np.full(3, 0.1)
+    d = []
+    for Y in s.novel.points[:, top]:
+        U, _, Vt = np.linalg.svd((X - X.mean(0)).T @ (Y - Y.mean(0)))
+        R = (U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt).T
+        d.append(Y.mean(0) + R @ (com0 - X.mean(0)) - com0)
+    d = np.array(d)
+    err = np.linalg.norm(d - 0.5 * np.outer(t**2, a), axis=1)
+    assert (err <= 0.5 * np.linalg.norm(a) * h * t + 1e-6).all()
+    assert np.abs(s.novel.points[:, s.part == 0] - s.rest_points[s.part == 0]).max() < 1e-6
