@@ -1,0 +1,432 @@
+#!/usr/bin/env python
+"""Numerical stress sweep of every solver: which inputs stay finite and bounded, which are
+detected as diverged, and which fail silently (issue 7, "Numerical stability").
+
+Solvers (each driven through its own public API, no method fitting):
+
+- ``reduced``: :class:`gdgen.sim.ReducedSolver` (backward-Euler Newton over handle DOFs) on a
+  hand-made :func:`gdgen.sim.synthetic.smooth_model` of J Gaussian-RBF handles;
+- ``mpm``: :class:`baselines.mpm.mls_mpm.MPMSolver` + ``run_frames`` (explicit MLS-MPM, CFL
+  substeps capped at ``max_substeps`` per frame, fixed-corotated);
+- ``spring_mass``: :class:`baselines.spring_mass.solver.SpringMassSolver.simulate_safe`
+  (symplectic Euler with Spring-Gaus's substep-halving recovery) on a k-nearest spring
+  network over the same points, spring stiffness k = E h (N/m) for lattice spacing h, dashpots
+  at damping ratio 0.05.
+
+Body: a 0.1 m cube sampled by a 6^3 lattice (h = 1/60 m, 216 points, density 1000 kg/m^3);
+``fixed`` starts clamp the x = min face (a cantilever loaded by the acceleration), free
+starts let it fall. The acceleration a (m/s^2) points along -z (gravity up to 100 g).
+
+Axes swept (blocks of products, defaults where an axis is not in a block): Young's modulus E
+in [1e2, 1e9] Pa, Poisson ratio nu in [0, 0.49], frame time step dt in [1e-4, 1/30] s,
+acceleration up to 100 g, handles J in [1, 32] (reduced only), start state: ``rest``
+(cantilever from rest), ``inverted`` (free body mirrored in z: F = diag(1,1,-1), det F = -1;
+for a spring network this is just a rest state, springs know only lengths), ``compressed``
+(free body scaled to 30 % about its centre: det F = 0.027), ``outside_grid`` (MPM only: the
+body starts 10 grid extents away from the grid it was built for).
+
+Each run simulates ``--frames`` frames and is classified:
+
+=================  ===========================================================================
+``ok``             finite and bounded: displacement <= 1/2 a t^2 + 5 body diagonals and
+                   max singular value of F <= 100 (where F is available)
+``diverged``       the solver raised :class:`gdgen.methods.Diverged` (detected: fine)
+``rejected``       the solver refused the input up front with ValueError (detected: fine)
+``SILENT_NAN``     non-finite output returned without an error (a bug)
+``UNBOUNDED``      finite but past the bound without an error (a silent blow-up: a bug)
+``SILENT_CLAMP``   MPM: particles outside the grid were moved into it without an error
+``CRASH``          any other exception (a bug)
+=================  ===========================================================================
+
+Outputs (atomic): ``runs/stress/stress.json`` (every run) and ``runs/stress/stress.md``
+(tables). ``--quick`` runs a small subset (< 60 s on one core).
+
+    python scripts/stress.py --quick
+    python scripts/stress.py                      # the full sweep (minutes)
+    python scripts/stress.py --solvers reduced    # one solver
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import os
+import sys
+import time
+import traceback
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
+
+G0 = 9.81
+SIZE = 0.1  # m, cube edge
+N_AXIS = 6  # lattice points per axis
+DENSITY = 1000.0  # kg/m^3
+F_BOUND = 100.0  # max singular value of F counted as bounded
+DISP_BODIES = 5.0  # displacement bound beyond free fall, in body diagonals
+
+SOLVERS = ("reduced", "mpm", "spring_mass")
+OK_STATUSES = ("ok",)
+DETECTED_STATUSES = ("diverged", "rejected")
+BUG_STATUSES = ("SILENT_NAN", "UNBOUNDED", "SILENT_CLAMP", "CRASH")
+
+NOMINAL = {"E": 1e5, "nu": 0.3, "dt": 1 / 30, "acc_g": 1.0, "J": 8, "start": "rest"}
+
+E_FULL = [1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9]
+DT_FULL = [1e-4, 1e-3, 1e-2, 1 / 30]
+NU_FULL = [0.0, 0.3, 0.45, 0.49]
+ACC_FULL = [1.0, 10.0, 100.0]
+J_FULL = [1, 2, 4, 8, 16, 32]
+
+#: blocks: (name, {axis: values}); every block is a product over its axes, others nominal
+FULL_BLOCKS = [
+    ("E x dt", {"E": E_FULL, "dt": DT_FULL}),
+    ("E x nu", {"E": E_FULL, "nu": NU_FULL}),
+    ("E x acceleration", {"E": E_FULL, "acc_g": ACC_FULL}),
+    ("J x E", {"J": J_FULL, "E": [1e2, 1e5, 1e9]}),
+    ("start x E", {"start": ["inverted", "compressed", "outside_grid"], "E": [1e2, 1e4, 1e6, 1e9]}),
+    ("start x dt", {"start": ["inverted", "compressed"], "dt": [1e-4, 1e-2, 1 / 30]}),
+    ("extreme corner", {"E": [1e2, 1e9], "nu": [0.49], "acc_g": [100.0], "dt": [1e-4, 1 / 30]}),
+]
+QUICK_BLOCKS = [
+    ("E x dt", {"E": [1e2, 1e5, 1e9], "dt": [1e-3, 1 / 30]}),
+    ("nu / acceleration", {"nu": [0.0, 0.49], "acc_g": [100.0]}),
+    ("J", {"J": [1, 32]}),
+    ("start", {"start": ["inverted", "outside_grid"]}),
+]
+
+
+@dataclass
+class Run:
+    solver: str
+    E: float
+    nu: float
+    dt: float
+    acc_g: float
+    J: int
+    start: str
+    status: str = ""
+    reason: str = ""
+    max_disp_m: float | None = None
+    bound_m: float | None = None
+    max_stretch: float | None = None
+    wall_s: float = 0.0
+    stats: dict = field(default_factory=dict)
+    blocks: list = field(default_factory=list)
+
+    def key(self):
+        return (self.solver, self.E, self.nu, self.dt, self.acc_g, self.J if self.solver == "reduced" else 0, self.start)
+
+
+# ---------------------------------------------------------------------------- body
+def body():
+    """(points (N,3) m, per-point volume m^3, spacing h m, fixed mask (N,) = the x-min face)."""
+    from gdgen.sim.synthetic import lattice_box
+
+    X, vol = lattice_box([SIZE] * 3, N_AXIS, centre=(0.0, 0.0, 0.5))
+    h = SIZE / N_AXIS
+    fixed = X[:, 0] < X[:, 0].min() + 0.5 * h
+    return X, vol, h, fixed
+
+
+def start_state(start: str, X: np.ndarray):
+    """(x0 (N,3), F0 (3,3) or None, use_fixed) of a start state (see module docstring)."""
+    c = X.mean(0)
+    if start == "rest":
+        return X.copy(), None, True
+    if start == "inverted":
+        x0 = X.copy()
+        x0[:, 2] = 2 * c[2] - x0[:, 2]
+        return x0, np.diag([1.0, 1.0, -1.0]), False
+    if start == "compressed":
+        return c + 0.3 * (X - c), 0.3 * np.eye(3), False
+    if start == "outside_grid":
+        return X.copy(), None, False  # the offset is applied by the MPM runner (needs its grid)
+    raise ValueError(f"unknown start '{start}'")
+
+
+def classify(run: Run, x: np.ndarray, x0: np.ndarray, t_total: float, F: np.ndarray | None = None) -> None:
+    """Set run.status from a returned trajectory x (T,N,3) (and deformation gradients F)."""
+    diag = math.sqrt(3) * SIZE
+    a = run.acc_g * G0
+    run.bound_m = 0.5 * a * t_total**2 + DISP_BODIES * diag
+    if not np.isfinite(x).all() or (F is not None and not np.isfinite(F).all()):
+        run.status, run.reason = "SILENT_NAN", "non-finite output returned without Diverged"
+        return
+    run.max_disp_m = float(np.abs(x - x0[None]).max())
+    if F is not None:
+        sv = np.linalg.svd(F.reshape(-1, 3, 3), compute_uv=False)
+        run.max_stretch = float(sv.max())
+    if run.max_disp_m > run.bound_m:
+        run.status, run.reason = "UNBOUNDED", f"displacement {run.max_disp_m:.3g} m > bound {run.bound_m:.3g} m"
+    elif run.max_stretch is not None and run.max_stretch > F_BOUND:
+        run.status, run.reason = "UNBOUNDED", f"stretch {run.max_stretch:.3g} > {F_BOUND:g}"
+    else:
+        run.status = "ok"
+
+
+# ---------------------------------------------------------------------------- solvers
+def run_reduced(run: Run, n_frames: int) -> None:
+    from gdgen.sim.reduced_solver import ReducedSolver, SolverConfig
+    from gdgen.sim.synthetic import smooth_model
+
+    X, vol, h, fixed = body()
+    model = smooth_model(X, vol, n_handles=run.J, seed=0, E=(run.E, 0, 0, 0), density=DENSITY, nu=run.nu)
+    x0, F0, use_fixed = start_state(run.start, X)
+    solver = ReducedSolver(model, run.dt, fixed=fixed if use_fixed else None, floor=None,
+                           config=SolverConfig(n_cubature=N_AXIS**3))
+    Z0 = None
+    if run.start != "rest":
+        Z0 = solver.project_points(x0)
+        x0 = solver.positions(Z0)
+    Zs, _ = solver.rollout(n_frames, np.array([0.0, 0.0, -run.acc_g * G0]), Z0=Z0)
+    x = solver.frames_to_points(Zs)
+    F = np.stack([solver.deformation_gradients(Z) for Z in Zs])
+    run.stats = dict(solver.newton_summary(), det_F0_min=float(np.linalg.det(F[0]).min()))
+    classify(run, x, x0, (n_frames - 1) * run.dt, F)
+    conv = run.stats.get("converged_fraction", 1.0)
+    if run.status == "ok" and conv < 1.0:
+        run.reason = f"Newton converged in {conv:.0%} of steps (cap {solver.cfg.max_iter} iterations)"
+
+
+def run_mpm(run: Run, n_frames: int) -> None:
+    from baselines.mpm.config import MPMConfig
+    from baselines.mpm.mls_mpm import MPMControl, MPMSolver, build_model, run_frames
+
+    X, vol, h, fixed = body()
+    x0, F0, use_fixed = start_state(run.start, X)
+    cfg = MPMConfig(n_grid=24, max_substeps=64)
+    model = build_model(X, DENSITY * np.full(len(X), vol), np.full(len(X), vol),
+                        fixed if use_fixed else np.zeros(len(X), bool), cfg)
+    if run.start == "outside_grid":
+        lo, hi = model.interior()
+        x0 = X + 10.0 * (hi - lo)[None] * np.array([1.0, 0.0, 0.0])
+    solver = MPMSolver(model, n_slots=2)
+    times = np.arange(n_frames) * run.dt
+    state0 = {"x": x0}
+    if F0 is not None:
+        state0["F"] = np.tile(F0, (len(X), 1, 1))
+    control = MPMControl(np.array([0.0, 0.0, -run.acc_g * G0]))
+    x, F, st = run_frames(solver, state0, times, 0.0, control, run.E, run.nu, cfg, record_F=True)
+    run.stats = {"substeps": st["substeps"], "max_substeps_per_frame": st["max_per_frame"],
+                 "cfl_substeps_per_frame": model.substeps(run.E, run.nu, 0.0, run.dt, cfg),
+                 "max_stable_E_Pa": model.max_stable_E(run.nu, 0.0, run.dt, cfg)}
+    if run.start == "outside_grid" and np.isfinite(x).all():
+        lo, hi = model.interior()
+        moved = float(np.abs(x[-1] - x0).max())
+        if moved > run.acc_g * G0 * ((n_frames - 1) * run.dt) ** 2 + DISP_BODIES * math.sqrt(3) * SIZE:
+            run.status = "SILENT_CLAMP"
+            run.reason = f"particles starting outside the grid were moved {moved:.3g} m into it, no error"
+            run.max_disp_m = moved
+            return
+    classify(run, x, x0, (n_frames - 1) * run.dt, F)
+
+
+def run_spring(run: Run, n_frames: int) -> None:
+    from baselines.spring_mass.binding import make_springs
+    from baselines.spring_mass.solver import SpringMassSolver, SpringSystem
+
+    X, vol, h, fixed = body()
+    x0, F0, use_fixed = start_state(run.start, X)
+    m = np.full(len(X), DENSITY * vol)
+    springs, L0 = make_springs(X, 10, 1.8 * h)
+    system = SpringSystem(X, m, fixed if use_fixed else np.zeros(len(X), bool), springs, L0)
+    k = run.E * h  # N/m: a lattice spring of length h carrying stress E over area h^2 at strain 1
+    c = 2 * 0.05 * math.sqrt(k * m[0])  # damping ratio 0.05
+    theta_k = np.full(len(X), math.log(k))
+    theta_c = np.full(len(X), math.log(c))
+    solver = SpringMassSolver(system, None, cfl=0.5, min_substeps=2, max_substeps=64, max_halvings=4)
+    g = np.array([0.0, 0.0, -run.acc_g * G0])
+    x, v = solver.simulate_safe(theta_k, theta_c, x0, np.zeros_like(x0), g, np.zeros_like(x0), n_frames, run.dt,
+                                math.sqrt(3) * SIZE)
+    run.stats = {"substeps_per_frame": solver.last_substeps,
+                 "stable_substeps_per_frame": int(math.ceil(run.dt * sum(system.max_rates(theta_k, theta_c))
+                                                            / (2 * 0.5)))}
+    classify(run, x, x0, (n_frames - 1) * run.dt)
+
+
+RUNNERS = {"reduced": run_reduced, "mpm": run_mpm, "spring_mass": run_spring}
+
+
+def applicable(solver: str, p: dict) -> bool:
+    if solver != "reduced" and p["J"] != NOMINAL["J"]:
+        return False  # J is the reduced solver's axis
+    if solver == "spring_mass" and p["nu"] != NOMINAL["nu"]:
+        return False  # a spring network has no Poisson ratio
+    if solver != "mpm" and p["start"] == "outside_grid":
+        return False  # only MPM has a grid
+    return True
+
+
+def plan(blocks, solvers) -> list[Run]:
+    runs: dict = {}
+    for name, axes in blocks:
+        keys = list(axes)
+        for combo in itertools.product(*(axes[k] for k in keys)):
+            p = dict(NOMINAL, **dict(zip(keys, combo)))
+            for s in solvers:
+                if not applicable(s, p):
+                    continue
+                r = Run(s, float(p["E"]), float(p["nu"]), float(p["dt"]), float(p["acc_g"]), int(p["J"]), p["start"])
+                r = runs.setdefault(r.key(), r)
+                if name not in r.blocks:
+                    r.blocks.append(name)
+    return list(runs.values())
+
+
+def execute(run: Run, n_frames: int) -> Run:
+    """Run one configuration and classify it (never raises)."""
+    from gdgen.methods import Diverged
+
+    t0 = time.perf_counter()
+    try:
+        RUNNERS[run.solver](run, n_frames)
+    except Diverged as e:
+        run.status, run.reason = "diverged", str(e)[:200]
+    except ValueError as e:
+        run.status, run.reason = "rejected", str(e)[:200]
+    except Exception as e:  # a crash is a bug: keep the message and where it came from
+        tb = traceback.extract_tb(e.__traceback__)[-1]
+        run.status = "CRASH"
+        run.reason = f"{type(e).__name__}: {str(e)[:160]} ({os.path.basename(tb.filename)}:{tb.lineno})"
+    run.wall_s = time.perf_counter() - t0
+    return run
+
+
+# ---------------------------------------------------------------------------- report
+_SYMBOL = {"ok": "ok", "diverged": "D", "rejected": "R", "SILENT_NAN": "NaN!", "UNBOUNDED": "UNB!",
+           "SILENT_CLAMP": "CLAMP!", "CRASH": "CRASH!"}
+
+
+def _fmt(v) -> str:
+    if isinstance(v, str):
+        return v
+    if isinstance(v, float) and abs(v - 1 / 30) < 1e-12:
+        return "1/30"
+    return f"{v:g}"
+
+
+def markdown(runs: list[Run], blocks, n_frames: int, total_s: float) -> str:
+    lines = ["# Solver stress sweep", "",
+             f"{len(runs)} runs of {n_frames} frames, {total_s:.0f} s. Body: {SIZE} m cube, {N_AXIS}^3 lattice points, "
+             f"{DENSITY:g} kg/m^3; acceleration along -z. Symbols: ok = finite and bounded; D = Diverged raised "
+             "(detected); R = rejected up front (ValueError); NaN! / UNB! / CLAMP! / CRASH! = silent failure (bug).",
+             f"Nominal values: E {NOMINAL['E']:g} Pa, nu {NOMINAL['nu']}, dt 1/30 s, a 1 g, J {NOMINAL['J']}, "
+             "start rest (cantilever).", ""]
+    by_key = {}
+    for r in runs:
+        for b in r.blocks:
+            by_key.setdefault(b, []).append(r)
+    for name, axes in blocks:
+        rs = by_key.get(name, [])
+        if not rs:
+            continue
+        keys = list(axes)
+        lines += [f"## {name}", ""]
+        for s in SOLVERS:
+            srs = [r for r in rs if r.solver == s]
+            if not srs:
+                continue
+            lines.append(f"**{s}**")
+            lines.append("")
+            if len(keys) == 2:
+                rk, ck = keys[1], keys[0]  # rows: second axis, columns: first (E usually first)
+                cols = [v for v in axes[ck] if any(getattr(r, ck) == v for r in srs)]
+                rows = [v for v in axes[rk] if any(getattr(r, rk) == v for r in srs)]
+                lines.append(f"| {rk} \\ {ck} | " + " | ".join(_fmt(c) for c in cols) + " |")
+                lines.append("|---|" + "---|" * len(cols))
+                for rv in rows:
+                    cells = []
+                    for cv in cols:
+                        m = [r for r in srs if getattr(r, rk) == rv and getattr(r, ck) == cv]
+                        cells.append(_SYMBOL.get(m[0].status, m[0].status) if m else "")
+                    lines.append(f"| {_fmt(rv)} | " + " | ".join(cells) + " |")
+            else:
+                lines.append("| " + " | ".join(keys) + " | status | note |")
+                lines.append("|" + "---|" * (len(keys) + 2))
+                for r in srs:
+                    lines.append("| " + " | ".join(_fmt(getattr(r, k)) for k in keys) +
+                                 f" | {_SYMBOL.get(r.status, r.status)} | {r.reason[:90]} |")
+            lines.append("")
+    bugs = [r for r in runs if r.status in BUG_STATUSES]
+    lines += ["## Silent failures (bugs)", ""]
+    if not bugs:
+        lines.append("None: every run was finite and bounded or raised a clear error.")
+    for r in bugs:
+        lines.append(f"- {r.solver} E={r.E:g} nu={r.nu} dt={_fmt(r.dt)} a={r.acc_g:g} g J={r.J} start={r.start}: "
+                     f"**{r.status}** {r.reason}")
+    det = [r for r in runs if r.status in DETECTED_STATUSES]
+    lines += ["", "## Detected divergences / rejections", ""]
+    for s in SOLVERS:
+        d = [r for r in det if r.solver == s]
+        if d:
+            reasons = sorted({r.reason.split("(")[0][:80] for r in d})
+            lines.append(f"- {s}: {len(d)} runs; " + "; ".join(reasons[:4]))
+    counts = {s: {st: sum(1 for r in runs if r.solver == s and r.status == st)
+                  for st in OK_STATUSES + DETECTED_STATUSES + BUG_STATUSES} for s in SOLVERS}
+    lines += ["", "## Counts", "", "| solver | " + " | ".join(OK_STATUSES + DETECTED_STATUSES + BUG_STATUSES) + " |",
+              "|---|" + "---|" * (len(OK_STATUSES + DETECTED_STATUSES + BUG_STATUSES))]
+    for s, c in counts.items():
+        if sum(c.values()):
+            lines.append(f"| {s} | " + " | ".join(str(v) for v in c.values()) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _write_atomic(path: str, text: str) -> None:
+    from scenes.observation import atomic_path
+
+    tmp, commit = atomic_path(path)
+    with open(tmp, "w") as f:
+        f.write(text)
+    commit()
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help="small subset (< 60 s)")
+    p.add_argument("--solvers", default=",".join(SOLVERS), help=f"comma-separated subset of {','.join(SOLVERS)}")
+    p.add_argument("--frames", type=int, default=None, help="frames per run (default 12, quick 8)")
+    p.add_argument("--out", default="runs/stress", help="output directory (default runs/stress)")
+    p.add_argument("--arch", default="cpu", help="Taichi arch (default cpu)")
+    args = p.parse_args(argv)
+    solvers = [s.strip() for s in args.solvers.split(",") if s.strip()]
+    bad = [s for s in solvers if s not in SOLVERS]
+    if bad:
+        print(f"error: --solvers: unknown solver(s) {bad}; choose from {', '.join(SOLVERS)}", file=sys.stderr)
+        return 2
+    n_frames = args.frames or (8 if args.quick else 12)
+    if n_frames < 2:
+        print("error: --frames: expected at least 2 frames", file=sys.stderr)
+        return 2
+    from tqdm import tqdm
+
+    from gdgen.ti_runtime import ensure_init
+
+    ensure_init(args.arch)
+    blocks = QUICK_BLOCKS if args.quick else FULL_BLOCKS
+    runs = plan(blocks, solvers)
+    t0 = time.perf_counter()
+    bar = tqdm(runs, desc="stress", unit="run", disable=not sys.stderr.isatty())
+    for r in bar:
+        bar.set_postfix_str(f"{r.solver} E={r.E:g} dt={_fmt(r.dt)}")
+        execute(r, n_frames)
+    total = time.perf_counter() - t0
+    md = markdown(runs, blocks, n_frames, total)
+    os.makedirs(args.out, exist_ok=True)
+    data = {"frames": n_frames, "quick": args.quick, "total_s": total, "nominal": NOMINAL,
+            "body": {"size_m": SIZE, "n_per_axis": N_AXIS, "density": DENSITY},
+            "bounds": {"F_max_singular_value": F_BOUND, "displacement": "0.5 a t^2 + 5 body diagonals"},
+            "runs": [asdict(r) for r in runs]}
+    _write_atomic(os.path.join(args.out, "stress.json"), json.dumps(data, indent=1, default=float))
+    _write_atomic(os.path.join(args.out, "stress.md"), md)
+    print(md)
+    print(f"wrote {args.out}/stress.md and stress.json")
+    n_bugs = sum(r.status in BUG_STATUSES for r in runs)
+    return 1 if n_bugs else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
