@@ -68,7 +68,8 @@ def cmd_validate(args) -> int:
 def register(subparsers) -> None:
     p = subparsers.add_parser("validate", help="load observation/geometry files and print a summary",
                               description=__doc__.split("\n\n")[0])
-    p.add_argument("files", nargs="+", metavar="FILE", help=".h5/.hdf5 observation or geometry file")
+    p.add_argument("files", nargs="+", metavar="FILE",
+                   help=".h5/.hdf5 observation file, geometry file (.ply .npz .npy .xyz .obj .stl .glb) or built-in scene name")
     p.add_argument("--n-samples", type=int, default=1500, help="sample points for meshes (default 1500)")
     p.add_argument("--min-opacity", type=float, default=None, help="drop 3DGS splats below this opacity")
     p.set_defaults(func=cmd_validate)

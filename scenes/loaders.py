@@ -303,11 +303,24 @@ def load_geometry(path: str | os.PathLike, *, n_samples: int = 1500, seed: int =
 
 
 def load_scene_file(path: str | os.PathLike, **kwargs) -> Scene:
-    """An observation ``.h5/.hdf5`` (:func:`scenes.observation.read_observation`) or a
-    geometry file (:func:`load_geometry`, ``kwargs`` passed on)."""
-    path = str(path)
-    if Path(path).suffix.lower() in OBS_EXTS:
-        from scenes.observation import read_observation
-
-        return read_observation(path)
-    return load_geometry(path, **kwargs)
+    """Any scene source: an observation ``.h5/.hdf5`` (read and validated; a GS scene's
+    splats are attached from the 3DGS PLY its ``gs_ply`` attribute names), a built-in scene
+    name from :mod:`scenes.registry` (generated on first use, then cached), or a geometry
+    file (:func:`load_geometry`, ``kwargs`` passed on)."""
+    key = str(path)
+    if Path(key).suffix.lower() in OBS_EXTS:
+        try:
+            from scenes.registry import load_scene
+        except ImportError:  # registry not available: plain reader
+            from scenes.observation import read_observation as load_scene
+        return load_scene(key)
+    if not os.path.exists(key) and not Path(key).suffix:
+        try:
+            from scenes.registry import SCENES, load_scene
+        except ImportError:
+            SCENES = {}
+        if key in SCENES:
+            return load_scene(key)
+        raise SceneError(key, "<file>", "an existing file or a built-in scene name"
+                         + (f" ({', '.join(SCENES)})" if SCENES else ""), "neither")
+    return load_geometry(key, **kwargs)

@@ -263,3 +263,13 @@ def test_validate_cli_subprocess(tmp_path):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2
     assert r.stderr.startswith("error: ") and "missing.h5" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_load_scene_file_names(monkeypatch):
+    import scenes.registry as reg
+
+    with pytest.raises(SceneError, match="built-in scene name"):
+        load_scene_file("no_such_scene")
+    seen = []
+    monkeypatch.setattr(reg, "load_scene", lambda key: seen.append(key) or "scene")
+    assert load_scene_file("duck") == "scene" and seen == ["duck"]
