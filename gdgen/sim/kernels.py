@@ -9,7 +9,9 @@ stationary* at F = I: dW/dF = mu I there, so an unloaded body would contract unt
 lam (J - 1) = -mu (J ~ 0.3 for nu = 0.3). The simulator therefore uses s = 1 by default
 (the "stable Neo-Hookean" linear correction of Smith et al. 2018 / Simplicits): it vanishes
 for every rigid motion (J = 1), so rigid motions still cost zero energy, and makes F = I
-an equilibrium. ``stable=0`` gives exactly the training energy of the paper.
+an equilibrium. ``stable=0`` gives exactly the training energy of the paper. With s = 1 the
+energy linearises to Lame parameters (lam - mu, mu), so the solver passes lam + mu (Smith et
+al.'s reparametrisation): small strains then follow linear elasticity with the given (E, nu).
 
 Derivatives (index order F_ab, vec index 3a + b):
 

@@ -37,6 +37,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from threadpoolctl import threadpool_limits
+
 from gdgen.methods import Diverged
 from gdgen.reduced_model import ReducedModel
 from gdgen.sim.kernels import eval_points, hessian_left, lame
@@ -153,6 +155,10 @@ class ReducedSolver:
         self.stiffness_scale = float(s)
         E = self.E * self.stiffness_scale
         self.mu, self.lam, self.alpha = lame(E[:, 0], E[:, 1:4], self.model.nu)
+        if self.cfg.stable:
+            # stable Neo-Hookean linearises to Lame (lam - mu, mu): shift so that small strains
+            # follow linear elasticity with the given (E, nu) (Smith et al. 2018, sec. 3.4)
+            self.lam = self.lam + self.mu
 
     # ------------------------------------------------------------------ energy pieces
     def positions(self, Z: np.ndarray) -> np.ndarray:
@@ -299,6 +305,11 @@ class ReducedSolver:
 
     def step(self, Zn: np.ndarray, Vn: np.ndarray, Fext: np.ndarray, record_energy: bool = False):
         """One backward-Euler step; returns (Z_{n+1}, V_{n+1}). Raises Diverged."""
+        # the dense systems are small: threaded BLAS only adds spin contention with Taichi
+        with threadpool_limits(1, user_api="blas"):
+            return self._step(Zn, Vn, Fext, record_energy)
+
+    def _step(self, Zn, Vn, Fext, record_energy=False):
         cfg = self.cfg
         ctx = self.make_context(Zn, Vn, Fext)
         B = self.basis
@@ -385,11 +396,12 @@ class ReducedSolver:
             from tqdm import tqdm
 
             it = tqdm(it, desc="simulate", unit="frame")
-        for _ in it:
-            for _ in range(max(1, int(self.cfg.substeps))):
-                Z, V = self.step(Z, V, Fext)
-            Zs.append(Z.copy())
-            Vs.append(V.copy())
+        with threadpool_limits(1, user_api="blas"):
+            for _ in it:
+                for _ in range(max(1, int(self.cfg.substeps))):
+                    Z, V = self._step(Z, V, Fext)
+                Zs.append(Z.copy())
+                Vs.append(V.copy())
         return np.array(Zs), np.array(Vs)
 
     def frames_to_points(self, Zs: np.ndarray, points=None, w=None) -> np.ndarray:

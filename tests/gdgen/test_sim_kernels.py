@@ -1,0 +1,102 @@
+"""Taichi per-point kernels: energy vs NumPy/Torch references, stress/Hessian vs finite
+differences, PSD projection, rigid-motion invariance."""
+import numpy as np
+import pytest
+
+from gdgen.sim.kernels import energy_density_numpy, eval_points
+
+pytestmark = pytest.mark.filterwarnings("ignore::SyntaxWarning")
+
+
+def _random_inputs(n=40, seed=0, scale=0.3):
+    rng = np.random.default_rng(seed)
+    F = np.eye(3) + scale * rng.standard_normal((n, 3, 3))
+    mu = rng.uniform(1e3, 1e5, n)
+    lam = rng.uniform(1e3, 1e5, n)
+    alpha = rng.uniform(0, 1e5, (n, 3))
+    axes, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    return F, mu, lam, alpha, axes
+
+
+def _rot(rng):
+    q, r = np.linalg.qr(rng.standard_normal((3, 3)))
+    q = q * np.sign(np.diag(r))
+    return q * np.linalg.det(q)
+
+
+@pytest.mark.parametrize("stable", [True, False])
+def test_energy_matches_numpy_reference(stable):
+    F, mu, lam, alpha, axes = _random_inputs()
+    psi, _, _ = eval_points(F, mu, lam, alpha, axes, stable, 0)
+    ref = energy_density_numpy(F, mu, lam, alpha, axes, stable)
+    # both are the same closed form in f64: agreement to round-off
+    np.testing.assert_allclose(psi, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+
+
+def test_energy_matches_torch_training_energy():
+    torch = pytest.importorskip("torch")
+    energy = pytest.importorskip("gdgen.fit.energy")
+    rng = np.random.default_rng(3)
+    n, nu = 50, 0.3
+    F = np.eye(3) + 0.3 * rng.standard_normal((n, 3, 3))
+    E = rng.uniform(1e3, 1e6, (n, 4))
+    axes = np.eye(3)
+    from gdgen.sim.kernels import lame
+
+    mu, lam, alpha = lame(E[:, 0], E[:, 1:], nu)
+    # stable=False is exactly the paper's W_total used in training
+    psi, P, _ = eval_points(F, mu, lam, alpha, axes, False, 0)
+    Ft = torch.tensor(F, dtype=torch.float64)
+    W = energy.energy_density(Ft, torch.tensor(E), nu, torch.tensor(axes)).numpy()
+    np.testing.assert_allclose(psi, W, rtol=1e-10, atol=1e-10 * np.abs(W).max())
+    if hasattr(energy, "piola"):
+        Pt = energy.piola(Ft, torch.tensor(E), nu, torch.tensor(axes)).numpy()
+        np.testing.assert_allclose(P, Pt, rtol=1e-9, atol=1e-9 * np.abs(Pt).max())
+
+
+@pytest.mark.parametrize("stable", [True, False])
+@pytest.mark.parametrize("aniso", [False, True])
+def test_stress_and_hessian_match_finite_differences(stable, aniso):
+    F, mu, lam, alpha, axes = _random_inputs(n=20, seed=1)
+    if not aniso:
+        alpha = np.zeros_like(alpha)
+    psi, P, H = eval_points(F, mu, lam, alpha, axes, stable, 1)
+    h = 1e-6
+    Pfd = np.zeros_like(P)
+    Hfd = np.zeros_like(H)
+    for a in range(3):
+        for b in range(3):
+            d = np.zeros((3, 3))
+            d[a, b] = h
+            ep, Pp, _ = eval_points(F + d, mu, lam, alpha, axes, stable, 0)
+            em, Pm, _ = eval_points(F - d, mu, lam, alpha, axes, stable, 0)
+            Pfd[:, a, b] = (ep - em) / (2 * h)
+            Hfd[:, :, 3 * a + b] = ((Pp - Pm) / (2 * h)).reshape(-1, 9)
+    # central differences: truncation O(h^2 |W'''|) plus round-off O(eps |W| / h) ~ 1e-8 relative
+    np.testing.assert_allclose(P, Pfd, rtol=1e-6, atol=1e-6 * np.abs(P).max())
+    np.testing.assert_allclose(H, Hfd, rtol=1e-6, atol=1e-6 * np.abs(H).max())
+    np.testing.assert_allclose(H, np.transpose(H, (0, 2, 1)), atol=1e-12 * np.abs(H).max())
+
+
+def test_projected_hessian_is_psd():
+    F, mu, lam, alpha, axes = _random_inputs(n=200, seed=2, scale=0.6)
+    _, _, H = eval_points(F, mu, lam, alpha, axes, True, 1)
+    assert np.linalg.eigvalsh(H).min() < 0  # the exact Hessian is indefinite somewhere
+    _, _, H2 = eval_points(F, mu, lam, alpha, axes, True, 2)
+    ev = np.linalg.eigvalsh(H2)
+    assert ev.min() >= -1e-9 * np.abs(ev).max()
+
+
+def test_rigid_rotation_costs_no_energy_and_rest_is_stress_free():
+    rng = np.random.default_rng(4)
+    n = 30
+    R = np.stack([_rot(rng) for _ in range(n)])
+    _, mu, lam, alpha, axes = _random_inputs(n=n, seed=5)
+    for stable in (True, False):
+        psi, _, _ = eval_points(R, mu, lam, alpha, axes, stable, 0)
+        assert np.abs(psi).max() < 1e-9 * mu.max()
+    # stable form: F = I is an equilibrium (P = 0); the paper's form has P = mu I there
+    _, P, _ = eval_points(np.tile(np.eye(3), (n, 1, 1)), mu, lam, alpha, axes, True, 0)
+    assert np.abs(P).max() < 1e-9 * mu.max()
+    _, P0, _ = eval_points(np.tile(np.eye(3), (n, 1, 1)), mu, lam, alpha, axes, False, 0)
+    np.testing.assert_allclose(P0, mu[:, None, None] * np.eye(3)[None], rtol=1e-12, atol=1e-12 * mu.max())

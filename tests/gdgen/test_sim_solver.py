@@ -1,0 +1,172 @@
+"""Reduced backward-Euler Newton solver: derivatives, closed forms, invariances, robustness."""
+import numpy as np
+import pytest
+
+from gdgen.methods import Diverged
+from gdgen.reduced_model import ReducedModel
+from gdgen.sim.reduced_solver import ReducedSolver, SolverConfig, handle_index, handle_unindex
+from gdgen.sim.synthetic import lattice_box, smooth_model, two_cube_model
+from scenes.scene import Floor
+
+pytestmark = pytest.mark.filterwarnings("ignore::SyntaxWarning")
+
+G = np.array([0.0, 0.0, -9.81])
+
+
+def _bar(E=(1e5, 0, 0, 0), J=4, n=(8, 3, 3), seed=0):
+    X, v = lattice_box([0.2, 0.05, 0.05], list(n))
+    return smooth_model(X, v, J, seed=seed, E=E)
+
+
+@pytest.mark.parametrize("aniso", [False, True])
+def test_step_energy_gradient_and_hessian_match_finite_differences(aniso):
+    model = _bar(E=(2e4, 1e4, 3e4, 5e4) if aniso else (2e4, 0, 0, 0))
+    X = model.rest_points
+    fixed = X[:, 0] < X[:, 0].min() + 1e-9
+    cfg = SolverConfig(project=0, damping=0.01)
+    s = ReducedSolver(model, 1 / 30, fixed=fixed, floor=Floor(z=X[:, 2].min() + 0.01, friction=0.0), config=cfg)
+    rng = np.random.default_rng(1)
+    Zn = 0.02 * rng.standard_normal((3, s.K))
+    ctx = s.make_context(Zn, 0.1 * rng.standard_normal((3, s.K)), s.external_load(G, 0.1 * rng.standard_normal(X.shape)))
+    Z = Zn + 0.05 * rng.standard_normal((3, s.K))
+    e, g, H = s.step_energy(Z, ctx)
+    h = 1e-6
+    gfd = np.zeros(g.size)
+    Hfd = np.zeros_like(H)
+    for k in range(g.size):
+        d = np.zeros(g.size)
+        d[k] = h
+        ep, gp, _ = s.step_energy(Z + d.reshape(Z.shape), ctx, order=1)
+        em, gm, _ = s.step_energy(Z - d.reshape(Z.shape), ctx, order=1)
+        gfd[k] = (ep - em) / (2 * h)
+        Hfd[:, k] = (gp - gm).ravel() / (2 * h)
+    # central differences, O(h^2) truncation; the floor penalty is C1 only (kink at contact),
+    # no point sits within h of it for this draw
+    np.testing.assert_allclose(g.ravel(), gfd, rtol=1e-5, atol=1e-6 * np.abs(g).max())
+    np.testing.assert_allclose(H, Hfd, rtol=1e-5, atol=1e-6 * np.abs(H).max())
+
+
+def test_handle_layout_matches_reduced_model_positions_and_F():
+    model = _bar()
+    rng = np.random.default_rng(2)
+    z = 0.05 * rng.standard_normal((model.n_handles, 3, 4))
+    s = ReducedSolver(model, 1 / 30, config=SolverConfig(n_cubature=10**6))
+    Z = handle_index(z)
+    np.testing.assert_allclose(handle_unindex(Z), z)
+    np.testing.assert_allclose(s.positions(Z), model.positions(z), atol=1e-14)
+    np.testing.assert_allclose(s.deformation_gradients(Z), model.deformation_gradient(z)[s.cub], atol=1e-13)
+
+
+def test_free_fall_single_constant_handle_matches_backward_euler_closed_form():
+    X, v = lattice_box([0.1, 0.1, 0.1], 4)
+    n = len(X)
+    model = ReducedModel(X, np.ones((n, 1)), np.zeros((n, 1, 3)), np.full(n, v), np.full(n, 1000 * v), np.zeros((n, 4)))
+    dt, T = 1 / 30, 31
+    v0 = np.array([0.3, -0.2, 1.0])
+    s = ReducedSolver(model, dt)
+    V0 = np.zeros((3, s.K))
+    V0[:, 3] = v0  # b_0 velocity = rigid translation velocity
+    Zs, _ = s.rollout(T, G, V0=V0)
+    x = s.frames_to_points(Zs)
+    t = np.arange(T) * dt
+    exact = X[None] + v0 * t[:, None, None] + 0.5 * G * t[:, None, None] ** 2
+    # backward Euler with constant acceleration: v_n = v0 + n h g, x_n = x0 + n h v0 + h^2 g n(n+1)/2
+    # so x_n - x(t_n) = g h t_n / 2 exactly: the error bound |g| h t / 2 is attained, O(h).
+    err = x - exact
+    np.testing.assert_allclose(err, np.broadcast_to(0.5 * G * dt * t[:, None, None], err.shape), atol=1e-9)
+    assert np.abs(err).max() <= 0.5 * np.linalg.norm(G) * dt * t[-1] * (1 + 1e-9)
+
+
+def test_unloaded_body_at_rest_stays_at_rest():
+    model = _bar(E=(1e5, 2e4, 2e4, 2e4))
+    s = ReducedSolver(model, 1 / 30, config=SolverConfig(damping=0.01))
+    Zs, _ = s.rollout(10, np.zeros(3))
+    # rest is an exact equilibrium of the stable energy: nothing moves beyond round-off
+    assert np.abs(s.frames_to_points(Zs) - model.rest_points).max() < 1e-12
+
+
+def test_rigid_rotation_of_reduced_body_costs_no_elastic_energy():
+    model = _bar(E=(1e5, 3e4, 3e4, 3e4))
+    s = ReducedSolver(model, 1 / 30)
+    rng = np.random.default_rng(3)
+    q, r = np.linalg.qr(rng.standard_normal((3, 3)))
+    R = q * np.sign(np.diag(r))
+    R = R * np.linalg.det(R)
+    z = np.zeros((model.n_handles, 3, 4))
+    z[0, :, :3] = R - np.eye(3)
+    z[0, :, 3] = rng.standard_normal(3)
+    e, g, _ = s.elastic(handle_index(z), order=1)
+    e_ref, _, _ = s.elastic(handle_index(0.01 * rng.standard_normal(z.shape)), order=0)
+    assert abs(e) < 1e-12 * e_ref
+    # and the rigid configuration is an equilibrium of the elastic term
+    assert np.abs(g).max() < 1e-9 * 1e5 * model.volume.sum()
+
+
+def test_newton_decreases_energy_every_accepted_iteration():
+    model = _bar(E=(3e4, 1e4, 1e4, 6e4))
+    X = model.rest_points
+    s = ReducedSolver(model, 1 / 30, fixed=X[:, 0] < X[:, 0].min() + 1e-9, config=SolverConfig(damping=0.005))
+    Fext = s.external_load(G)
+    Z = np.zeros((3, s.K))
+    V = np.zeros_like(Z)
+    for _ in range(6):
+        Z, V = s.step(Z, V, Fext, record_energy=True)
+    for tr in s.energy_trace:
+        assert np.all(np.diff(tr) <= 1e-12 * np.abs(tr).max())
+    assert all(st.converged for st in s.stats)
+
+
+@pytest.mark.parametrize("E", [1e2, 1e5, 1e9])
+def test_no_nan_across_stiffness_range_at_dt_one_thirtieth(E):
+    model = _bar(E=(E, 0.5 * E, 0.5 * E, 0.5 * E))
+    X = model.rest_points
+    s = ReducedSolver(model, 1 / 30, fixed=X[:, 0] < X[:, 0].min() + 1e-9, config=SolverConfig(max_iter=20))
+    try:
+        Zs, _ = s.rollout(6, G)
+    except Diverged:  # allowed: reported, never silent
+        return
+    x = s.frames_to_points(Zs)
+    assert np.isfinite(x).all()
+    # the fixed end stays put; the free end sags at most as far as free fall would take it
+    assert np.abs(x[:, s.fixed] - X[s.fixed]).max() < 1e-3 * s.scale_len
+    assert (X[:, 2] - x[-1, :, 2]).max() <= 0.5 * 9.81 * (5 / 30) ** 2 + 9.81 * (1 / 30) * (5 / 30)
+
+
+def test_divergence_is_raised_not_returned():
+    model = _bar()
+    s = ReducedSolver(model, 1 / 30)
+    with pytest.raises(Diverged):
+        s.rollout(3, np.array([0.0, 0.0, np.nan]))
+
+
+def test_floor_stops_a_falling_body():
+    X, v = lattice_box([0.1, 0.1, 0.1], 3, centre=(0, 0, 0.1))
+    model = smooth_model(X, v, 2, E=(1e5, 0, 0, 0))
+    s = ReducedSolver(model, 1 / 60, floor=Floor(z=0.0, friction=0.5))
+    Zs, _ = s.rollout(40, G)
+    x = s.frames_to_points(Zs)
+    # static penetration of the penalty floor is g h^2 / c_floor per point (see solver docs)
+    pen = 9.81 * (1 / 60) ** 2 / s.cfg.c_floor
+    assert x[-1, :, 2].min() > -20 * pen - 1e-3
+    assert x[-1, :, 2].min() < 0.01  # it did reach the floor
+
+
+def test_two_cube_lateral_gravity_rotates_top_vertical_barely_moves():
+    """Appendix two-cube: top cube stiff along z (anisotropic), soft in x-y."""
+    model, fixed = two_cube_model(n_per_axis=6, E_iso=1e3, E_aniso=(1e3, 1e3, 1e9))
+    top = ~fixed
+    out = {}
+    for name, g in (("lateral", [9.81, 0, 0]), ("vertical", [0, 0, -9.81])):
+        s = ReducedSolver(model, 1 / 30, fixed=fixed, config=SolverConfig(damping=0.01))
+        Zs, _ = s.rollout(15, g)
+        x = s.frames_to_points(Zs)
+        A = np.eye(3) + handle_unindex(Zs[-1])[1, :, :3]
+        U, _, Vt = np.linalg.svd(A)
+        Rm = U @ Vt
+        out[name] = (np.linalg.norm(x[-1, top].mean(0) - model.rest_points[top].mean(0)),
+                     np.degrees(abs(np.arctan2(Rm[1, 0], Rm[0, 0]))))
+    d_lat, ang_lat = out["lateral"]
+    d_ver, ang_ver = out["vertical"]
+    assert ang_lat > 10.0          # the top cube turns about the vertical joint axis
+    assert d_ver < 0.05 * d_lat    # vertical gravity barely moves it
+    assert ang_ver < 1.0
