@@ -17,12 +17,22 @@ when the scene has a floor) stops penetration: an anchor whose predicted z falls
 with v_z < 0 gets v_z <- -e v_z (restitution e) and its tangential velocity reduced by a
 Coulomb impulse mu (1 + e) |v_z| (clamped at zero), then z is clamped to the plane.
 
-Differentiation: every substep's state (x, v, f) is kept in (S+1, A) ndarrays and the one
-substep kernel is differentiated by Taichi's reverse-mode autodiff (``kernel.grad``), called
-in reverse order, exactly what ``ti.ad.Tape`` does. The loss gradient w.r.t. the recorded
-frame positions is injected into ``x.grad`` at the frame substeps, so any loss computable
-in NumPy (L2, Chamfer) can drive it. Memory: 3 arrays x (S+1, A, 3) f64 plus their
-gradients, i.e. about 6 * 24 * S * A bytes (S = frames * substeps).
+Kernels. The kernels take per-spring k, c arrays (computed on the host once per rollout,
+so no exp() runs per substep). ``_run`` integrates a whole rollout in ONE launch with a
+serial outer loop (kernel launches cost 0.1-0.5 ms each on a loaded CPU, the physics of a
+substep with a few thousand springs costs tens of microseconds). ``_substep`` is one
+substep with three parallel loops, written to obey Taichi's autodiff rules.
+
+Differentiation: with ``store=True`` every substep's state (x, v, f) is kept in (S+1, A)
+ndarrays. The default backward is ``_adjoint``, a hand-written reverse pass of the fused
+forward (one launch, serial); ``fused=False`` instead runs ``_substep`` per substep and
+differentiates it with Taichi's reverse-mode autodiff (``_substep.grad`` in reverse order,
+what ``ti.ad.Tape`` does). The tests check the two against each other and against central
+finite differences. The loss gradient w.r.t. the recorded frame positions is injected at
+the frame substeps, so any loss computable in NumPy (L2, Chamfer) can drive it; the chain
+rule to the per-anchor log parameters, dL/dtheta_a = sum_{e ni a} k_e/2 dL/dk_e, is done
+on the host. Memory: x, v, f (S+1, A, 3) f64, i.e. about 72 S A bytes (S = frames *
+substeps per frame) for the fused path, twice that with Taichi autodiff (gradient arrays).
 
 Stability: symplectic Euler is stable for h * omega_max < 2. We bound omega_max^2 by the
 Gershgorin bound max_j 2 sum_{e ni j} k_e / m_j and add the dashpot rate

@@ -36,6 +36,7 @@ state at the end of its observed rollout. Fixed points are reported at their res
 """
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import asdict, dataclass, fields, replace
 
@@ -63,7 +64,6 @@ class SpringGausConfig:
     iters: int = 60  # Adam iterations
     lr: float = 0.05  # Adam step on log parameters
     fit_damping: bool = True
-    grad_clip: float = 1.0  # max gradient norm (log-parameter space, after normalisation)
     max_fit_seconds: float = 120.0  # wall-clock safety cap on the Adam loop (iters is the budget)
     cfl: float = 0.7  # substep h = cfl * 2 / (omega_max + gamma_max) (the bound is conservative)
     min_substeps: int = 2
@@ -71,7 +71,7 @@ class SpringGausConfig:
     max_halvings: int = 4  # divergence recovery: substep halvings before Diverged
     loss: str = "auto"  # "auto" (l2 if tracked else chamfer), "l2", "chamfer"
     lsq_damp: float = 1e-3  # Tikhonov weight of the future-state least-squares inverse
-    progress: bool = False
+    progress: bool = False  # force the tqdm bar even when stderr is not a TTY
 
 
 QUICK = dict(n_anchors=60, random_anchor_frac=0.1, k_springs=8, grid_points=4, iters=6, max_substeps=24,
@@ -260,7 +260,8 @@ class SpringGausMethod:
         t_adam = time.perf_counter()
         from tqdm import tqdm
 
-        bar = tqdm(range(cfg.iters), desc="spring_gaus fit", disable=not cfg.progress, leave=False)
+        bar = tqdm(range(cfg.iters), desc="spring_gaus fit", disable=not (cfg.progress or sys.stderr.isatty()),
+                   leave=False)
         for it in bar:
             if time.perf_counter() - t_adam > cfg.max_fit_seconds:
                 break
@@ -273,15 +274,16 @@ class SpringGausMethod:
                 continue
             val, dX = loss_grad(X)
             gk, gc = solver.backward(dX)
+            if not (np.isfinite(val) and np.isfinite(gk).all() and np.isfinite(gc).all()):
+                theta_k = 0.5 * (theta_k + best_state[1])
+                theta_c = 0.5 * (theta_c + best_state[2])
+                continue
             history.append(val)
             if val < best_state[0]:
                 best_state = (val, theta_k.copy(), theta_c.copy())
             bar.set_postfix(loss=f"{val:.3e}")
-            # normalise: Adam is scale-free but clipping keeps early steps sane
-            gnorm = np.sqrt(np.sum(gk**2) + np.sum(gc**2)) / max(val, 1e-30)
-            if gnorm > cfg.grad_clip * A:
-                s = cfg.grad_clip * A / gnorm
-                gk, gc = gk * s, gc * s
+            if not cfg.fit_damping:
+                gc = np.zeros_like(gc)
             theta_k = np.clip(opt_k.step(theta_k, gk), th_lo, th_hi)
             if cfg.fit_damping:
                 theta_c = np.clip(opt_c.step(theta_c, gc), th_lo - 20, c_hi(theta_k))
