@@ -67,7 +67,7 @@ _SOFT = dict(substeps=32, pitch=0.04, radius=0.004, friction=0.8, density=300.0,
              young=1.5e4, poisson=0.3, damping=0.001, solref="0.004 1", up="y", integrator="Euler")
 _ARM = dict(substeps=32, width=0.07, base_height=0.12, links=[0.22, 0.30, 0.26, 0.12],
             axes=[[0, 0, 1], [0, 1, 0], [0, 1, 0], [1, 0, 0]],
-            directions=[[0, 0, 1], [1, 0, 0], [1, 0, 0.35], [1, 0, 0]], damping=0.6, density=600.0)
+            directions=[[0, 0, 1], [1, 0, 0], [1, 0, 0.35], [1, 0, 0]], damping=2.5, density=600.0)
 _CAB = dict(substeps=32, width=0.40, depth=0.30, height=0.60, thickness=0.02, handle=[0.03, 0.03, 0.12],
             tilt=0.30, lift=0.0, damping=0.15, density=600.0)
 _CUBE = dict(substeps=32, edge=0.2, density=500.0, damping=0.02)
@@ -88,9 +88,9 @@ SCENES: dict[str, SceneSpec] = {s.name: s for s in [
               novel_desc="gravity tilted: 4 m/s^2 along +x added"),
     SceneSpec("rope", "rope", "points",
               "rope of 16 cylinder segments on ball joints (MuJoCo capsule-chain style), first segment welded "
-              "(fixed end); released horizontal, it swings down under gravity",
-              dict(substeps=64, segments=16, length=0.64, radius=0.015, height=0.8, damping=2e-4,
-                   stiffness=2e-4, armature=1e-5, density=500.0),
+              "(fixed end); released straight 0.8 rad below the horizontal, it swings under gravity",
+              dict(substeps=64, segments=16, length=0.64, radius=0.015, height=0.8, angle=0.8, damping=1e-2,
+                   stiffness=3e-3, armature=1e-5, density=500.0),
               n_points=1000, seed=3, novel_force=(0.0, 0.3, 0.0),
               novel_desc="0.3 N side force (+y) on the free tip segment, under gravity"),
     SceneSpec("robot_arm", "robot_arm", "mesh",
@@ -121,22 +121,22 @@ SCENES: dict[str, SceneSpec] = {s.name: s for s in [
                   dict(type="capsule", size=[0.025, 0.05], pos=[-0.05, 0.14, 0.22], euler=[1.57, 0.0, 0.3]),
                   dict(type="box", size=[0.07, 0.025, 0.012], pos=[0.06, -0.14, 0.18], euler=[0.0, 0.4, 0.2]),
               ]),
-              n_points=1000, seed=6, novel_gravity=(3.0, 0.0, -9.81), novel_force=(0.0, 1.5, 0.0),
-              novel_desc="gravity with 3 m/s^2 along +x, and a 1.5 N push (+y) on the box"),
+              n_points=1000, seed=6, novel_gravity=(2.0, 0.0, -9.81), novel_force=(0.0, 1.0, 0.0),
+              novel_desc="gravity with 2 m/s^2 along +x, and a 1 N push (+y) on the box"),
     SceneSpec("two_cube_articulated", "two_cube", "points",
               "two 0.2 m cubes touching at a corner (origin); bottom fixed, top on a hinge about the vertical "
               "axis through the corner; gravity tilted 30 deg toward +x turns the top cube about z",
-              dict(_CUBE, mode="articulated"), n_points=1000, seed=7, gravity=_G_TILT, dt=1.0 / 60.0,
+              dict(_CUBE, mode="articulated"), n_points=1000, seed=7, gravity=_G_TILT, dt=1.0 / 120.0,
               novel_gravity=(0.0, -9.81, 0.0), novel_desc="gravity along -y (horizontal)"),
     SceneSpec("two_cube_discontinuum", "two_cube", "points",
               "two 0.2 m cubes touching at a corner; bottom fixed, top a separate free body that translates "
               "away under gravity tilted 30 deg toward +x",
-              dict(_CUBE, mode="discontinuum"), n_points=1000, seed=7, gravity=_G_TILT, dt=1.0 / 60.0,
+              dict(_CUBE, mode="discontinuum"), n_points=1000, seed=7, gravity=_G_TILT, dt=1.0 / 120.0,
               novel_gravity=(0.0, -9.81, 0.0), novel_desc="gravity along -y (horizontal)"),
     SceneSpec("two_cube_soft", "two_cube", "points",
               "two 0.2 m cubes touching at a corner, no observation; novel reference: one soft MuJoCo flex "
               "(lattice, 6 tetrahedra per cube cell) with the bottom cube pinned, under horizontal gravity",
-              dict(_CUBE, mode="soft", cells=3, young=5e4, poisson=0.3, damping=0.002), n_points=1000, seed=7, dt=1.0 / 60.0,
+              dict(_CUBE, mode="soft", cells=3, young=5e4, poisson=0.3, damping=0.002), n_points=1000, seed=7, dt=1.0 / 120.0,
               n_observed=0, n_future=0, novel_gravity=(0.0, -9.81, 0.0), novel_desc="gravity along -y (horizontal)"),
 ]}
 

@@ -155,29 +155,36 @@ def soft(params: dict, n_points: int, rng, gravity) -> Build:
 
 # ----------------------------------------------------------------------------- rope
 def rope(params: dict, n_points: int, rng, gravity) -> Build:
-    """Cylinder segments joined by ball joints (MuJoCo 4: no cable plugin), first one welded."""
+    """Cylinder segments joined by ball joints (MuJoCo 4: no cable plugin), first one welded.
+
+    Released straight, ``angle`` rad below the horizontal (in the x-z plane), from rest.
+    """
     import trimesh
 
     ns, L, r, h = params["segments"], params["length"] / params["segments"], params["radius"], params["height"]
-    parts, body = [], []
+    a = float(params.get("angle", 0.0))
+    R = _rot_y(a)  # maps +x to (cos a, 0, -sin a)
+    anchor = np.array([-params["length"] / 2, 0.0, h])
+    direction = R @ np.array([1.0, 0.0, 0.0])
+    parts = []
     xml = _header(params["timestep"], gravity) + "<worldbody>"
     close = ""
     for i in range(ns):
         name = f"seg{i}"
-        pos = f"{-params['length'] / 2:.9g} 0 {h:.9g}" if i == 0 else f"{L:.9g} 0 0"
+        pos = f'pos="{_f(anchor)}" quat="{_f(_quat(R))}"' if i == 0 else f'pos="{L:.9g} 0 0"'
         joint = "" if i == 0 else (f'<joint name="j{i}" type="ball" damping="{params["damping"]}" '
                                    f'stiffness="{params.get("stiffness", 0)}" armature="{params.get("armature", 0)}"/>')
-        xml += (f'<body name="{name}" pos="{pos}">{joint}<geom type="cylinder" fromto="0 0 0 {L:.9g} 0 0" '
+        xml += (f'<body name="{name}" {pos}>{joint}<geom type="cylinder" fromto="0 0 0 {L:.9g} 0 0" '
                 f'size="{r:.9g}" density="{params["density"]}" contype="0" conaffinity="0"/>')
         close += "</body>"
         T = np.eye(4)
-        T[:3, :3] = _rot_y(np.pi / 2)
-        T[:3, 3] = [-params["length"] / 2 + (i + 0.5) * L, 0, h]
+        T[:3, :3] = R @ _rot_y(np.pi / 2)  # trimesh cylinders run along z
+        T[:3, 3] = anchor + (i + 0.5) * L * direction
         parts.append(Part(name, trimesh.creation.cylinder(radius=r, height=L, transform=T, sections=16), fixed=(i == 0)))
     xml += close + "</worldbody></mujoco>"
     b = _rigid_build(parts, n_points, rng, xml)
     b.novel_mask = b.part == ns - 1
-    b.attrs = {"gt_anchor": np.array([-params["length"] / 2, 0, h])}
+    b.attrs = {"gt_anchor": anchor}
     return b
 
 

@@ -186,9 +186,12 @@ def test_rope_fixed_end_and_rigid_segments(cache):
         assert np.abs(seg.points[:, anchor] - s.rest_points[anchor]).max() < 1e-6
         for k in (1, 8, 15):
             assert _rigid_within(seg.points, s.part == k) < 1e-4
-    # the free tip falls under gravity; in the novel run the +y tip force pushes it to +y
+    # released 0.8 rad below the horizontal, the free tip swings down through the vertical
+    # (anchor height - length = its lowest possible height); the +y novel force pushes it to +y
     tip = s.part == s.part.max()
-    assert s.observed.points[-1, tip, 2].mean() < s.rest_points[tip, 2].mean() - 0.2
+    low = s.observed.points[:, tip, 2].mean(1).min()
+    assert low < s.rest_points[tip, 2].mean() - 0.1
+    assert low > s.attrs["gt_anchor"][2] - SCENES["rope"].params["length"] - 0.02
     assert s.novel.points[-1, tip, 1].mean() > s.observed.points[len(s.novel.points) - 1, tip, 1].mean() + 0.02
     assert np.array_equal(s.novel.force_mask, tip)
 
