@@ -1,0 +1,117 @@
+"""``gdgen simulate model.pt [--scene NAME_OR_FILE] [--gravity gx gy gz]
+[--force fx fy fz --on MASK.npy|part:ID|all] [--frames N] [--out DIR]``.
+
+Loads a model written by ``gdgen fit`` (:func:`gdgen.fit.load_model`), the scene it was
+fitted to (``--scene``, default the model's scene name), calibrates the global stiffness
+scale and damping on the scene's observed window (unless ``--stiffness-scale`` is given or
+the scene has none), simulates from the rest state under the given gravity (m/s^2) and
+total force (N, split equally over the ``--on`` points) and writes the outputs of
+:func:`gdgen.sim.outputs.write_outputs` to ``--out``.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _force_mask(spec: str, scene) -> np.ndarray:
+    n = scene.n_points
+    if spec == "all":
+        return np.ones(n, bool)
+    if spec.startswith("part:"):
+        if scene.part is None:
+            raise ValueError(f"--on {spec}: scene '{scene.name}' has no part ids (rest/part)")
+        pid = int(spec.split(":", 1)[1])
+        mask = np.asarray(scene.part) == pid
+        if not mask.any():
+            raise ValueError(f"--on {spec}: no point has part id {pid} (ids: {sorted(set(np.asarray(scene.part).tolist()))})")
+        return mask
+    p = Path(spec)
+    if not p.exists():
+        raise FileNotFoundError(f"--on {spec}: expected MASK.npy, part:ID or all")
+    mask = np.load(p)
+    if mask.shape != (n,):
+        raise ValueError(f"{spec}: mask: expected shape ({n},), got {mask.shape}")
+    return mask.astype(bool)
+
+
+def run(args) -> int:
+    from gdgen.fit import load_model
+    from gdgen.fit.cli import load_scene_arg
+    from gdgen.method import ReducedMethodConfig, solver_and_calib_configs
+    from gdgen.sim.calibrate import calibrate, make_solver
+    from gdgen.sim.outputs import write_outputs
+
+    res = load_model(args.model)
+    scene_name = args.scene or res.scene_name
+    if not scene_name:
+        raise ValueError(f"{args.model}: model names no scene; pass --scene NAME_OR_FILE")
+    scene = load_scene_arg(scene_name)
+    res = load_model(args.model, scene)  # refuses a model of another scene
+    model = res.reduced_model()
+    if res.material is None:  # geometry-only (Simplicits-like) model: isotropic constant E
+        model.E = np.asarray(model.E, float).copy()
+    cfg = ReducedMethodConfig.from_dict({"preset": args.preset})
+    solver_cfg, calib_cfg = solver_and_calib_configs(cfg)
+    t0 = time.perf_counter()
+    if args.stiffness_scale is not None:
+        cal = {"stiffness_scale": args.stiffness_scale, "damping": args.damping or 0.0, "loss": float("nan")}
+    elif scene.observed is not None:
+        print(f"calibrating stiffness scale and damping on '{scene.name}' observed window ...")
+        cal = calibrate(model, scene, solver_cfg, calib_cfg)
+        print(f"  s = {cal['stiffness_scale']:.4g}, damping = {cal['damping']:.4g} s, "
+              f"loss {cal['loss']:.4g} ({cal['evaluations']} rollouts, {cal['time_s']:.1f} s)")
+    else:
+        cal = {"stiffness_scale": 1.0, "damping": args.damping or 0.0, "loss": float("nan")}
+    if args.damping is not None:
+        cal["damping"] = args.damping
+    from dataclasses import replace
+
+    solver_cfg = replace(solver_cfg, stiffness_scale=cal["stiffness_scale"], damping=cal["damping"])
+    solver = make_solver(model, scene, solver_cfg)
+    gravity = np.asarray(args.gravity if args.gravity is not None else scene.gravity, float)
+    forces = None
+    if args.force is not None:
+        mask = _force_mask(args.on or "all", scene)
+        forces = np.zeros((scene.n_points, 3))
+        forces[mask] = np.asarray(args.force, float) / mask.sum()
+    n_frames = args.frames or (scene.novel.n_frames if scene.novel is not None else 60)
+    Zs, _ = solver.rollout(n_frames, gravity, forces, progress=True)
+    out = Path(args.out or f"{scene.name}_sim")
+    written = write_outputs(out, scene, solver, Zs, fit=res, gravity=gravity, snapshot=not args.no_snapshot)
+    summary = {"scene": scene.name, "frames": n_frames, "gravity": gravity.tolist(),
+               "force": None if args.force is None else list(args.force), "on": args.on,
+               "stiffness_scale": cal["stiffness_scale"], "damping_s": cal["damping"],
+               "newton": solver.newton_summary(), "time_s": time.perf_counter() - t0, "outputs": written}
+    from scenes.observation import atomic_path
+
+    tmp, commit = atomic_path(str(out / "summary.json"))
+    with open(tmp, "w") as f:
+        json.dump(summary, f, indent=1)
+    commit()
+    for k, v in written.items():
+        print(f"  {k}: {v}")
+    nw = summary["newton"]
+    print(f"simulated {n_frames} frames in {summary['time_s']:.1f} s; Newton iterations/step "
+          f"{nw.get('newton_iter_mean', 0):.2f} (max {nw.get('newton_iter_max', 0)}), "
+          f"converged {100 * nw.get('converged_fraction', 1):.0f} %; wrote {out}")
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("simulate", help="simulate a fitted model under new gravity / forces")
+    p.add_argument("model", help="model .pt written by `gdgen fit`")
+    p.add_argument("--scene", help="registry scene name or observation .h5 (default: the model's scene)")
+    p.add_argument("--gravity", type=float, nargs=3, metavar=("GX", "GY", "GZ"), help="m/s^2 (default: scene gravity)")
+    p.add_argument("--force", type=float, nargs=3, metavar=("FX", "FY", "FZ"), help="total force, N")
+    p.add_argument("--on", help="points the force acts on: MASK.npy, part:ID or all (default all)")
+    p.add_argument("--frames", type=int, help="frames to simulate (default: novel segment length or 60)")
+    p.add_argument("--out", help="output directory (default <scene>_sim)")
+    p.add_argument("--stiffness-scale", type=float, help="skip calibration, use this global stiffness scale")
+    p.add_argument("--damping", type=float, help="Rayleigh damping gamma, s (overrides calibration)")
+    p.add_argument("--preset", default="default", choices=["default", "quick"])
+    p.add_argument("--no-snapshot", action="store_true", help="skip the Open3D snapshot")
+    p.set_defaults(func=run)

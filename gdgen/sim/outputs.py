@@ -1,0 +1,85 @@
+"""Writing simulation results: sample points (observation HDF5 + .npy), mesh vertices, 3DGS
+PLY sequences (Sigma' = F Sigma F^T) and an Open3D snapshot.
+
+Every file is written atomically (``scenes.observation.atomic_path``)."""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from gdgen.sim.reduced_solver import ReducedSolver, gradient_basis, point_basis
+
+
+def _save_npy(path: Path, arr: np.ndarray) -> None:
+    from scenes.observation import atomic_path
+
+    tmp, commit = atomic_path(str(path))
+    with open(tmp, "wb") as f:
+        np.save(f, arr)
+    commit()
+
+
+def deformation_gradients(Zs: np.ndarray, points: np.ndarray, w: np.ndarray, grad_w: np.ndarray) -> np.ndarray:
+    """F (T,M,3,3) at ``points`` (M,3) for DOFs Zs (T,3,K)."""
+    G = gradient_basis(points, w, grad_w)                 # (M,K,3)
+    return np.eye(3)[None, None] + np.einsum("tap,mpb->tmab", Zs, G)
+
+
+def write_outputs(out_dir, scene, solver: ReducedSolver, Zs: np.ndarray, *, fit=None, gravity=None,
+                  forces=None, label: str = "simulated", snapshot: bool = True) -> dict:
+    """Write everything a rollout produces under ``out_dir``; returns {kind: path or message}.
+
+    Zs (T,3,K) DOFs from :meth:`ReducedSolver.rollout` (frame 0 = start state). ``fit``: a
+    :class:`gdgen.fit.FitResult` (eigenmodes at mesh vertices / splat centres) or None (then
+    the model's weights at the sample points are used where those coincide)."""
+    from scenes.observation import write_observation
+    from scenes.scene import Segment
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written: dict = {}
+    pts = solver.frames_to_points(Zs)
+    _save_npy(out / "points.npy", pts.astype(np.float32))
+    written["points"] = str(out / "points.npy")
+    g = np.asarray(scene.gravity if gravity is None else gravity, float)
+    seg = Segment(time=np.arange(len(pts)) * scene.dt, gravity=g, points=pts,
+                  description=f"{label} by gdgen simulate")
+    sc = dataclasses.replace(scene, observed=seg, future=None, novel=None)
+    if sc.mesh is not None:
+        sc = dataclasses.replace(sc, mesh=dataclasses.replace(sc.mesh, observed_vertices=None))
+    write_observation(str(out / "prediction.h5"), sc)
+    written["observation"] = str(out / "prediction.h5")
+    if scene.mesh is not None:
+        if fit is not None:
+            V = np.asarray(scene.mesh.vertices, float)
+            w, _ = fit.eigenmodes(V)
+            hv = point_basis(V, w)
+            verts = V[None] + np.einsum("np,tap->tna", hv, Zs)
+            _save_npy(out / "mesh_vertices.npy", verts.astype(np.float32))
+            _save_npy(out / "mesh_faces.npy", np.asarray(scene.mesh.faces, np.int64))
+            written["mesh"] = str(out / "mesh_vertices.npy")
+        else:
+            written["mesh"] = "skipped: no eigenmode field to evaluate at the mesh vertices"
+    if scene.gaussians is not None:
+        try:
+            from scenes.gaussians import write_gs_ply_sequence
+        except ImportError:
+            written["gaussians"] = "skipped: scenes.gaussians.write_gs_ply_sequence is not available"
+        else:
+            # the sample points are the splat centres (same order): F from the model's weights
+            m = solver.model
+            F = deformation_gradients(Zs, m.rest_points, m.w, m.grad_w)
+            paths = write_gs_ply_sequence(out / "splats", scene.gaussians, pts, F)
+            written["gaussians"] = f"{len(paths)} PLYs in {out / 'splats'}"
+    if snapshot:
+        try:
+            from gdgen.snapshots import snapshot_grid
+
+            ids = np.unique(np.linspace(0, len(pts) - 1, min(6, len(pts))).astype(int))
+            snapshot_grid({label: [pts[i] for i in ids]}, out / "snapshot.png", frame_ids=list(ids))
+            written["snapshot"] = str(out / "snapshot.png")
+        except Exception as exc:  # headless rendering unavailable: say so, keep the data
+            written["snapshot"] = f"skipped: {type(exc).__name__}: {exc}"
+    return written
