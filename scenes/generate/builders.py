@@ -131,10 +131,11 @@ def soft(params: dict, n_points: int, rng, gravity) -> Build:
     """
     mesh = geo.pybullet_mesh(params["mesh"], size=params["size"], up=params.get("up", "y"))
     ns = int(round(n_points * params.get("surface_frac", 0.5)))
-    pts, nrm = geo.sample_solid(mesh, ns, n_points - ns, rng)
+    pts, nrm, solid_volume = geo.sample_solid(mesh, ns, n_points - ns, rng)
     pts = pts + np.array([0.0, 0.0, params["drop"]])
     verts, tets, vid, w = geo.lattice_tets(pts, params["pitch"])
-    mass = params["density"] * float(mesh.volume if mesh.is_volume else mesh.convex_hull.volume * 0.7)
+    # pybullet's duck is not watertight: its volume comes from the filled voxelisation
+    mass = params["density"] * (float(mesh.volume) if mesh.is_volume else solid_volume)
     xml = (_header(params["timestep"], gravity, params.get("integrator", "discrete")) +
            f'<worldbody><geom name="floor" type="plane" size="5 5 0.1" friction="{params["friction"]}"/>'
            f'<flexcomp name="soft" type="direct" dim="3" point="{_f(verts)}" element="{" ".join(map(str, tets.ravel()))}" '

@@ -36,7 +36,8 @@ def sample_solid(mesh, n_surface: int, n_interior: int, rng: np.random.Generator
 
     Interior samples are uniform in the voxels of the filled voxelisation (pitch m) that are
     not surface voxels, so they never poke out of an open mesh. Returns
-    (points (n,3) m, normals (n,3) unit or zero for interior points).
+    (points (n,3) m, normals (n,3) unit or zero for interior points, enclosed volume m^3
+    estimated as the filled voxel count x pitch^3).
     """
     import trimesh
 
@@ -47,14 +48,16 @@ def sample_solid(mesh, n_surface: int, n_interior: int, rng: np.random.Generator
     shell = {tuple(i) for i in vox.sparse_indices}
     filled = vox.copy().fill()
     idx = np.array([i for i in filled.sparse_indices if tuple(i) not in shell])
+    volume = float(len(filled.sparse_indices)) * filled.pitch[0] ** 3 if np.ndim(filled.pitch) else \
+        float(len(filled.sparse_indices)) * float(filled.pitch) ** 3
     if len(idx) == 0 or n_interior == 0:
-        return np.asarray(surf, float), np.asarray(normals, float)
+        return np.asarray(surf, float), np.asarray(normals, float), volume
     centres = filled.indices_to_points(idx)
     pick = rng.integers(0, len(centres), n_interior)
     inner = centres[pick] + (rng.random((n_interior, 3)) - 0.5) * filled.pitch
     pts = np.concatenate([surf, inner])
     nrm = np.concatenate([normals, np.zeros((n_interior, 3))])
-    return pts, nrm
+    return pts, nrm, volume
 
 
 def sample_watertight(mesh, n_surface: int, n_interior: int, rng: np.random.Generator):
