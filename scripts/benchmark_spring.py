@@ -50,7 +50,8 @@ def bench(n_anchors: int, frames: int, substeps: int, k: int, seed: int, autodif
     fx = np.zeros((A, 3))
     args = (tk, tc, X0, np.zeros_like(X0), g, fx, frames + 1, 1 / 30)
     S = frames * substeps
-    sol.simulate(*args[:6], 2, 1 / 30, n_sub=2, store=True)  # compile
+    sol.simulate(*args[:6], 2, 1 / 30, n_sub=2)  # compile both variants and the adjoint
+    sol.simulate(*args[:6], 2, 1 / 30, n_sub=2, store=True)
     sol.backward(np.zeros((2, A, 3)))
     out = {"anchors": A, "springs": int(len(springs)), "substeps": S}
     w, c = _timed(lambda: sol.simulate(*args, n_sub=substeps))

@@ -41,21 +41,21 @@ gamma = max_j 2 sum c_e / m_j, and pick h = cfl * 2 / (omega_max + gamma).
 
 
 import math
-import os
 from dataclasses import dataclass
 
 import numpy as np
 
-from gdgen.methods import Diverged
-from gdgen.ti_runtime import ensure_init
+import taichi as ti
 
-ti = ensure_init()
+from gdgen.methods import Diverged
+from gdgen.ti_runtime import current_arch, ensure_init
 
 vec3 = ti.types.vector(3, ti.f64)
 
-#: the per-substep autodiff kernel runs its loops serially on CPU: a few thousand springs
-#: take microseconds, far less than waking a thread pool three times per substep
-SERIAL = os.environ.get("GDGEN_ARCH", "cpu") == "cpu"
+#: the per-substep autodiff kernel runs its loops serially on CPU (a few thousand springs
+#: take microseconds, far less than waking a thread pool three times per substep); set
+#: from the Taichi arch when the first solver is made, before any kernel compiles
+SERIAL = True
 
 _ND_V2 = ti.types.ndarray(dtype=vec3, ndim=2)
 _ND_V1 = ti.types.ndarray(dtype=vec3, ndim=1)
@@ -336,6 +336,9 @@ class SpringMassSolver:
 
     def __init__(self, system: SpringSystem, contact: Contact | None = None, drag: float = 0.0,
                  cfl: float = 0.5, min_substeps: int = 1, max_substeps: int = 2000, max_halvings: int = 4):
+        global SERIAL
+        ensure_init(current_arch())  # join whatever arch the process chose (cpu by default)
+        SERIAL = current_arch() == "cpu"
         self.sys = system
         self.contact = contact
         self.drag = float(drag)
