@@ -160,3 +160,27 @@ def test_floor_scene_and_errors(beam, fitted):
                                                            0 * p.system.rest, 40, sc.dt, sc.bbox_diag)
     assert X[..., 2].min() >= 0.0
     assert X[-1, :, 2].max() < 0.12 - 0.02  # it did fall
+
+
+def test_recovers_known_stiffness():
+    # system identification: observations made by the fitted model class itself (same
+    # anchors/springs, uniform stiffness k_true, damping ratio 0.05) must be explained by a
+    # stiffness close to k_true. The coarse search has 1 log-unit spacing and Adam refines it.
+    rng = np.random.default_rng(7)
+    pts = rng.uniform([0, 0, 0.5], [0.3, 0.06, 0.56], size=(200, 3))
+    sc = make_scene("cantilever", "points", pts, fixed=pts[:, 0] < 0.04, density=400.0)
+    cfg = {"preset": "quick", "grid_points": 15, "iters": 25, "lr": 0.1}
+    s, b = build_system(sc, make_config(cfg), seed=0)
+    sol = SpringMassSolver(s, None, max_substeps=make_config(cfg).max_substeps)
+    th_true = sol.max_log_stiffness(sc.dt) - 4.0
+    tk = np.full(s.n_anchors, th_true)
+    tc = np.log(2 * 0.05 * np.sqrt(np.exp(tk) * np.median(s.mass)))
+    T = 20
+    X, _ = sol.simulate(tk, tc, s.rest, 0 * s.rest, G, 0 * s.rest, T, sc.dt)
+    P = b.points(pts, X, s.rest)
+    P[:, sc.fixed] = pts[sc.fixed]
+    sc.observed = Segment(np.arange(T) * sc.dt, G, points=P)
+    f = SpringGausMethod().fit(sc, cfg, seed=0)
+    th_fit = np.log(f.info["stiffness_median"])
+    assert abs(th_fit - th_true) < np.log(1.5)
+    assert f.info["final_loss"] < 0.05 * max(f.info["grid_losses"])
