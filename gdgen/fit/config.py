@@ -29,6 +29,7 @@ class FitConfig:
     n_handles: int = 8  # J learned columns; the constant handle 0 is added on top
     mlp_layers: int = 6  # linear layers (paper: 6-layer MLP, ELU, width 64)
     mlp_width: int = 64
+    input_gain: float = 5.0  # MLP input = gain * x~: >1 lets the field form sharp part boundaries sooner
     # --- material field f(x, w, g, W_prev; theta_E) -> E in R^4_+
     material_inputs: MaterialInputs = "full"  # appendix ablation switches
     knn: int = 20  # K of the least-squares gradient and of the local attention
@@ -37,6 +38,7 @@ class FitConfig:
     n_global_anchors: int = 256  # keys/values of the global attention (seeded subset)
     E_scale: float = 1e5  # Pa: E = softplus(net) * E_scale, ~E_scale at init
     nu: float = 0.3
+    stable: bool = True  # stable Neo-Hookean correction -mu(J-1) (see gdgen.fit.energy); False = paper's form
     axes: tuple = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))  # rows a_k (world)
     wprev_every: int = 25  # steps per "epoch": W_prev is refreshed this often
     # --- losses
@@ -45,19 +47,27 @@ class FitConfig:
     w_energy: float = 1.0
     w_inv_E: float = 1e2
     w_contrast: float = 1.0
+    # which energy terms also train theta_w and T: "all" (the paper: every term trains
+    # everything), "positive" (W(T_pos) only; 1/W(T_neg) trains theta_E only) or "none" (energy
+    # terms train theta_E only; theta_w, T keep training on recon + ortho). Default "none": at the
+    # appendix weights and our normalised units, "all" lets W(T_pos) pull the articulated fit
+    # towards a rigid one (two-part test: recon 2e-4 -> 1.8e-3 over stage 2, "none": -> 2.3e-4).
+    energy_trains_field: str = "none"
     contrast_sigma: float = 0.05  # std of eps (zero-mean; the paper's N(1,0) read as N(0, sigma))
     contrast_gamma: float = 0.1  # alpha_e = 1 - gamma^(e/E_total)
     contrast_floor: float = 1e-6  # 1/(W_neg + floor): W_neg can approach 0 at alpha_e ~ 0
     # --- schedule (stage 1: recon + ortho; stage 2: full loss)
-    steps_stage1: int = 1200
-    steps_stage2: int = 600
-    lr: float = 1e-3  # Adam, networks (paper)
+    steps_stage1: int = 600
+    steps_stage2: int = 300
+    lr: float = 3e-3  # Adam, networks (paper: 1e-3; 3e-3 converges in our shorter budget)
     lr_handles: float = 1e-2  # Adam, handle quaternions/translations
     lr_decay: float = 0.1  # cosine decay to lr * lr_decay over each stage
+    stage2_field_lr: float = 0.3  # field/handle lr factor in stage 2 (same Adam state as stage 1)
     # --- sub-sampling (per step, seeded)
     batch_points: int = 512  # points in the reconstruction term
-    batch_frames: int = 8  # frames per step (recon and energy)
+    batch_frames: int = 32  # frames per step (recon and energy)
     cubature_points: int = 256  # points in the energy terms
+    energy_frames: int = 8  # of the step's frames, this many enter the energy terms
     chamfer_points: int = 512  # observed points per untracked frame in the Chamfer term
     # --- no-trajectory (Simplicits-like) mode
     notraj_sigma: float = 0.1  # std of the random affine handle perturbations (normalised)
@@ -66,7 +76,7 @@ class FitConfig:
     # --- misc
     dtype: str = "float32"  # training precision; evaluation for the reduced model is float64
     threads: int = 1  # torch intra-op threads (1 is fastest on a shared 2-core box)
-    init_w_std: float = 1.0  # std of the last-layer init of the eigenmode MLP
+    init_w_std: float = 0.3  # std of the last-layer init of the eigenmode MLP
 
     @staticmethod
     def preset(name: str = "default", **overrides) -> "FitConfig":

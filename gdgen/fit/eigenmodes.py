@@ -57,7 +57,7 @@ class EigenmodeField(nn.Module):
         last.bias.copy_(-(out.mean(0) * std / sd))
 
     def normalise(self, x: torch.Tensor) -> torch.Tensor:
-        return (x - self.centre.to(x.dtype)) / self.scale.to(x.dtype)
+        return (x - self.centre) / self.scale
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Learned columns w (M,J) at world points x (M,3) m."""
@@ -81,7 +81,7 @@ class EigenmodeField(nn.Module):
             if i < len(self.lins) - 1:
                 h, dsig = _elu_and_grad(h)
                 dh = dh * dsig.unsqueeze(-1)
-        return h, dh / self.scale.to(h.dtype)  # chain rule through x~ = (x - c)/s
+        return h, dh / self.scale  # chain rule through x~ = (x - c)/s
 
     # -------------------------------------------------------------- with handle 0
     def weights(self, x: torch.Tensor, with_grad: bool = False):

@@ -197,7 +197,7 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
     axes = torch.as_tensor(np.asarray(cfg.axes, float), dtype=dtype)
     axes = axes / axes.norm(dim=-1, keepdim=True)
 
-    field_net = EigenmodeField(J, cfg.mlp_layers, cfg.mlp_width, centre, scale).to(dtype)
+    field_net = EigenmodeField(J, cfg.mlp_layers, cfg.mlp_width, centre, scale / cfg.input_gain).to(dtype)
     field_net.data_init(xw, cfg.init_w_std)
     traj = _Trajectories(segments, centre, scale, N, dtype)
     n_fr = traj.n
@@ -228,53 +228,64 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
     def handles_of(fr):
         return quat_to_matrix(q_par[fr]), t_par[fr]
 
-    def recon_loss(fr, R, t):
+    def recon_loss(fr, R, t, pid, w):
+        """Mean recon over the sampled frames: squared L2 (tracked) or Chamfer (untracked),
+        in normalised units, on the sampled points pid with weights w (len(pid),H)."""
         fr_np = fr.numpy()
         tr = traj.is_tracked[fr_np]
         loss = torch.zeros((), dtype=dtype)
-        n_terms = 0
+        pred = deform(xn[pid], w, R, t)  # (B,P,3)
+        if tr.all():
+            tgt = traj.tracked[torch.as_tensor(traj.row[fr_np])][:, pid]
+            return ((pred - tgt) ** 2).sum(-1).mean()
         if tr.any():
-            pid = torch.randperm(N, generator=gen)[:nb]
-            w = field_net.weights(xw[pid])
             sel = torch.as_tensor(np.nonzero(tr)[0])
-            pred = deform(xn[pid], w, R[sel], t[sel])
             tgt = traj.tracked[torch.as_tensor(traj.row[fr_np[tr]])][:, pid]
-            loss = loss + ((pred - tgt) ** 2).sum(-1).mean() * tr.sum()
-            n_terms += int(tr.sum())
-        if (~tr).any():
-            pid = torch.randperm(N, generator=gen)[:min(cfg.chamfer_points, N)]
-            w = field_net.weights(xw[pid])
-            sel = np.nonzero(~tr)[0]
-            pred = deform(xn[pid], w, R[sel], t[sel])
-            for b, k in enumerate(sel):
-                obs = traj.untracked[traj.row[fr_np[k]]]
-                oid = torch.randperm(len(obs), generator=gen)[:cfg.chamfer_points]
-                loss = loss + _chamfer_torch(pred[b], obs[oid])
-            n_terms += len(sel)
-        return loss / max(n_terms, 1)
+            loss = loss + ((pred[sel] - tgt) ** 2).sum(-1).mean() * int(tr.sum())
+        for b in np.nonzero(~tr)[0]:
+            obs = traj.untracked[traj.row[fr_np[b]]]
+            oid = torch.randperm(len(obs), generator=gen)[:cfg.chamfer_points]
+            loss = loss + _chamfer_torch(pred[b], obs[oid])
+        return loss / len(fr_np)
+
+    def sample_points(n_grad: int):
+        """pid = [cubature ids (n_grad, with d w/d x) | further recon ids]; returns pid, w, gw."""
+        pid = torch.randperm(N, generator=gen)[:max(nb, n_grad)]
+        if n_grad == 0:
+            return pid, field_net.weights(xw[pid]), None
+        w_c, gw_c = field_net.weights(xw[pid[:n_grad]], with_grad=True)
+        if len(pid) > n_grad:
+            w_r = field_net.weights(xw[pid[n_grad:]])
+            w = torch.cat([w_c, w_r], 0)
+        else:
+            w = w_c
+        return pid, w, gw_c * scale  # d w / d x~ (normalised units)
+
+    total_steps = cfg.steps_stage1 + cfg.steps_stage2
+    bar = _progress(total_steps, progress, f"gdgen fit {scene.name}")
+    nan = torch.tensor(float("nan"))
+
+    def record(**terms):
+        for k in losses:
+            losses[k].append(terms.get(k, nan).detach())
 
     # -------------------------------------------------------------- stage 1
     opt = torch.optim.Adam([{"params": field_net.parameters(), "lr": cfg.lr},
                             {"params": [q_par, t_par], "lr": cfg.lr_handles}])
     base_lrs = [g["lr"] for g in opt.param_groups]
-    total_steps = cfg.steps_stage1 + cfg.steps_stage2
-    bar = _progress(total_steps, progress, f"gdgen fit {scene.name}")
     for step in range(cfg.steps_stage1):
         for g, lr0 in zip(opt.param_groups, base_lrs):
             g["lr"] = lr0 * _cosine(step, cfg.steps_stage1, cfg.lr_decay)
         fr = sample_frames()
         R, t = handles_of(fr)
-        l_rec = recon_loss(fr, R, t)
-        w_all = field_net(xw[torch.randperm(N, generator=gen)[:nb]])
-        l_orth = ortho_loss(w_all)
+        pid, w, _ = sample_points(0)
+        l_rec = recon_loss(fr, R, t, pid, w)
+        l_orth = ortho_loss(w[:, 1:])
         loss = cfg.w_recon * l_rec + cfg.w_ortho * l_orth
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        for k, v in (("total", loss), ("recon", l_rec), ("ortho", l_orth)):
-            losses[k].append(v.item())
-        for k in ("energy", "contrast", "inv_E"):
-            losses[k].append(float("nan"))
+        record(total=loss, recon=l_rec, ortho=l_orth)
         if step % 20 == 0:
             bar.set_postfix(stage=1, recon=f"{l_rec.item():.2e}", ortho=f"{l_orth.item():.2e}")
         bar.update(1)
@@ -302,41 +313,53 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
             R, t = handles_of(fr)
             w, gw = field_net.weights(xw, with_grad=True)
             _, F = deform_with_F(xn, w, gw * scale, R, t)
-            Wt = energy_terms(F, E_all[None], cfg.nu, axes).mean(0)  # (N,5)
+            Wt = energy_terms(F, E_all[None], cfg.nu, axes, cfg.stable).mean(0)  # (N,5)
+            Wt = Wt.clamp_min(0.0)  # the paper's mu term can be < 0 under compression
             Wprev = torch.log1p(Wt / Wt.mean(0).clamp_min(1e-12))
         return material.features(w_l, g, var, Wprev)
 
-    opt2 = torch.optim.Adam([{"params": field_net.parameters(), "lr": cfg.lr},
-                             {"params": material.parameters(), "lr": cfg.lr},
-                             {"params": [q_par, t_par], "lr": cfg.lr_handles}])
+    # continue stage 1's Adam (a fresh Adam moves every field weight by ~lr on its first
+    # steps whatever the gradient, which undoes the reconstruction) and add the material net
+    opt2 = opt
+    for g, lr0 in zip(opt2.param_groups, base_lrs):
+        g["lr"] = lr0 * cfg.stage2_field_lr
+    opt2.add_param_group({"params": list(material.parameters()), "lr": cfg.lr})
     base2 = [g["lr"] for g in opt2.param_groups]
     E_all = None
     for step in range(cfg.steps_stage2):
         epoch = step // cfg.wprev_every + 1
         if step % cfg.wprev_every == 0:
-            if E_all is not None or feat is None:
-                feat = refresh_features(E_all)
+            feat = refresh_features(E_all)
         for g, lr0 in zip(opt2.param_groups, base2):
             g["lr"] = lr0 * _cosine(step, cfg.steps_stage2, cfg.lr_decay)
         fr = sample_frames()
         R, t = handles_of(fr)
-        l_rec = recon_loss(fr, R, t)
-        w_all = field_net(xw[torch.randperm(N, generator=gen)[:nb]])
-        l_orth = ortho_loss(w_all)
-        # energy on a cubature subset
-        cid = torch.randperm(N, generator=gen)[:nc]
-        w_c, gw_c = field_net.weights(xw[cid], with_grad=True)
-        gw_c = gw_c * scale  # d w / d x~
+        pid, w, gw_c = sample_points(nc)
+        l_rec = recon_loss(fr, R, t, pid, w)
+        l_orth = ortho_loss(w[:, 1:])
+        # energy terms on the cubature subset (first nc sampled points)
+        cid = pid[:nc]
+        w_c = w[:nc]
+        ef = slice(0, min(cfg.energy_frames, len(fr)))  # frames are already a random subset
+        qe, Re, te = q_par[fr[ef]], R[ef], t[ef]
+        if cfg.energy_trains_field not in ("all", "positive", "none"):
+            raise ValueError(f"energy_trains_field must be all/positive/none, got {cfg.energy_trains_field!r}")
+        if cfg.energy_trains_field == "none":
+            w_c, gw_c, qe, Re, te = w_c.detach(), gw_c.detach(), qe.detach(), Re.detach(), te.detach()
         E_c = material(xn[cid], feat, nbr[cid], anchors)
         vc = vol[cid] / vol[cid].sum()
-        _, F_pos = deform_with_F(xn[cid], w_c, gw_c, R, t)
-        W_pos = (energy_terms(F_pos, E_c[None], cfg.nu, axes).sum(-1) * vc).sum(-1).mean()
+        _, F_pos = deform_with_F(xn[cid], w_c, gw_c, Re, te)
+        W_pos = (energy_terms(F_pos, E_c[None], cfg.nu, axes, cfg.stable).sum(-1) * vc).sum(-1).mean()
         alpha_e = 1.0 - cfg.contrast_gamma ** (epoch / n_epochs)
-        eps_q = torch.randn(q_par[fr].shape, generator=gen, dtype=dtype) * cfg.contrast_sigma
-        eps_t = torch.randn(t_par[fr].shape, generator=gen, dtype=dtype) * cfg.contrast_sigma
-        R_neg = quat_to_matrix(q_par[fr] + alpha_e * eps_q)
-        _, F_neg = deform_with_F(xn[cid], w_c, gw_c, R_neg, t + alpha_e * eps_t)
-        W_neg = (energy_terms(F_neg, E_c[None], cfg.nu, axes).sum(-1) * vc).sum(-1).mean()
+        eps_q = torch.randn(qe.shape, generator=gen, dtype=dtype) * cfg.contrast_sigma
+        eps_t = torch.randn(te.shape, generator=gen, dtype=dtype) * cfg.contrast_sigma
+        if cfg.energy_trains_field == "positive":
+            w_n, gw_n, qn_, tn_ = w_c.detach(), gw_c.detach(), qe.detach(), te.detach()
+        else:
+            w_n, gw_n, qn_, tn_ = w_c, gw_c, qe, te
+        R_neg = quat_to_matrix(qn_ + alpha_e * eps_q)
+        _, F_neg = deform_with_F(xn[cid], w_n, gw_n, R_neg, tn_ + alpha_e * eps_t)
+        W_neg = (energy_terms(F_neg, E_c[None], cfg.nu, axes, cfg.stable).sum(-1) * vc).sum(-1).mean()
         l_con = 1.0 / (W_neg.clamp_min(0.0) + cfg.contrast_floor)
         l_invE = (1.0 / E_c[:, :n_E]).mean()
         loss = (cfg.w_recon * l_rec + cfg.w_ortho * l_orth + cfg.w_energy * W_pos
@@ -344,9 +367,7 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
         opt2.zero_grad(set_to_none=True)
         loss.backward()
         opt2.step()
-        for k, v in (("total", loss), ("recon", l_rec), ("ortho", l_orth), ("energy", W_pos),
-                     ("contrast", l_con), ("inv_E", l_invE)):
-            losses[k].append(v.item())
+        record(total=loss, recon=l_rec, ortho=l_orth, energy=W_pos, contrast=l_con, inv_E=l_invE)
         if step % 20 == 0:
             bar.set_postfix(stage=2, recon=f"{l_rec.item():.2e}", W=f"{W_pos.item():.2e}",
                             invE=f"{l_invE.item():.2e}")
@@ -355,8 +376,7 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
             with torch.no_grad():
                 E_all = _material_all(material, xn, feat, nbr, anchors)
     bar.close()
-    if cfg.steps_stage2 == 0:
-        E_all = None
+    losses = {k: torch.stack(v).tolist() if v else [] for k, v in losses.items()}
 
     with torch.no_grad():
         if E_all is None:
@@ -448,7 +468,7 @@ def fit_eigenmodes_geometry_only(scene, config: FitConfig | dict | None = None, 
     vol = torch.as_tensor(np.asarray(scene.volume, float), dtype=dtype)
     axes = torch.as_tensor(np.asarray(cfg.axes, float), dtype=dtype)
     axes = axes / axes.norm(dim=-1, keepdim=True)
-    field_net = EigenmodeField(J, cfg.mlp_layers, cfg.mlp_width, centre, scale).to(dtype)
+    field_net = EigenmodeField(J, cfg.mlp_layers, cfg.mlp_width, centre, scale / cfg.input_gain).to(dtype)
     field_net.data_init(xw, cfg.init_w_std)
     E_t = torch.zeros(4, dtype=dtype)
     E_t[0] = 1.0
@@ -469,7 +489,7 @@ def fit_eigenmodes_geometry_only(scene, config: FitConfig | dict | None = None, 
         z[:, 0] = 0.0
         _, F = deform_with_F(xn[cid], w, gw * scale, eye + z[..., :3], z[..., 3])
         vc = vol[cid] / vol[cid].sum()
-        W = (energy_terms(F, E_t, cfg.nu, axes).sum(-1) * vc).sum(-1).mean()
+        W = (energy_terms(F, E_t, cfg.nu, axes, cfg.stable).sum(-1) * vc).sum(-1).mean()
         l_orth = ortho_loss(field_net(xw[cid]))
         loss = cfg.w_energy * W + cfg.notraj_w_ortho * l_orth
         opt.zero_grad(set_to_none=True)
