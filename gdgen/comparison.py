@@ -83,6 +83,15 @@ def _safe(method: str) -> str:
 
 
 def _peak_rss_mb() -> float:
+    """This process's peak resident set (MB). VmHWM belongs to the process image, so unlike
+    ru_maxrss it does not inherit the parent's peak across fork+exec."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0  # kB
+    except OSError:
+        pass
     import resource
 
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
@@ -178,14 +187,21 @@ def _cache_key(method: str, scene, seed: int, preset: str, overrides: dict | Non
 
 
 def _versions() -> dict:
+    from importlib import metadata
+
     v = {"python": platform.python_version()}
-    for mod in ("numpy", "torch", "taichi", "scipy", "open3d", "mujoco", "h5py", "trimesh"):
-        try:
-            m = __import__(mod)
-            ver = getattr(m, "__version__", None)
-            v[mod] = ".".join(map(str, ver)) if isinstance(ver, tuple) else str(ver)
-        except Exception:
-            v[mod] = None
+    # package metadata, not imports: importing torch/open3d/mujoco just for a version string
+    # costs ~15 s on a loaded machine
+    for mod, dists in (("numpy", ["numpy"]), ("torch", ["torch"]), ("taichi", ["taichi"]), ("scipy", ["scipy"]),
+                       ("open3d", ["open3d-cpu", "open3d"]), ("mujoco", ["mujoco"]), ("h5py", ["h5py"]),
+                       ("trimesh", ["trimesh"])):
+        v[mod] = None
+        for dist in dists:
+            try:
+                v[mod] = metadata.version(dist)
+                break
+            except metadata.PackageNotFoundError:
+                continue
     try:
         v["gdgen_commit"] = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                                            cwd=os.path.dirname(__file__)).stdout.strip() or None
@@ -306,16 +322,33 @@ def render_snapshots(scene, out: Path, methods: list[str], n_cols: int = 5) -> N
 
 
 # --------------------------------------------------------------------------- tables
-def _cell(rec: dict | None, seg: str, metric: str = "chamfer") -> str:
+class _Notes:
+    """Footnotes for "-" cells: each distinct reason once, cells refer to it as "- [n]"."""
+
+    def __init__(self):
+        self.reasons: list[str] = []
+
+    def ref(self, reason: str) -> str:
+        reason = " ".join(str(reason).split())[:300]
+        if reason not in self.reasons:
+            self.reasons.append(reason)
+        return f"- [{self.reasons.index(reason) + 1}]"
+
+    def lines(self) -> list[str]:
+        return [f"[{i + 1}] {r}" for i, r in enumerate(self.reasons)]
+
+
+def _cell(rec: dict | None, seg: str, metric: str = "chamfer", notes: _Notes | None = None) -> str:
+    notes = notes or _Notes()
     if rec is None:
         return "-"
     if rec.get("status") != "ok":
-        return f"- ({rec.get('reason', rec.get('status'))[:60]})"
+        return notes.ref(f"{rec.get('method', '')}: {rec.get('reason') or rec.get('status')}")
     s = rec.get("segments", {}).get(seg)
     if s is None:
         return "-"
     if s.get("status") != "ok":
-        return f"- ({s.get('reason', s.get('status'))[:60]})"
+        return notes.ref(f"{rec.get('method', '')} {seg}: {s.get('reason') or s.get('status')}")
     v = s.get(metric)
     return "-" if v is None else f"{v:.4f}"
 
@@ -337,8 +370,9 @@ def results_markdown(results: dict) -> str:
                 row.append("-" if v is None else f"{v:.4f}")
         row += ["-", "0", "0", "-"]
         lines.append("| " + " | ".join(row) + " |")
+    notes = _Notes()
     for m, rec in results["methods"].items():
-        row = [m] + [_cell(rec, s) for s in segs] + [_cell(rec, s, "l2") for s in segs]
+        row = [m] + [_cell(rec, s, "chamfer", notes) for s in segs] + [_cell(rec, s, "l2", notes) for s in segs]
         kin = (rec.get("info") or {}).get("kinematic_fit") if rec.get("status") == "ok" else None
         row.append(f"{kin['chamfer']:.4f}" if isinstance(kin, dict) and "chamfer" in kin else "-")
         row.append(f"{rec['fit_time_s']:.1f}" if "fit_time_s" in rec else "-")
@@ -347,6 +381,9 @@ def results_markdown(results: dict) -> str:
         row.append(f"{rec['peak_rss_mb']:.0f}" if "peak_rss_mb" in rec else "-")
         lines.append("| " + " | ".join(row) + " |")
     lines.append("")
+    lines += notes.lines()
+    if notes.reasons:
+        lines.append("")
     if results.get("skipped"):
         lines.append("Skipped for this scene: " + "; ".join(results["skipped"]) + ".")
     for m, rec in results["methods"].items():
@@ -371,9 +408,10 @@ def paper_tables(all_results: list[dict], methods: list[str]) -> str:
                 v = r["trivial"].get(triv, {}).get(seg, {}).get("chamfer")
                 cells.append("-" if v is None else f"{v:.4f}")
             out.append(f"| *{triv}* | " + " | ".join(cells) + " |")
+        notes = _Notes()
         for m in methods:
-            out.append(f"| {m} | " + " | ".join(_cell(r["methods"].get(m), seg) for r in all_results) + " |")
-        out.append("")
+            out.append(f"| {m} | " + " | ".join(_cell(r["methods"].get(m), seg, "chamfer", notes) for r in all_results) + " |")
+        out += [""] + notes.lines() + [""]
     out += ["### Fit time (s) / peak RSS (MB)", "", "| method | " + " | ".join(scenes) + " |", "|---|" + "---|" * len(scenes)]
     for m in methods:
         cells = []
@@ -441,11 +479,21 @@ def main(argv=None) -> int:
             base.mkdir(parents=True, exist_ok=True)
             (base / "tables.md").write_text(tables)
             print(tables)
-    except (ValueError, KeyError, FileNotFoundError) as e:
+    except (ValueError, KeyError, FileNotFoundError) as e:  # bad input (SceneError is a ValueError)
         if args.debug:
             raise
-        print(f"error: {e}", file=sys.stderr)
+        msg = e.args[0] if isinstance(e, KeyError) and len(e.args) == 1 else str(e)
+        print(f"error: {' '.join(str(msg).split())}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("error: interrupted (finished methods are kept in their result.json)", file=sys.stderr)
+        return 130
+    except Exception as e:  # a bug: one line, traceback with --debug; finished methods are on disk
+        if args.debug:
+            raise
+        print(f"error: internal error {type(e).__name__}: {' '.join(str(e).split())} "
+              "(rerun with --debug for the traceback)", file=sys.stderr)
+        return 1
     return 0
 
 

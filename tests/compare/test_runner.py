@@ -52,7 +52,7 @@ def test_runner_scores_isolates_failures_and_caches(scene_file, tmp_path):
     crash = res["methods"]["toy_method:Crashes"]
     assert crash["status"] == "failed" and "boom" in crash["reason"]
     md = (out / "results.md").read_text()
-    assert "- (RuntimeError: boom)" in md
+    assert "- [1]" in md and "RuntimeError: boom" in md
     # static rest is the floor: its error equals the Chamfer of rest vs ground truth
     s = read_observation(scene_file)
     want = chamfer_sequence([s.rest_points] * 10, list(s.observed.points), s.bbox_diag)
