@@ -574,13 +574,14 @@ class SpringMassSolver:
         return None
 
     def simulate_safe(self, theta_k, theta_c, x0, v0, gravity, fext, n_frames, frame_dt, x0_scale,
-                      store=False, n_sub=None):
+                      store=False, n_sub=None, fused=True):
         """:meth:`simulate` with divergence recovery: on NaN/inf or energy blow-up the substep
         is halved (Spring-Gaus's recovery) up to ``max_halvings`` times, else :class:`Diverged`."""
         n_sub = int(n_sub or self.stable_substeps(theta_k, theta_c, frame_dt))
         why = None
         for _ in range(self.max_halvings + 1):
-            X, V = self.simulate(theta_k, theta_c, x0, v0, gravity, fext, n_frames, frame_dt, n_sub, store)
+            X, V = self.simulate(theta_k, theta_c, x0, v0, gravity, fext, n_frames, frame_dt, n_sub, store,
+                                 fused=fused or not store)
             why = self.check(X, V, theta_k, gravity, fext, x0_scale)
             if why is None:
                 return X, V

@@ -70,6 +70,7 @@ class SpringGausConfig:
     max_substeps: int = 80  # per frame; bounds the stiffness that can be fitted
     max_halvings: int = 4  # divergence recovery: substep halvings before Diverged
     loss: str = "auto"  # "auto" (l2 if tracked else chamfer), "l2", "chamfer"
+    gradient: str = "adjoint"  # "adjoint" (hand-written, one launch) or "autodiff" (Taichi, per substep)
     lsq_damp: float = 1e-3  # Tikhonov weight of the future-state least-squares inverse
     progress: bool = False  # force the tqdm bar even when stderr is not a TTY
 
@@ -233,8 +234,12 @@ class SpringGausMethod:
 
         c_hi = lambda tk: damping_for(tk) + np.log(20.0)  # at most zeta ~ 20 zeta_0  # noqa: E731
 
+        if cfg.gradient not in ("adjoint", "autodiff"):
+            raise ValueError(f"spring_gaus: gradient must be 'adjoint' or 'autodiff', got '{cfg.gradient}'")
+
         def run(tk, tc, store):
-            return solver.simulate_safe(tk, tc, X0, V0, g, fext, T, dt, diag, store=store)
+            return solver.simulate_safe(tk, tc, X0, V0, g, fext, T, dt, diag, store=store,
+                                        fused=cfg.gradient == "adjoint")
 
         # 1) coarse global search over a uniform log-stiffness
         grid = np.linspace(th_hi - cfg.grid_span, th_hi - 0.3, max(cfg.grid_points, 1))

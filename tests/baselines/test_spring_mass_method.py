@@ -184,3 +184,13 @@ def test_recovers_known_stiffness():
     th_fit = np.log(f.info["stiffness_median"])
     assert abs(th_fit - th_true) < np.log(1.5)
     assert f.info["final_loss"] < 0.05 * max(f.info["grid_losses"])
+
+
+def test_adjoint_and_taichi_autodiff_fits_agree(beam):
+    # the fit's gradient path is interchangeable: Taichi autodiff of the substep kernel and the
+    # hand-written adjoint give the same Adam trajectory (to round-off)
+    cfg = {"preset": "quick", "iters": 3, "grid_points": 2, "n_anchors": 30}
+    a = SpringGausMethod().fit(beam, {**cfg, "gradient": "adjoint"}, seed=0)
+    b = SpringGausMethod().fit(beam, {**cfg, "gradient": "autodiff"}, seed=0)
+    np.testing.assert_allclose(a.info["loss_history"], b.info["loss_history"], rtol=1e-9)
+    np.testing.assert_allclose(a.payload.theta_k, b.payload.theta_k, rtol=1e-9, atol=1e-9)
