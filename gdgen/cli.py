@@ -4,7 +4,9 @@ Each subcommand lives with its concept and registers itself here:
 ``scenes.cli`` (validate), ``gdgen.fit.cli`` (fit), ``gdgen.sim.cli`` (simulate).
 Bad input (``ValueError`` incl. :class:`scenes.errors.SceneError`, ``FileNotFoundError``,
 ``KeyError``) prints one line ``error: FILE: FIELD: expected ...`` and exits 2; any other
-exception is an internal error: one line, exit 1. ``--debug`` shows the traceback.
+exception is one line too, exit 1 (``error: the simulation diverged: ...`` for
+:class:`gdgen.methods.Diverged`, ``error: internal error ...`` otherwise). ``--debug`` shows
+the traceback.
 """
 from __future__ import annotations
 
@@ -45,11 +47,16 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         return 130
-    except Exception as e:  # a bug, not bad input: still one line, the traceback with --debug
+    except Exception as e:  # not bad input: still one line, the traceback with --debug
         if args.debug:
             raise
-        print(f"error: internal error {type(e).__name__}: {_one_line(e)} (rerun with --debug for the traceback)",
-              file=sys.stderr)
+        from gdgen.methods import Diverged
+
+        if isinstance(e, Diverged):  # a numerical failure that was detected: say so
+            print(f"error: the simulation diverged: {_one_line(e)}", file=sys.stderr)
+        else:
+            print(f"error: internal error {type(e).__name__}: {_one_line(e)} (rerun with --debug for the traceback)",
+                  file=sys.stderr)
         return 1
 
 

@@ -18,7 +18,7 @@ import sys
 import numpy as np
 import pytest
 
-from badinputs import ACCEPT_CASES, CASES, ERROR_CASES, N, OBS_ERROR_CASES, base_scene, write_base_h5
+from badinputs import ACCEPT_CASES, CASES, ERROR_CASES, N, OBS_ERROR_CASES, base_points, base_scene, write_base_h5
 from scenes.errors import SceneError
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -181,19 +181,6 @@ def test_cli_internal_error_is_one_line_without_traceback(monkeypatch, capsys):
         cli.main(["--debug", "validate", "x.h5"])
 
 
-def test_simulate_cli_bad_inputs(tmp_path, capsys):
-    """gdgen simulate: a missing model file and a bad scene are one error line, exit 2."""
-    from gdgen.cli import build_parser, main
-
-    sub = next(a for a in build_parser()._actions if a.dest == "command")
-    if "simulate" not in sub.choices:
-        pytest.skip("gdgen simulate (gdgen.sim.cli) is not written yet")
-    good = write_base_h5(str(tmp_path / "ok.h5"))
-    rc = main(["simulate", str(tmp_path / "missing_model.pt"), good])
-    err = capsys.readouterr().err
-    assert rc == 2 and "missing_model.pt" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
-
-
 # ---------------------------------------------------------------------------- compare.py
 _COMPARE_CASES = ["missing_file", "corrupt_h5", "dt_nan", "observed_N_mismatch", "wrong_extension"]
 
@@ -277,3 +264,59 @@ def test_method_rejects_nonsense_budgets(method, config):
 
     with pytest.raises(ValueError):
         get_method(method).fit(base_scene(), {"preset": "quick", **config}, 0)
+
+
+# ---------------------------------------------------------------------------- gdgen simulate
+def _simulate_cases(d, model, scene):
+    """(id, argv after 'simulate', field, xfail reason or None)."""
+    from scenes.observation import write_observation
+
+    other = os.path.join(d, "other.h5")
+    write_observation(other, base_scene(base_points(seed=1)))
+    np.save(os.path.join(d, "short_mask.npy"), np.ones(10, bool))
+    with open(os.path.join(d, "junk.pt"), "wb") as f:
+        f.write(b"junk")
+    return [
+        ("missing_model", [os.path.join(d, "missing.pt"), "--scene", scene], "missing.pt", None),
+        ("corrupt_model", [os.path.join(d, "junk.pt"), "--scene", scene], "junk.pt",
+         "gdgen.fit.model_io.load_model: a corrupt model file is an internal error (struct.error), not a clear one"),
+        ("wrong_scene", [model, "--scene", other], "fingerprint", None),
+        ("missing_scene", [model, "--scene", os.path.join(d, "missing.h5")], "missing.h5", None),
+        ("mask_wrong_length", [model, "--scene", scene, "--on", os.path.join(d, "short_mask.npy"),
+                               "--force", "1", "0", "0"], "mask", None),
+        ("bad_on_spec", [model, "--scene", scene, "--on", "bogus", "--force", "1", "0", "0"], "--on", None),
+        ("part_without_parts", [model, "--scene", scene, "--on", "part:99", "--force", "1", "0", "0"], "part", None),
+        ("gravity_nan", [model, "--scene", scene, "--gravity", "nan", "0", "0"], "gravity",
+         "gdgen.sim.cli: a NaN --gravity is not validated (the solver raises Diverged)"),
+        ("force_inf", [model, "--scene", scene, "--force", "inf", "0", "0"], "force",
+         "gdgen.sim.cli: an inf --force is not validated (the solver raises Diverged)"),
+        ("frames_negative", [model, "--scene", scene, "--frames", "-3"], "frames",
+         "gdgen.sim.cli: --frames <= 0 is accepted ('simulated -3 frames')"),
+        ("stiffness_negative", [model, "--scene", scene, "--stiffness-scale", "-1"], "stiffness",
+         "gdgen.sim.cli: a negative --stiffness-scale is not validated (the solver raises Diverged)"),
+        ("damping_negative", [model, "--scene", scene, "--damping", "-1"], "damping",
+         "gdgen.sim.cli: a negative --damping is accepted"),
+    ]
+
+
+_SIM_IDS = ["missing_model", "corrupt_model", "wrong_scene", "missing_scene", "mask_wrong_length", "bad_on_spec",
+            "part_without_parts", "gravity_nan", "force_inf", "frames_negative", "stiffness_negative",
+            "damping_negative"]
+_SIM_XFAIL = {"corrupt_model", "gravity_nan", "force_inf", "frames_negative", "stiffness_negative",
+              "damping_negative"}
+
+
+@pytest.mark.parametrize("cid", [pytest.param(c, marks=[pytest.mark.xfail(strict=True, reason="see _simulate_cases")]
+                                              if c in _SIM_XFAIL else []) for c in _SIM_IDS])
+def test_simulate_cli_rejects_bad_input(cid, model_file, tmp_path, capsys):
+    from gdgen.cli import main
+
+    model, scene = model_file
+    case = next(c for c in _simulate_cases(str(tmp_path), model, scene) if c[0] == cid)
+    _, argv, field, _ = case
+    out_dir = tmp_path / "out"
+    rc = main(["simulate", *argv, "--preset", "quick", "--no-snapshot", "--out", str(out_dir)])
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.strip() and ln.startswith("error")]
+    assert rc == 2 and len(lines) == 1 and field in lines[0] and "Traceback" not in err, err
+    assert not out_dir.exists() or not any(out_dir.iterdir())  # nothing half-written
