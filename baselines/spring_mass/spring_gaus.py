@@ -318,6 +318,8 @@ class SpringGausMethod:
             stiffness_median=float(np.median(k_e)), stiffness_min=float(k_e.min()) if len(k_e) else 0.0,
             stiffness_max=float(k_e.max()) if len(k_e) else 0.0, damping_median=float(np.median(c_e)) if len(c_e) else 0.0,
             fit_time_s=float(fit_time), config=asdict(cfg), skipped=skipped,
+            anchor_mass_total=float(system.mass.sum()), scene_mass_total=float(scene.total_mass),
+            tape_bytes=int(72 * ((T - 1) * int(solver.last_substeps or 0) + 1) * A),  # x, v, f per substep (f64)
         )
         model = SpringGausModel(system, binding, theta_k, theta_c, cfg, scene.fingerprint(), (X[-1], V[-1]))
         return Fitted(self.name, model, info)
