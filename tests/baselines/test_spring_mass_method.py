@@ -194,3 +194,26 @@ def test_adjoint_and_taichi_autodiff_fits_agree(beam):
     b = SpringGausMethod().fit(beam, {**cfg, "gradient": "autodiff"}, seed=0)
     np.testing.assert_allclose(a.info["loss_history"], b.info["loss_history"], rtol=1e-9)
     np.testing.assert_allclose(a.payload.theta_k, b.payload.theta_k, rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.slow
+def test_budgets_on_1000_points_30_frames():
+    # the budgets on a ~1000-point, 30-frame scene (CPU seconds of this process, which
+    # is what the 2-core budget means when the machine is shared): default fit < 60 s, all
+    # rollouts < 10 s, quick preset < 10 s in total
+    import time
+
+    sc = _beam_scene(n=1000, T=30, T2=20, T3=30)
+    m = SpringGausMethod()
+    c0 = time.process_time()
+    f = m.fit(sc, {"preset": "quick"}, seed=0)
+    for seg in ("observed", "future", "novel"):
+        m.rollout(f, sc, seg)
+    assert time.process_time() - c0 < 10.0
+    c0 = time.process_time()
+    f = m.fit(sc, None, seed=0)
+    assert time.process_time() - c0 < 60.0
+    c0 = time.process_time()
+    for seg in ("observed", "future", "novel"):
+        assert np.isfinite(m.rollout(f, sc, seg)).all()
+    assert time.process_time() - c0 < 10.0
