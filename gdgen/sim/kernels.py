@@ -22,14 +22,16 @@ Derivatives (index order F_ab, vec index 3a + b):
 
 (the anisotropic lines are the appendix's J_aniso and H_aniso).
 
-PSD projection (``mode = 2``), a documented conservative approximation instead of a 9x9
-eigen-decomposition per point: mu I, lam cof cof^T and 4 alpha f f^T are PSD; the term
-psi' H_J has eigenvalues in [-B, B] |psi'| with B = sigma_1 + sigma_2 + sigma_3 >= its
-spectral radius (the twist/flip eigenvalues are +-sigma_k and the scaling block is bounded by
-its row sums; computed as sqrt(3 tr C) >= sum sigma_k, no SVD), so it is scaled by
-c = min(1, mu / (|psi'| B)) which keeps mu I + c psi' H_J
-PSD; 2 alpha (I4 - 1) d_ac a_b a_d is dropped where I4 < 1. At rest (F = I) this keeps half of
-the psi' H_J term. ``mode = 1`` returns the exact Hessian (used by the FD tests).
+PSD projection (``mode = 2``): the isotropic part mu/2 tr C + psi(J) is projected exactly
+through its analytic eigensystem (Smith et al. 2019, "Analytic eigensystems for isotropic
+distortion energies"): with F = U S V^T (``ti.svd``), six twist/flip modes
+U (e_i e_j^T -+ e_j e_i^T) V^T / sqrt 2 with eigenvalues mu +- psi'(J) s_k, and three scaling
+modes U diag(q) V^T with q the eigenvectors of the 3x3 matrix
+mu I + psi'' gh gh^T + psi' [[0,s2,s1],[s2,0,s0],[s1,s0,0]], gh = (s1 s2, s0 s2, s0 s1)
+(``ti.sym_eig``); each eigenvalue is clamped at 0. This equals the per-point 9x9 eigenvalue
+clamp of the isotropic Hessian (tested). The anisotropic part is PSD-approximated: 4 alpha f f^T
+is kept, 2 alpha (I4 - 1) d_ac a_b a_d is dropped where I4 < 1. ``mode = 1`` returns the exact
+Hessian (used by the FD tests); the solver's ``project = 3`` clamps the full 9x9 in NumPy.
 """
 
 
@@ -96,22 +98,42 @@ def point_eval(F: _nd3, mu: _nd1, lam: _nd1, alpha: _nd2, axes: _nd2, stable: ti
         psi[n] = e
         for a, b in ti.static(ti.ndrange(3, 3)):
             P[n, a, b] = Pm[a, b]
-        if mode > 0:
-            c = 1.0
-            if mode == 2:
-                # sigma_1 + sigma_2 + sigma_3 <= sqrt(3) |F|_F = sqrt(3 tr C) (no SVD needed)
-                B = ti.sqrt(3.0 * trC)
-                if ti.abs(dpsi) * B > m:
-                    c = m / (ti.abs(dpsi) * B)
-            cd = c * dpsi
+        if mode == 1:
             for a, b, cc, d in ti.static(ti.ndrange(3, 3, 3, 3)):
                 h = l * g[a, b] * g[cc, d]
                 if ti.static(a == cc and b == d):
                     h += m
                 for i, si in ti.static(_EPS2[(a, cc)]):
                     for j, sj in ti.static(_EPS2[(b, d)]):
-                        h += cd * (si * sj) * Fm[i, j]
+                        h += dpsi * (si * sj) * Fm[i, j]
                 H[n, 3 * a + b, 3 * cc + d] = h
+        if mode == 2:
+            # analytic eigensystem of mu I + psi'' g g^T + psi' H_J (Smith et al. 2019): with
+            # F = U S V^T, 6 twist/flip modes U (e_i e_j^T -+ e_j e_i^T) V^T / sqrt 2 with
+            # eigenvalues mu +- psi' s_k, and 3 scaling modes U diag(q) V^T, q the eigenvectors
+            # of mu I + psi'' gh gh^T + psi' [[0,s2,s1],[s2,0,s0],[s1,s0,0]], gh = (s1 s2, s0 s2, s0 s1)
+            U, S, V = ti.svd(Fm, ti.f64)
+            s0, s1, s2 = S[0, 0], S[1, 1], S[2, 2]
+            gh = ti.Vector([s1 * s2, s0 * s2, s0 * s1], ti.f64)
+            Ms = m * ti.Matrix.identity(ti.f64, 3) + l * gh.outer_product(gh) + dpsi * ti.Matrix(
+                [[0.0, s2, s1], [s2, 0.0, s0], [s1, s0, 0.0]], ti.f64)
+            ev, Q = ti.sym_eig(Ms, ti.f64)
+            for r, c_ in ti.static(ti.ndrange(9, 9)):
+                H[n, r, c_] = 0.0
+            for q in ti.static(range(3)):
+                lam_q = ti.max(ev[q], 0.0)
+                Bq = U @ ti.Matrix([[Q[0, q], 0.0, 0.0], [0.0, Q[1, q], 0.0], [0.0, 0.0, Q[2, q]]], ti.f64) @ V.transpose()
+                for r, c_ in ti.static(ti.ndrange(9, 9)):
+                    H[n, r, c_] += lam_q * Bq[r // 3, r % 3] * Bq[c_ // 3, c_ % 3]
+            for i, j, k, sk in ti.static([(1, 2, 0, 0), (0, 2, 1, 1), (0, 1, 2, 2)]):
+                sig = S[sk, sk]
+                for sgn in ti.static([1.0, -1.0]):
+                    # A = (e_i e_j^T + sgn e_j e_i^T)/sqrt2: sgn=-1 twist (mu + psi' s_k), +1 flip (mu - psi' s_k)
+                    lam_t = ti.max(m - sgn * dpsi * sig, 0.0)
+                    Bt = (U[:, i].outer_product(V[:, j]) + sgn * U[:, j].outer_product(V[:, i])) * (0.5 ** 0.5)
+                    for r, c_ in ti.static(ti.ndrange(9, 9)):
+                        H[n, r, c_] += lam_t * Bt[r // 3, r % 3] * Bt[c_ // 3, c_ % 3]
+        if mode > 0:
             for k in ti.static(range(3)):
                 ak = ti.Vector([axes[k, 0], axes[k, 1], axes[k, 2]], ti.f64)
                 Fa = Fm @ ak

@@ -55,7 +55,7 @@ class SolverConfig:
     stiffness_scale: float = 1.0    # s: global multiplier of every modulus
     damping: float = 0.0            # gamma (s): Rayleigh stiffness-proportional damping
     stable: bool = True             # rest-stable Neo-Hookean correction (see kernels)
-    project: int = 3                # 3 exact per-point 9x9 eigenvalue clamp (numpy), 2 cheap analytic bound (slow convergence), 0 none
+    project: int = 2                # 2 analytic iso eigensystem clamp (Taichi), 3 full 9x9 eigh clamp (numpy), 0 none
     fix_rtol: float = 1e-3          # singular-value ratio above which fixed directions are removed
     c_fix: float = 1e3              # residual fixed penalty relative to mass / h^2
     c_floor: float = 1e2            # floor penalty relative to mass / h^2

@@ -87,6 +87,17 @@ def test_projected_hessian_is_psd():
     assert ev.min() >= -1e-9 * np.abs(ev).max()
 
 
+def test_analytic_projection_equals_eigen_clamp_for_isotropic_part():
+    F, mu, lam, _, axes = _random_inputs(n=200, seed=6, scale=0.6)
+    alpha = np.zeros((len(F), 3))
+    _, _, H = eval_points(F, mu, lam + mu, alpha, axes, True, 1)
+    w, V = np.linalg.eigh(H)
+    Hc = (V * np.maximum(w, 0)[:, None, :]) @ np.transpose(V, (0, 2, 1))
+    _, _, H2 = eval_points(F, mu, lam + mu, alpha, axes, True, 2)
+    # same matrix up to the f64 accuracy of ti.svd / ti.sym_eig (~1e-12 relative)
+    np.testing.assert_allclose(H2, Hc, atol=1e-9 * np.abs(Hc).max())
+
+
 def test_rigid_rotation_costs_no_energy_and_rest_is_stress_free():
     rng = np.random.default_rng(4)
     n = 30

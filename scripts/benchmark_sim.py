@@ -1,0 +1,75 @@
+#!/usr/bin/env python
+"""Reduced-solver throughput: steps/s and Newton iterations per step vs J and cubature count.
+
+Model: a 0.4 x 0.1 x 0.1 m bar (lattice of sample points), J Gaussian-RBF handles + the
+constant handle, anisotropic E = (1e5, 2e4, 2e4, 5e4) Pa, density 1000 kg/m^3, fixed at one
+end, sagging under gravity with dt = 1/30 s (the regime of the built-in scenes). Each row
+times ``--steps`` backward-Euler steps after one warm-up step (Taichi compile excluded).
+
+    python scripts/benchmark_sim.py                     # J in 1..32, cubature 100..4000
+    python scripts/benchmark_sim.py --J 8 --cubature 1000 --steps 50
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+
+def run(J: int, n_cub: int, steps: int, project: int, n_points: int) -> dict:
+    from gdgen.sim.reduced_solver import ReducedSolver, SolverConfig
+    from gdgen.sim.synthetic import lattice_box, smooth_model
+
+    nx = max(4, round((n_points / 4) ** (1 / 3) * 4 ** (1 / 3) * 1.6))
+    n_yz = max(2, round(np.sqrt(n_points / nx)))
+    X, v = lattice_box([0.4, 0.1, 0.1], [nx, n_yz, n_yz])
+    model = smooth_model(X, v, max(J, 1), E=(1e5, 2e4, 2e4, 5e4)) if J > 0 else None
+    if J == 0:
+        raise ValueError("J >= 1")
+    fixed = X[:, 0] < X[:, 0].min() + 1e-9
+    s = ReducedSolver(model, 1 / 30, fixed=fixed, config=SolverConfig(n_cubature=n_cub, project=project, damping=0.01))
+    Fext = s.external_load([0.0, 0.0, -9.81])
+    Z = np.zeros((3, s.K))
+    V = np.zeros_like(Z)
+    Z, V = s.step(Z, V, Fext)  # warm-up (kernel compile / caches)
+    s.stats.clear()
+    from threadpoolctl import threadpool_limits
+
+    t0 = time.perf_counter()
+    with threadpool_limits(1, user_api="blas"):
+        for _ in range(steps):
+            Z, V = s._step(Z, V, Fext)
+    dt = time.perf_counter() - t0
+    its = np.array([st.iterations for st in s.stats])
+    return {"J": J, "cubature": len(s.cub), "points": len(X), "K": s.K, "steps_per_s": steps / dt,
+            "newton_per_step": float(its.mean()), "ms_per_newton_iter": 1e3 * dt / its.sum(),
+            "converged": float(np.mean([st.converged for st in s.stats]))}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--J", type=int, nargs="*", default=[1, 2, 4, 8, 16, 32])
+    p.add_argument("--cubature", type=int, nargs="*", default=[100, 500, 1000, 2000, 4000])
+    p.add_argument("--steps", type=int, default=20)
+    p.add_argument("--project", type=int, default=3, help="3 eigen clamp (default), 2 analytic bound")
+    p.add_argument("--points", type=int, default=4000, help="sample points of the bar")
+    args = p.parse_args(argv)
+    from gdgen.ti_runtime import ensure_init
+
+    ensure_init()
+    print(f"# reduced solver benchmark, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}, project={args.project}")
+    print(f"{'J':>3} {'cub':>5} {'K':>4} {'steps/s':>9} {'newton/step':>11} {'ms/iter':>8} {'conv':>5}")
+    for J in args.J:
+        for c in args.cubature:
+            steps = args.steps if (J + 1) * c <= 9 * 1000 else max(3, args.steps // 4)
+            r = run(J, c, steps, args.project, max(args.points, c))
+            print(f"{r['J']:>3} {r['cubature']:>5} {r['K']:>4} {r['steps_per_s']:>9.1f} {r['newton_per_step']:>11.2f} "
+                  f"{r['ms_per_newton_iter']:>8.2f} {r['converged']:>5.2f}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
