@@ -33,7 +33,11 @@ Each run simulates ``--frames`` frames and is classified:
 ``diverged``       the solver raised :class:`gdgen.methods.Diverged` (detected: fine)
 ``rejected``       the solver refused the input up front with ValueError (detected: fine)
 ``SILENT_NAN``     non-finite output returned without an error (a bug)
-``UNBOUNDED``      finite but past the bound without an error (a silent blow-up: a bug)
+``large``          finite, past that bound, but the load is extreme for the material: body
+                   stress rho a L over E > 10 (L the body size), where stretches of 100x are
+                   physical for a hyperelastic solid; not a solver failure
+``UNBOUNDED``      finite but past the bound without an error at a moderate load (a silent
+                   blow-up: a bug)
 ``SILENT_CLAMP``   MPM: particles outside the grid were moved into it without an error
 ``CRASH``          any other exception (a bug)
 =================  ===========================================================================
@@ -69,7 +73,8 @@ F_BOUND = 100.0  # max singular value of F counted as bounded
 DISP_BODIES = 5.0  # displacement bound beyond free fall, in body diagonals
 
 SOLVERS = ("reduced", "mpm", "spring_mass")
-OK_STATUSES = ("ok",)
+OK_STATUSES = ("ok", "large")
+LOAD_RATIO_EXTREME = 10.0  # rho a L / E above which huge deformations are physical
 DETECTED_STATUSES = ("diverged", "rejected")
 BUG_STATUSES = ("SILENT_NAN", "UNBOUNDED", "SILENT_CLAMP", "CRASH")
 
@@ -86,6 +91,7 @@ FULL_BLOCKS = [
     ("E x dt", {"E": E_FULL, "dt": DT_FULL}),
     ("E x nu", {"E": E_FULL, "nu": NU_FULL}),
     ("E x acceleration", {"E": E_FULL, "acc_g": ACC_FULL}),
+    ("nu x acceleration", {"nu": NU_FULL, "acc_g": ACC_FULL}),
     ("J x E", {"J": J_FULL, "E": [1e2, 1e5, 1e9]}),
     ("start x E", {"start": ["inverted", "compressed", "outside_grid"], "E": [1e2, 1e4, 1e6, 1e9]}),
     ("start x dt", {"start": ["inverted", "compressed"], "dt": [1e-4, 1e-2, 1 / 30]}),
@@ -160,12 +166,24 @@ def classify(run: Run, x: np.ndarray, x0: np.ndarray, t_total: float, F: np.ndar
     if F is not None:
         sv = np.linalg.svd(F.reshape(-1, 3, 3), compute_uv=False)
         run.max_stretch = float(sv.max())
+    why = None
     if run.max_disp_m > run.bound_m:
-        run.status, run.reason = "UNBOUNDED", f"displacement {run.max_disp_m:.3g} m > bound {run.bound_m:.3g} m"
+        why = f"displacement {run.max_disp_m:.3g} m > bound {run.bound_m:.3g} m"
     elif run.max_stretch is not None and run.max_stretch > F_BOUND:
-        run.status, run.reason = "UNBOUNDED", f"stretch {run.max_stretch:.3g} > {F_BOUND:g}"
-    else:
+        why = f"stretch {run.max_stretch:.3g} > {F_BOUND:g}"
+    if why is None:
         run.status = "ok"
+        return
+    load = load_ratio(run)
+    if load > LOAD_RATIO_EXTREME:
+        run.status, run.reason = "large", f"{why}; load rho a L / E = {load:.3g}"
+    else:
+        run.status, run.reason = "UNBOUNDED", f"{why}; load rho a L / E = {load:.3g}"
+
+
+def load_ratio(run: Run) -> float:
+    """Dimensionless load rho a L / E: body stress from the acceleration over the modulus."""
+    return DENSITY * run.acc_g * G0 * SIZE / run.E
 
 
 # ---------------------------------------------------------------------------- solvers
@@ -297,7 +315,7 @@ def execute(run: Run, n_frames: int) -> Run:
 
 
 # ---------------------------------------------------------------------------- report
-_SYMBOL = {"ok": "ok", "diverged": "D", "rejected": "R", "SILENT_NAN": "NaN!", "UNBOUNDED": "UNB!",
+_SYMBOL = {"ok": "ok", "large": "large", "diverged": "D", "rejected": "R", "SILENT_NAN": "NaN!", "UNBOUNDED": "UNB!",
            "SILENT_CLAMP": "CLAMP!", "CRASH": "CRASH!"}
 
 
@@ -312,7 +330,9 @@ def _fmt(v) -> str:
 def markdown(runs: list[Run], blocks, n_frames: int, total_s: float) -> str:
     lines = ["# Solver stress sweep", "",
              f"{len(runs)} runs of {n_frames} frames, {total_s:.0f} s. Body: {SIZE} m cube, {N_AXIS}^3 lattice points, "
-             f"{DENSITY:g} kg/m^3; acceleration along -z. Symbols: ok = finite and bounded; D = Diverged raised "
+             f"{DENSITY:g} kg/m^3; acceleration along -z. Symbols: ok = finite and bounded; large = finite, "
+             f"deformation past the bound at an extreme load rho a L / E > {LOAD_RATIO_EXTREME:g} (physical, not a "
+             "failure); D = Diverged raised "
              "(detected); R = rejected up front (ValueError); NaN! / UNB! / CLAMP! / CRASH! = silent failure (bug).",
              f"Nominal values: E {NOMINAL['E']:g} Pa, nu {NOMINAL['nu']}, dt 1/30 s, a 1 g, J {NOMINAL['J']}, "
              "start rest (cantilever).", ""]
@@ -328,8 +348,8 @@ def markdown(runs: list[Run], blocks, n_frames: int, total_s: float) -> str:
         lines += [f"## {name}", ""]
         for s in SOLVERS:
             srs = [r for r in rs if r.solver == s]
-            if not srs:
-                continue
+            if not srs or ("J" in keys and s != "reduced") or ("nu" in keys and s == "spring_mass"):
+                continue  # the block's axis is not this solver's
             lines.append(f"**{s}**")
             lines.append("")
             if len(keys) == 2:

@@ -121,13 +121,16 @@ def _compare(args, cwd, timeout=300):
                           capture_output=True, text=True, timeout=timeout)
 
 
-def test_compare_keeps_finished_methods_when_a_worker_dies_or_returns_nan(tmp_path):
+def test_compare_keeps_finished_methods_and_never_writes_nan(tmp_path):
+    """One run: a good method, a worker that dies hard, a method returning NaN, then one that
+    kills the runner itself. Everything finished before the kill is on disk, no NaN reached
+    any file, and a rerun resumes from the cache."""
     scene = write_base_h5(str(tmp_path / "fall.h5"))
     out = tmp_path / "run"
-    r = _compare(["--scene", scene, "--out", str(out),
-                  "--methods", "toy_methods:FreeFall,toy_methods:WorkerDies,toy_methods:ReturnsNaN"], tmp_path)
-    assert r.returncode == 0, r.stderr
-    res = json.loads((out / "results.json").read_text())
+    methods = "toy_methods:FreeFall,toy_methods:WorkerDies,toy_methods:ReturnsNaN,toy_methods:KillsRunner"
+    r = _compare(["--scene", scene, "--out", str(out), "--methods", methods], tmp_path)
+    assert r.returncode != 0  # the runner was killed part-way
+    res = json.loads((out / "results.json").read_text())  # rewritten after every method
     ff = res["methods"]["toy_methods:FreeFall"]
     assert ff["status"] == "ok" and ff["segments"]["observed"]["chamfer"] < 1e-10
     dies = res["methods"]["toy_methods:WorkerDies"]
@@ -135,33 +138,24 @@ def test_compare_keeps_finished_methods_when_a_worker_dies_or_returns_nan(tmp_pa
     nan = res["methods"]["toy_methods:ReturnsNaN"]
     assert nan["segments"]["observed"]["status"] == "ok"
     assert nan["segments"]["future"]["status"] == "failed" and "non-finite" in nan["segments"]["future"]["reason"]
-    # the finished methods' predictions are on disk and no NaN reached any output file
-    for m in ("toy_methods_FreeFall", "toy_methods_ReturnsNaN"):
-        pred = read_observation(out / "predictions" / f"{m}.h5")  # read_observation rejects NaN
-        assert pred.observed is not None
-    assert read_observation(out / "predictions" / "toy_methods_ReturnsNaN.h5").future is None
+    assert "toy_methods:KillsRunner" not in res["methods"]
+    # the finished methods' predictions are on disk; read_observation rejects any NaN
+    assert read_observation(out / "predictions" / "toy_methods_FreeFall.h5").future is not None
+    pred = read_observation(out / "predictions" / "toy_methods_ReturnsNaN.h5")
+    assert pred.observed is not None and pred.future is None
+
     def no_nan(tok):
         raise AssertionError(f"{tok} in results.json")
 
     json.loads((out / "results.json").read_text(), parse_constant=no_nan)
-    md = (out / "results.md").read_text()
-    assert "worker exited with code 3" in md
-
-
-def test_interrupted_comparison_keeps_results_and_resumes_from_cache(tmp_path):
-    scene = write_base_h5(str(tmp_path / "fall.h5"))
-    out = tmp_path / "run"
-    r = _compare(["--scene", scene, "--out", str(out), "--methods", "toy_methods:FreeFall,toy_methods:KillsRunner"],
+    # resume: the finished method comes from its cache, the failed one is rerun
+    r = _compare(["--scene", scene, "--out", str(out), "--methods", "toy_methods:FreeFall,toy_methods:WorkerDies"],
                  tmp_path)
-    assert r.returncode != 0  # the runner was killed part-way
-    res = json.loads((out / "results.json").read_text())  # written after every method
-    assert res["methods"]["toy_methods:FreeFall"]["status"] == "ok"
-    assert (out / "methods" / "toy_methods_FreeFall" / "result.json").exists()
-    assert read_observation(out / "predictions" / "toy_methods_FreeFall.h5").observed is not None
-    r = _compare(["--scene", scene, "--out", str(out), "--methods", "toy_methods:FreeFall"], tmp_path)
     assert r.returncode == 0, r.stderr
     res = json.loads((out / "results.json").read_text())
     assert res["methods"]["toy_methods:FreeFall"].get("cached") is True
+    assert not res["methods"]["toy_methods:WorkerDies"].get("cached")
+    assert "worker exited with code 3" in (out / "results.md").read_text()
 
 
 # ---------------------------------------------------------------------------- model files

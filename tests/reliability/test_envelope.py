@@ -1,0 +1,92 @@
+"""Pins the stability envelope documented in docs/stability.md (measured by
+``scripts/stress.py``) with a small subset: inside the envelope every solver stays finite and
+bounded; outside it, divergence is detected (``Diverged``), never silent (no NaN returned, no
+unbounded state without an error)."""
+from __future__ import annotations
+
+import importlib.util
+import os
+import sys
+
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+FRAMES = 8
+
+
+@pytest.fixture(scope="module")
+def stress():
+    spec = importlib.util.spec_from_file_location("stress", os.path.join(ROOT, "scripts", "stress.py"))
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["stress"] = mod  # dataclasses resolve their module through sys.modules
+    spec.loader.exec_module(mod)
+    from gdgen.ti_runtime import ensure_init
+
+    ensure_init()
+    return mod
+
+
+def _run(stress, solver, **kw):
+    p = dict(stress.NOMINAL, **kw)
+    r = stress.Run(solver, float(p["E"]), float(p["nu"]), float(p["dt"]), float(p["acc_g"]), int(p["J"]), p["start"])
+    return stress.execute(r, FRAMES)
+
+
+# (solver, overrides): inside the documented envelope -> must be "ok"
+INSIDE = [
+    ("reduced", dict(E=1e2, dt=1 / 30)),
+    ("reduced", dict(E=1e9, dt=1 / 30, nu=0.49)),
+    ("reduced", dict(E=1e5, J=32, dt=1e-4)),
+    ("reduced", dict(E=1e2, start="inverted")),
+    ("reduced", dict(E=1e5, nu=0.49, acc_g=100.0)),
+    ("mpm", dict(E=1e5, dt=1 / 30)),
+    ("mpm", dict(E=1e9, dt=1e-3)),
+    ("mpm", dict(E=1e4, start="inverted")),
+    ("spring_mass", dict(E=1e6, dt=1 / 30, acc_g=100.0)),
+    ("spring_mass", dict(E=1e9, dt=1e-3)),
+]
+
+# outside the envelope: the solver must raise Diverged (detected), never return silently
+OUTSIDE = [
+    ("mpm", dict(E=1e9, dt=1 / 30)),  # CFL needs ~2000 substeps per frame, capped at 64
+    ("mpm", dict(start="outside_grid")),  # particles 10 grid extents away from the grid
+    ("spring_mass", dict(E=1e9, dt=1 / 30)),  # needs ~6000 substeps, 4 halvings of 64 are not enough
+    ("reduced", dict(nu=0.0, acc_g=100.0)),  # lam = 0: the stable Neo-Hookean energy is unbounded below
+]
+
+
+@pytest.mark.parametrize("solver,kw", INSIDE, ids=[f"{s}-{'-'.join(f'{k}={v:g}' if not isinstance(v, str) else v for k, v in kw.items())}" for s, kw in INSIDE])
+def test_inside_envelope_stays_finite_and_bounded(stress, solver, kw):
+    r = _run(stress, solver, **kw)
+    assert r.status == "ok", f"{r.status}: {r.reason}"
+    assert r.max_disp_m is not None and np.isfinite(r.max_disp_m) and r.max_disp_m <= r.bound_m
+
+
+@pytest.mark.parametrize("solver,kw", OUTSIDE, ids=[f"{s}-{'-'.join(f'{k}={v:g}' if not isinstance(v, str) else v for k, v in kw.items())}" for s, kw in OUTSIDE])
+def test_outside_envelope_divergence_is_detected(stress, solver, kw):
+    r = _run(stress, solver, **kw)
+    assert r.status == "diverged", f"{r.status}: {r.reason}"
+    assert r.status not in stress.BUG_STATUSES
+
+
+def test_classifier_flags_silent_failures(stress):
+    """The sweep's own classifier: NaN returned -> SILENT_NAN; a moderate-load blow-up ->
+    UNBOUNDED; the same deformation at an extreme load rho a L / E > 10 -> large."""
+    x0 = np.zeros((4, 3))
+    r = stress.Run("reduced", 1e5, 0.3, 1 / 30, 1.0, 8, "rest")
+    x = np.zeros((3, 4, 3))
+    x[2, 1, 0] = np.nan
+    stress.classify(r, x, x0, 2 / 30)
+    assert r.status == "SILENT_NAN"
+    x = np.zeros((3, 4, 3))
+    x[2, 1, 0] = 1e3  # m: far past 1/2 g t^2 + 5 body diagonals
+    stress.classify(r, x, x0, 2 / 30)
+    assert r.status == "UNBOUNDED"
+    r2 = stress.Run("reduced", 1e2, 0.3, 1 / 30, 100.0, 8, "rest")  # rho a L / E = 98
+    stress.classify(r2, x, x0, 2 / 30)
+    assert r2.status == "large"
+    F = np.tile(np.eye(3), (3, 4, 1, 1))
+    F[1, 0] *= 1e3  # stretch 1000 at a moderate load
+    stress.classify(r, np.zeros((3, 4, 3)), x0, 2 / 30, F)
+    assert r.status == "UNBOUNDED" and "stretch" in r.reason
