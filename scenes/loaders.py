@@ -221,16 +221,24 @@ def sample_mesh(mesh, n_samples: int, *, seed: int = 0, surface_fraction: float 
     lo, hi = mesh.bounds
     fill = min(1.0, abs(float(mesh.volume)) / max(float(np.prod(hi - lo)), 1e-300))
     inside = []
-    have = 0
-    for _ in range(200):  # fill ratio of ~1e-3 still converges in a few rounds
-        cand = rng.uniform(lo, hi, size=(int(min(2e5, max(1000, 1.5 * (n_int - have) / max(fill, 1e-3)))), 3))
+    have = tried = 0
+    # Candidate budget: enough for the expected fill ratio (3x margin), at most 3e6 (~10 s with
+    # embree). A mesh whose contains() disagrees with its own volume (self-intersecting,
+    # corrupt) is detected on the first batch and topped up with surface samples instead.
+    # A fill ratio below 1e-4 (a very thin sheet or rod, or a corrupt mesh) is not worth
+    # rejection sampling: all samples go on the surface (the mass still uses the volume).
+    budget = 0 if fill < 1e-4 else min(3_000_000, max(100_000, int(3 * n_int / fill)))
+    while have < n_int and tried < budget:
+        m = int(min(2e5, max(2e4, 1.5 * (n_int - have) / fill)))
+        cand = rng.uniform(lo, hi, size=(m, 3))
+        tried += m
         got = cand[mesh.contains(cand)]
         inside.append(got)
         have += len(got)
-        if have >= n_int:
+        if tried == m and fill * m >= 20 and len(got) < 0.1 * fill * m:
             break
-    interior = np.concatenate(inside)[:n_int]
-    if len(interior) < n_int:  # pathological fill ratio: top up with surface samples
+    interior = np.concatenate(inside)[:n_int] if inside else np.zeros((0, 3))
+    if len(interior) < n_int:  # pathological mesh: top up with surface samples
         extra, _ = _sample_surface(mesh, n_int - len(interior), rng)
         surf = np.concatenate([surf, extra])
     pts = np.concatenate([surf, interior])

@@ -208,3 +208,61 @@ def test_tracked_l2_and_sequence(seed, T, n):
         tracked_l2(a, b[:, :-1] if n > 1 else b[:-1] if T > 1 else b[:, :, :2], 1.0)
     with pytest.raises(ValueError):
         chamfer(a[0], a[0][:0])
+
+
+@SETTINGS
+@given(st.integers(0, 2**32 - 1), st.integers(4, 40), st.sampled_from([".obj", ".stl", ".ply", ".glb", ".off"]),
+       st.floats(0.01, 10.0))
+def test_random_convex_meshes_load_as_solids(seed, n, ext, size):
+    import trimesh
+
+    rng = np.random.default_rng(seed)
+    hull = trimesh.convex.convex_hull(size * rng.normal(size=(n, 3)))
+    if hull.volume < 1e-6 * size**3:  # (nearly) flat hull: not a solid
+        return
+    with tempfile.TemporaryDirectory() as d:
+        p = os.path.join(d, "m" + ext)
+        hull.export(p)
+        s = load_geometry(p, n_samples=200, seed=seed, density=700.0)
+        # the file stores rounded vertices (OBJ: 8 digits): compare with the mesh it holds
+        hull = trimesh.load(p, force="mesh")
+        hull.merge_vertices()
+    assert s.representation == "mesh" and s.n_points == 200 and s.attrs["watertight"]
+    # mass = density x enclosed volume, shared equally by the samples
+    np.testing.assert_allclose(s.total_mass, 700.0 * abs(hull.volume), rtol=1e-9)
+    n_surf = s.attrs["surface_samples"]
+    inside = hull.contains(s.rest_points[n_surf:])
+    assert inside.all()
+    # surface samples lie on the hull: for a convex polytope max_f (n_f . x - o_f) is the signed
+    # distance for points inside or on it, zero on the surface (up to float32/float64 round-off)
+    nrm = hull.face_normals
+    off = (hull.triangles[:, 0] * nrm).sum(1)
+    sd = (s.rest_points[:n_surf] @ nrm.T - off).max(1)
+    assert np.abs(sd).max() < 1e-5 * size
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # trimesh casting NaN garbage while parsing
+@SETTINGS
+@given(st.integers(0, 2**32 - 1), st.sampled_from([".obj", ".stl", ".ply", ".glb", ".off"]), st.floats(0.0, 1.0),
+       st.booleans())
+def test_corrupt_meshes_never_raise_other_exceptions(seed, ext, where, garbage):
+    import trimesh
+
+    rng = np.random.default_rng(seed)
+    with tempfile.TemporaryDirectory() as d:
+        p = os.path.join(d, "m" + ext)
+        trimesh.creation.icosphere(subdivisions=1).export(p)
+        data = open(p, "rb").read()
+        if garbage:  # overwrite a random span with random bytes
+            i = int(where * (len(data) - 1))
+            data = data[:i] + rng.bytes(min(64, len(data) - i)) + data[i + 64:]
+        else:
+            data = data[: int(where * (len(data) - 1))]
+        open(p, "wb").write(data)
+        try:
+            s = load_geometry(p, n_samples=50)
+        except SceneError as e:
+            assert p in str(e)
+            return
+    # a partially readable file may still hold a valid mesh; then the scene must be sane
+    assert s.n_points == 50 and np.isfinite(s.rest_points).all() and (s.mass > 0).all()
