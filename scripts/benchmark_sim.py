@@ -54,7 +54,7 @@ def main(argv=None) -> int:
     p.add_argument("--J", type=int, nargs="*", default=[1, 2, 4, 8, 16, 32])
     p.add_argument("--cubature", type=int, nargs="*", default=[100, 500, 1000, 2000, 4000])
     p.add_argument("--steps", type=int, default=20)
-    p.add_argument("--project", type=int, default=3, help="3 eigen clamp (default), 2 analytic bound")
+    p.add_argument("--project", type=int, default=2, help="2 analytic eigensystem clamp (default), 3 numpy 9x9 eigh clamp")
     p.add_argument("--points", type=int, default=4000, help="sample points of the bar")
     args = p.parse_args(argv)
     from gdgen.ti_runtime import ensure_init

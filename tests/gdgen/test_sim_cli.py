@@ -1,0 +1,67 @@
+"""`gdgen simulate` end to end and the output writers (points, splats with Sigma' = F Sigma F^T)."""
+import json
+
+import numpy as np
+import pytest
+
+from gdgen.sim.reduced_solver import ReducedSolver, SolverConfig, handle_index
+from gdgen.sim.synthetic import lattice_box, smooth_model
+from scenes.scene import make_scene
+
+pytestmark = pytest.mark.filterwarnings("ignore::SyntaxWarning")
+
+
+def test_simulate_cli_writes_points_observation_and_summary(tmp_path):
+    fit = pytest.importorskip("gdgen.fit")
+    from gdgen.cli import main
+    from scenes.observation import read_observation, write_observation
+
+    X, v = lattice_box([0.2, 0.05, 0.05], [8, 2, 2])
+    scene = make_scene("clibar", "points", X, volume=np.full(len(X), v), fixed=X[:, 0] < X[:, 0].min() + 1e-9)
+    h5 = tmp_path / "bar.h5"
+    write_observation(h5, scene)
+    scene = read_observation(h5)
+    res = fit.fit_eigenmodes_geometry_only(scene, {"preset": "quick", "steps_notraj": 5}, seed=0, progress=False)
+    model_path = tmp_path / "bar.pt"
+    fit.save_model(model_path, res, scene)
+    np.save(tmp_path / "mask.npy", X[:, 0] > X[:, 0].max() - 1e-9)
+    out = tmp_path / "sim"
+    rc = main(["simulate", str(model_path), "--scene", str(h5), "--frames", "4", "--out", str(out),
+               "--stiffness-scale", "1.0", "--gravity", "0", "0", "-9.81", "--force", "0", "0", "1",
+               "--on", str(tmp_path / "mask.npy"), "--no-snapshot", "--preset", "quick"])
+    assert rc == 0
+    pts = np.load(out / "points.npy")
+    assert pts.shape == (4, len(X), 3) and np.isfinite(pts).all()
+    np.testing.assert_allclose(pts[0], X, atol=1e-6)  # frame 0 is the rest state
+    pred = read_observation(out / "prediction.h5")
+    np.testing.assert_allclose(pred.observed.points, pts, atol=1e-5)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == 4 and summary["newton"]["steps"] == 3
+    # bad mask file: one-line error, exit code 2
+    np.save(tmp_path / "bad.npy", np.ones(3, bool))
+    assert main(["simulate", str(model_path), "--scene", str(h5), "--frames", "2", "--out", str(out),
+                 "--stiffness-scale", "1", "--force", "1", "0", "0", "--on", str(tmp_path / "bad.npy"),
+                 "--no-snapshot"]) == 2
+
+
+def test_gaussian_outputs_follow_deformation_gradient(tmp_path):
+    gs = pytest.importorskip("scenes.gaussians")
+    from gdgen.sim.outputs import write_outputs
+
+    X, v = lattice_box([0.1, 0.1, 0.1], 3)
+    model = smooth_model(X, v, 2)
+    g = gs.gaussians_from_points(X, scale=0.01)
+    scene = make_scene("gs", "gaussians", X, volume=model.volume, gaussians=g)
+    s = ReducedSolver(model, 1 / 30)
+    z = np.zeros((model.n_handles, 3, 4))
+    D = np.array([[0.1, 0.02, 0.0], [0.0, -0.05, 0.0], [0.0, 0.0, 0.03]])
+    z[0, :, :3] = D  # constant handle: homogeneous deformation F = I + D everywhere
+    Zs = np.stack([np.zeros((3, s.K)), handle_index(z)])
+    written = write_outputs(tmp_path, scene, s, Zs, snapshot=False)
+    assert "PLYs" in written["gaussians"]
+    g1 = gs.read_gs_ply(tmp_path / "splats" / "frame_00001.ply")
+    F = np.eye(3) + D
+    np.testing.assert_allclose(g1.centres, X @ F.T, atol=1e-6)
+    want = F @ g.covariances @ F.T
+    # PLY stores float32 log-scales and quaternions: compare at float32 precision
+    np.testing.assert_allclose(g1.covariances, want, rtol=1e-4, atol=1e-4 * np.abs(want).max())
