@@ -67,7 +67,7 @@ class SpringGausConfig:
     max_fit_seconds: float = 120.0  # wall-clock safety cap on the Adam loop (iters is the budget)
     cfl: float = 0.7  # substep h = cfl * 2 / (omega_max + gamma_max) (the bound is conservative)
     min_substeps: int = 2
-    max_substeps: int = 80  # per frame; bounds the stiffness that can be fitted
+    max_substeps: int = 160  # per frame; bounds the stiffness that can be fitted
     max_halvings: int = 4  # divergence recovery: substep halvings before Diverged
     loss: str = "auto"  # "auto" (l2 if tracked else chamfer), "l2", "chamfer"
     gradient: str = "adjoint"  # "adjoint" (hand-written, one launch) or "autodiff" (Taichi, per substep)
