@@ -33,6 +33,13 @@ Tikhonov-regularised least-squares inverse, velocity from the second-order backw
 difference (3 x_T - 4 x_{T-1} + x_{T-2}) / (2 dt); then simulated forward. For untracked
 observations (no correspondence to invert) the future starts from the fitted model's own
 state at the end of its observed rollout. Fixed points are reported at their rest position.
+
+Limits (inherent to an explicit spring-mass model, stated so the table can be read): the
+stiffness is bounded by the substep budget (``max_substeps`` per frame with
+h = cfl * 2 / (omega + gamma)), so rigid and articulated objects are approximated by the
+stiffest stable springs and sag/wobble; kNN springs may join separate bodies closer than
+``spring_radius`` voxels; points follow interpolated anchor *displacements* (no local
+rotation), which is exact for translations and approximate for large rotations.
 """
 from __future__ import annotations
 
