@@ -231,7 +231,8 @@ def frame_strip(frames: list, colours=None, *, faces=None, width: int = 320, hei
 
 
 def snapshot_grid(rows: dict, path, *, frame_ids=None, labels: bool = True, colours=None, faces=None,
-                  width: int = 320, height: int = 240, camera: Camera | None = None, title: str | None = None):
+                  width: int = 320, height: int = 240, camera: Camera | None = None, title: str | None = None,
+                  column_labels: list[str] | None = None):
     """Write a PNG grid (atomically): one row per entry of ``rows`` (e.g. 'ground truth' then
     each method), one column per frame.
 
@@ -239,7 +240,8 @@ def snapshot_grid(rows: dict, path, *, frame_ids=None, labels: bool = True, colo
     already selected); frame_ids: the frame index of each column, used as column labels
     (default 0..T-1). colours: None, one (3,)/(N,3) array for all rows, or {name: array}.
     faces: None, (F,3) for every row, or {name: (F,3)} (rows whose frames are mesh vertices).
-    One camera frames the union of all frames. Returns the rendered grid (H_img, W_img, 3).
+    One camera frames the union of all frames. ``column_labels`` replaces the default
+    "frame <id>" titles. Returns the rendered grid (H_img, W_img, 3) uint8.
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -276,7 +278,7 @@ def snapshot_grid(rows: dict, path, *, frame_ids=None, labels: bool = True, colo
             for s in ax.spines.values():
                 s.set_color("0.8")
             if labels and i == 0:
-                ax.set_title(f"frame {frame_ids[j]}", fontsize=9, pad=3)
+                ax.set_title(column_labels[j] if column_labels else f"frame {frame_ids[j]}", fontsize=9, pad=3)
         if labels:
             y = 1 - (top + (i + 0.5) * height / dpi) / H
             fig.text(0.1 / W, y, name, ha="left", va="center", fontsize=9, wrap=True)
@@ -296,3 +298,81 @@ def snapshot_grid(rows: dict, path, *, frame_ids=None, labels: bool = True, colo
             os.remove(tmp)
         raise
     return grid
+
+
+# ---------------------------------------------------------------------------- scenes
+def scene_colours(scene):
+    """Colours to draw a scene's sample points with: the splat colours (G,3) of a Gaussian
+    scene, else None (the default colour)."""
+    g = getattr(scene, "gaussians", None)
+    if g is not None and len(g.colours) == scene.n_points:
+        return np.asarray(g.colours, float)
+    return None
+
+
+def scene_grid(scene, path, *, n_cols: int = 5, width: int = 320, height: int = 240) -> np.ndarray:
+    """PNG grid of a scene's segments: one row per segment (observed, future, novel; the
+    rest state alone when there is none), ``n_cols`` evenly spaced frames each."""
+    segs = scene.segments()
+    rows = {}
+    for name, seg in segs.items():
+        T = seg.n_frames
+        cols = np.linspace(0, T - 1, n_cols).round().astype(int).tolist()
+        rows[f"{name}\n(T={T}; frames\n{','.join(map(str, cols))})"] = [seg.frame(t) for t in cols]
+    labels = [f"{k / max(n_cols - 1, 1):.0%} of segment" for k in range(n_cols)]
+    if not rows:
+        rows, labels = {"rest": [scene.rest_points]}, ["rest"]
+    col = scene_colours(scene)
+    tracked = all(s.tracked for s in segs.values())
+    return snapshot_grid(rows, path, colours=col if tracked else None, width=width, height=height,
+                         title=f"{scene.name} [{scene.representation}]", column_labels=labels)
+
+
+def _bench(n_frames: int = 20) -> dict:
+    import time
+
+    import trimesh
+
+    x = np.random.default_rng(0).uniform(-0.1, 0.1, (1500, 3))
+    t = time.perf_counter()
+    render_points(x)
+    out = {"first_render_s": time.perf_counter() - t}
+    cam = camera_for([x])
+    s = trimesh.creation.icosphere(3, 0.1)
+    for name, fn in [("points_N1500_ms", lambda i: render_points(x + 1e-3 * i, (1, 0, 0), camera=cam)),
+                     ("mesh_F1280_ms", lambda i: render_mesh(s.vertices * (1 + 0.01 * i), s.faces, camera=cam))]:
+        fn(0)
+        t = time.perf_counter()
+        for i in range(n_frames):
+            fn(i)
+        out[name] = (time.perf_counter() - t) / n_frames * 1000
+    return out
+
+
+def main(argv=None) -> int:
+    """``python -m gdgen.snapshots SCENE_OR_FILE [--out PNG]`` renders a scene's segments;
+    ``--bench`` prints milliseconds per frame (320x240, warm renderer)."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m gdgen.snapshots", description=main.__doc__)
+    p.add_argument("scene", nargs="?", help="observation .h5, geometry file or built-in scene name")
+    p.add_argument("--out", default=None, help="PNG path (default: SCENE.png in the current directory)")
+    p.add_argument("--bench", action="store_true", help="time rendering instead")
+    a = p.parse_args(argv)
+    if a.bench:
+        for k, v in _bench().items():
+            print(f"{k}: {v:.3g}")
+        return 0
+    if not a.scene:
+        p.error("give a scene or --bench")
+    from scenes.loaders import load_scene_file
+
+    sc = load_scene_file(a.scene)
+    out = a.out or f"{sc.name}.png"
+    scene_grid(sc, out)
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -138,3 +138,24 @@ def test_render_in_process_after_torch_and_taichi():
     img = render_points(_blob([0, 0, 0]), (0, 1, 0), camera=CAM)
     m = _mask(img, (0, 1, 0))
     np.testing.assert_allclose(np.argwhere(m).mean(0), [H / 2, W / 2], atol=4)
+
+
+def test_scene_grid_uses_splat_colours(tmp_path):
+    from PIL import Image
+
+    from gdgen.snapshots import scene_colours, scene_grid
+    from scenes.gaussians import gaussians_from_points
+    from scenes.scene import Segment, make_scene
+
+    x = _blob([0, 0, 0.3], n=200, r=0.1)
+    g = gaussians_from_points(x, colours=(0.0, 0.8, 0.0), scale=0.01)
+    T = 4
+    obs = Segment(time=np.arange(T) / 30, gravity=np.array([0, 0, -9.81]),
+                  points=np.stack([x - [0, 0, 0.02 * t] for t in range(T)]))
+    sc = make_scene("blob", "gaussians", x, gaussians=g, observed=obs)
+    np.testing.assert_array_equal(scene_colours(sc), g.colours)
+    grid = scene_grid(sc, tmp_path / "s.png", n_cols=3)
+    back = np.asarray(Image.open(tmp_path / "s.png").convert("RGB")).astype(int)
+    np.testing.assert_array_equal(back, grid)
+    green = (back[..., 1] > 120) & (back[..., 0] < 60) & (back[..., 2] < 60)
+    assert green.sum() > 300  # splat colour, not the default blue

@@ -273,3 +273,17 @@ def test_load_scene_file_names(monkeypatch):
     seen = []
     monkeypatch.setattr(reg, "load_scene", lambda key: seen.append(key) or "scene")
     assert load_scene_file("duck") == "scene" and seen == ["duck"]
+
+
+def test_big_endian_ply_and_empty_face_element(tmp_path):
+    pts = _cloud(30)
+    p = tmp_path / "be.ply"
+    head = (f"ply\nformat binary_big_endian 1.0\ncomment scanner output\nelement vertex {len(pts)}\n"
+            "property float x\nproperty float y\nproperty float z\nproperty uchar red\n"
+            "element face 0\nproperty list uchar int vertex_indices\nend_header\n")
+    rows = np.empty(len(pts), dtype=[("x", ">f4"), ("y", ">f4"), ("z", ">f4"), ("red", "u1")])
+    rows["x"], rows["y"], rows["z"], rows["red"] = pts[:, 0], pts[:, 1], pts[:, 2], 7
+    p.write_bytes(head.encode() + rows.tobytes())
+    s = load_geometry(p)
+    assert s.representation == "points"
+    np.testing.assert_allclose(s.rest_points, pts.astype(np.float32))
