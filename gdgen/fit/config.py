@@ -71,8 +71,9 @@ class FitConfig:
     chamfer_points: int = 512  # observed points per untracked frame in the Chamfer term
     # --- no-trajectory (Simplicits-like) mode
     notraj_sigma: float = 0.1  # std of the random affine handle perturbations (normalised)
-    notraj_w_ortho: float = 1.0
+    notraj_w_ortho: float = 100.0
     steps_notraj: int = 800
+    notraj_input_gain: float = 1.0  # smooth (low-frequency) modes, as Simplicits
     # --- misc
     dtype: str = "float32"  # training precision; evaluation for the reduced model is float64
     threads: int = 1  # torch intra-op threads (1 is fastest on a shared 2-core box)
@@ -89,7 +90,7 @@ class FitConfig:
                 n_handles=4, mlp_layers=4, mlp_width=32, attn_layers=1, attn_dim=16,
                 steps_stage1=150, steps_stage2=60, steps_notraj=100, batch_points=256,
                 cubature_points=128, batch_frames=4, chamfer_points=256, n_global_anchors=64,
-                wprev_every=10, lr=3e-3,
+                wprev_every=10, lr=1e-2,
             )
         else:
             raise ValueError(f"unknown FitConfig preset '{name}' (use 'default' or 'quick')")

@@ -153,6 +153,18 @@ def _chamfer_torch(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return d.min(1).values.mean() + d.min(0).values.mean()
 
 
+class _f32_init:
+    """Build modules under float32 default dtype, so the seeded init is the same whatever the
+    caller's torch default dtype is (then cast to the training dtype)."""
+
+    def __enter__(self):
+        self.prev = torch.get_default_dtype()
+        torch.set_default_dtype(torch.float32)
+
+    def __exit__(self, *exc):
+        torch.set_default_dtype(self.prev)
+
+
 def _cosine(step: int, total: int, decay: float) -> float:
     return decay + (1 - decay) * 0.5 * (1 + math.cos(math.pi * min(step, total) / max(total, 1)))
 
@@ -197,7 +209,9 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
     axes = torch.as_tensor(np.asarray(cfg.axes, float), dtype=dtype)
     axes = axes / axes.norm(dim=-1, keepdim=True)
 
-    field_net = EigenmodeField(J, cfg.mlp_layers, cfg.mlp_width, centre, scale / cfg.input_gain).to(dtype)
+    with _f32_init():
+        field_net = EigenmodeField(J, cfg.mlp_layers, cfg.mlp_width, centre, scale / cfg.input_gain)
+    field_net = field_net.to(dtype)
     field_net.data_init(xw, cfg.init_w_std)
     traj = _Trajectories(segments, centre, scale, N, dtype)
     n_fr = traj.n
@@ -295,7 +309,9 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
     nbr = torch.as_tensor(knn)
     Lop = torch.as_tensor(lsq_gradient_operator(xn.double().numpy(), knn), dtype=dtype)
     anchors = torch.randperm(N, generator=gen)[:min(cfg.n_global_anchors, N)]
-    material = MaterialField(J, cfg.material_inputs, cfg.attn_dim, cfg.attn_layers, cfg.isotropic).to(dtype)
+    with _f32_init():
+        material = MaterialField(J, cfg.material_inputs, cfg.attn_dim, cfg.attn_layers, cfg.isotropic)
+    material = material.to(dtype)
     Wprev = torch.zeros(N, 5, dtype=dtype)  # log-scaled per-term energy: uniform at start
     feat = None
     n_E = 1 if cfg.isotropic else 4
@@ -448,7 +464,8 @@ def fit_eigenmodes_geometry_only(scene, config: FitConfig | dict | None = None, 
     """Simplicits-style eigenmodes from geometry alone (no observation, paper appendix
     "No observation trajectories"): minimise the volume-weighted mean energy density under
     random affine handle perturbations z ~ N(0, notraj_sigma^2) (normalised coordinates; the
-    learned handles only, the constant handle's energy does not depend on w) plus
+    learned handles only, the constant handle's energy does not depend on w; handle j's
+    perturbation is divided by the RMS of w_j so the energy is invariant to each column's scale) plus
     ``notraj_w_ortho`` * L_ortho. No recon term, no material network: E is constant
     (E_iso = E_scale; isotropic unless ``isotropic=False``, then E_k = E_scale too).
     """
@@ -468,8 +485,11 @@ def fit_eigenmodes_geometry_only(scene, config: FitConfig | dict | None = None, 
     vol = torch.as_tensor(np.asarray(scene.volume, float), dtype=dtype)
     axes = torch.as_tensor(np.asarray(cfg.axes, float), dtype=dtype)
     axes = axes / axes.norm(dim=-1, keepdim=True)
-    field_net = EigenmodeField(J, cfg.mlp_layers, cfg.mlp_width, centre, scale / cfg.input_gain).to(dtype)
-    field_net.data_init(xw, cfg.init_w_std)
+    with _f32_init():
+        field_net = EigenmodeField(J, cfg.mlp_layers, cfg.mlp_width, centre, scale / cfg.notraj_input_gain)
+    field_net = field_net.to(dtype)
+    # unit-std columns: the ortho term starts near its optimum (no recon term to grow them)
+    field_net.data_init(xw, 1.0)
     E_t = torch.zeros(4, dtype=dtype)
     E_t[0] = 1.0
     if not cfg.isotropic:
@@ -487,6 +507,10 @@ def fit_eigenmodes_geometry_only(scene, config: FitConfig | dict | None = None, 
         w, gw = field_net.weights(xw[cid], with_grad=True)
         z = torch.randn(B, H, 3, 4, generator=gen, dtype=dtype) * cfg.notraj_sigma
         z[:, 0] = 0.0
+        # perturb handle j by z_j / rms(w_j): the energy then measures each mode's shape, not
+        # its size (else the energy alone is minimised by shrinking every column to 0)
+        rms = torch.cat([torch.ones(1, dtype=dtype), w[:, 1:].pow(2).mean(0).sqrt().clamp_min(1e-6)])
+        z = z / rms[None, :, None, None]
         _, F = deform_with_F(xn[cid], w, gw * scale, eye + z[..., :3], z[..., 3])
         vc = vol[cid] / vol[cid].sum()
         W = (energy_terms(F, E_t, cfg.nu, axes, cfg.stable).sum(-1) * vc).sum(-1).mean()

@@ -6,8 +6,8 @@ import torch
 from gdgen.fit.energy import energy_density, energy_terms, lame, piola
 from gdgen.fit.handles import deform_with_F, quat_to_matrix
 
-torch.set_default_dtype(torch.float64)
 AXES = torch.eye(3, dtype=torch.float64)
+D = torch.float64
 
 
 def _rand_E(n, rng):
@@ -24,10 +24,10 @@ def test_zero_under_rigid_motion_of_the_body():
     rng = np.random.default_rng(0)
     M, H, B = 64, 5, 6
     x = torch.as_tensor(rng.normal(size=(M, 3)))
-    w = torch.cat([torch.ones(M, 1), torch.as_tensor(rng.normal(size=(M, H - 1)))], 1)
-    gw = torch.cat([torch.zeros(M, 1, 3), torch.as_tensor(rng.normal(size=(M, H - 1, 3)))], 1)
-    R = torch.eye(3).repeat(B, H, 1, 1)
-    t = torch.zeros(B, H, 3)
+    w = torch.cat([torch.ones(M, 1, dtype=D), torch.as_tensor(rng.normal(size=(M, H - 1)))], 1)
+    gw = torch.cat([torch.zeros(M, 1, 3, dtype=D), torch.as_tensor(rng.normal(size=(M, H - 1, 3)))], 1)
+    R = torch.eye(3, dtype=D).repeat(B, H, 1, 1)
+    t = torch.zeros(B, H, 3, dtype=D)
     R[:, 0] = _rand_rot(B, rng)
     t[:, 0] = torch.as_tensor(rng.normal(size=(B, 3)))
     pos, F = deform_with_F(x, w, gw, R, t)
@@ -42,10 +42,10 @@ def test_positive_under_stretch_and_shear():
     rng = np.random.default_rng(1)
     E = _rand_E(20, rng)
     for s in (1.01, 1.2, 2.0):
-        F = torch.diag(torch.tensor([s, 1.0, 1.0])).expand(20, 3, 3)
+        F = torch.diag(torch.tensor([s, 1.0, 1.0], dtype=D)).expand(20, 3, 3)
         assert (energy_density(F, E, 0.3, AXES) > 0).all()
     for g in (0.01, 0.3, 1.0):
-        F = torch.eye(3).clone()
+        F = torch.eye(3, dtype=D).clone()
         F[0, 1] = g  # simple shear: tr C = 3 + g^2, det F = 1
         W = energy_density(F.expand(20, 3, 3), E, 0.3, AXES)
         mu, _ = lame(E[:, 0], 0.3)
@@ -65,7 +65,7 @@ def test_aniso_term_penalises_stretch_along_its_axis_only(k):
     axes = Q.T.contiguous()
     E = _rand_E(10, rng)
     a = axes[k]
-    F = torch.eye(3) + 0.3 * torch.outer(a, a)
+    F = torch.eye(3, dtype=D) + 0.3 * torch.outer(a, a)
     terms = energy_terms(F.expand(10, 3, 3), E, 0.3, axes)
     others = [m for m in range(3) if m != k]
     assert terms[:, 2 + k].min() > 0
@@ -76,7 +76,7 @@ def test_aniso_term_penalises_stretch_along_its_axis_only(k):
 
 def test_analytic_piola_matches_autograd():
     rng = np.random.default_rng(3)
-    F = torch.eye(3) + 0.3 * torch.as_tensor(rng.normal(size=(30, 3, 3)))
+    F = torch.eye(3, dtype=D) + 0.3 * torch.as_tensor(rng.normal(size=(30, 3, 3)))
     F.requires_grad_(True)
     E = _rand_E(30, rng)
     axes = quat_to_matrix(torch.as_tensor(rng.normal(size=4)))
@@ -87,6 +87,22 @@ def test_analytic_piola_matches_autograd():
 
 
 def test_lame_closed_form():
-    mu, lam = lame(torch.tensor(2.6), 0.3)
+    mu, lam = lame(torch.tensor(2.6, dtype=D), 0.3)
     assert abs(mu.item() - 1.0) < 1e-15  # E/(2(1+nu)) = 2.6/2.6
     assert abs(lam.item() - 2.6 * 0.3 / (1.3 * 0.4)) < 1e-15
+
+
+def test_stable_variant_rigid_zero_and_rest_stress_free():
+    """stable=True adds -mu (J-1): still 0 under rotations, and P(I) = mu I - mu I = 0
+    (the paper's form has P(I) = mu I)."""
+    rng = np.random.default_rng(5)
+    E = _rand_E(16, rng)
+    R = _rand_rot(16, rng)
+    assert energy_density(R, E, 0.3, AXES, stable=True).abs().max().item() < 1e-12
+    I = torch.eye(3, dtype=D).expand(16, 3, 3)
+    assert piola(I, E, 0.3, AXES, stable=True).abs().max().item() < 1e-12
+    mu, _ = lame(E[:, 0], 0.3)
+    np.testing.assert_allclose(piola(I, E, 0.3, AXES).numpy(), (mu[:, None, None] * I).numpy(), rtol=1e-14)
+    F = (torch.eye(3, dtype=D) + 0.3 * torch.as_tensor(rng.normal(size=(16, 3, 3)))).requires_grad_(True)
+    (P_auto,) = torch.autograd.grad(energy_density(F, E, 0.3, AXES, stable=True).sum(), F)
+    np.testing.assert_allclose(piola(F.detach(), E, 0.3, AXES, stable=True).numpy(), P_auto.numpy(), rtol=1e-10, atol=1e-12)
