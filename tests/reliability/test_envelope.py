@@ -40,6 +40,7 @@ INSIDE = [
     ("reduced", dict(E=1e5, J=32, dt=1e-4)),
     ("reduced", dict(E=1e2, start="inverted")),
     ("reduced", dict(E=1e5, nu=0.49, acc_g=100.0)),
+    ("reduced", dict(E=1e5, nu=0.0, acc_g=100.0)),  # lam = 0 (stable NH with the lam + mu reparametrisation)
     ("mpm", dict(E=1e5, dt=1 / 30)),
     ("mpm", dict(E=1e9, dt=1e-3)),
     ("mpm", dict(E=1e4, start="inverted")),
@@ -52,7 +53,7 @@ OUTSIDE = [
     ("mpm", dict(E=1e9, dt=1 / 30)),  # CFL needs ~2000 substeps per frame, capped at 64
     ("mpm", dict(start="outside_grid")),  # particles 10 grid extents away from the grid
     ("spring_mass", dict(E=1e9, dt=1 / 30)),  # needs ~6000 substeps, 4 halvings of 64 are not enough
-    ("reduced", dict(nu=0.0, acc_g=100.0)),  # lam = 0: the stable Neo-Hookean energy is unbounded below
+    ("mpm", dict(E=1e2, acc_g=100.0)),  # rho a L / E ~ 1000: the body collapses, F degenerates
 ]
 
 
