@@ -148,18 +148,42 @@ def _finish(r, camera: Camera, width: int, height: int) -> np.ndarray:
     return img
 
 
+def _add_floor(r, camera: Camera, z: float | None) -> None:
+    """Light grey grid lines on the plane z (m) around the framed region (a ground cue)."""
+    if z is None:
+        return
+    o3d, rendering = _o3d()
+    rad = camera.radius or float(np.linalg.norm(camera.center - camera.eye)) / 3
+    c = camera.center
+    ticks = np.linspace(-1.5 * rad, 1.5 * rad, 13)
+    pts, lines = [], []
+    for t in ticks:
+        for a, b in (([c[0] + t, c[1] + ticks[0]], [c[0] + t, c[1] + ticks[-1]]),
+                     ([c[0] + ticks[0], c[1] + t], [c[0] + ticks[-1], c[1] + t])):
+            pts += [[*a, z], [*b, z]]
+            lines.append([len(pts) - 2, len(pts) - 1])
+    ls = o3d.geometry.LineSet(o3d.utility.Vector3dVector(np.array(pts, float)),
+                              o3d.utility.Vector2iVector(np.array(lines, np.int32)))
+    ls.paint_uniform_color([0.8, 0.8, 0.8])
+    m = rendering.MaterialRecord()
+    m.shader = "unlitLine"
+    m.line_width = 1.0
+    r.scene.add_geometry("floor", ls, m)
+
+
 def _point_size(width: int) -> float:
     return max(2.0, width / 110.0)
 
 
 def render_points(points: np.ndarray, colours=None, *, width: int = 320, height: int = 240,
                   camera: Camera | None = None, point_size: float | None = None,
-                  depth_shade: float = 0.35) -> np.ndarray:
+                  depth_shade: float = 0.35, floor_z: float | None = None) -> np.ndarray:
     """Render points (N,3) m with colours (N,3)/(3,) in [0,1] -> (H,W,3) uint8 image.
 
     ``camera`` defaults to :func:`camera_for` of these points. Non-finite points are skipped.
     Depth cue: colours are scaled by 1 - depth_shade * s, s in [0,1] from the nearest to the
-    farthest point of the camera's bounding sphere (0 disables it).
+    farthest point of the camera's bounding sphere (0 disables it). ``floor_z`` (m): draw a
+    light grey grid on the ground plane z = floor_z.
     """
     o3d, rendering = _o3d()
     pts = np.asarray(points, float).reshape(-1, 3)
@@ -183,11 +207,12 @@ def render_points(points: np.ndarray, colours=None, *, width: int = 320, height:
     m.shader = "defaultUnlit"
     m.point_size = float(point_size or _point_size(width))
     r.scene.add_geometry("points", pc, m)
+    _add_floor(r, camera, floor_z)
     return _finish(r, camera, width, height)
 
 
 def render_mesh(vertices: np.ndarray, faces: np.ndarray, colours=None, *, width: int = 320, height: int = 240,
-                camera: Camera | None = None, ambient: float = 0.35) -> np.ndarray:
+                camera: Camera | None = None, ambient: float = 0.35, floor_z: float | None = None) -> np.ndarray:
     """Render a triangle mesh (vertices (V,3) m, faces (F,3) int) -> (H,W,3) uint8.
 
     Colours (V,3)/(3,) in [0,1], shaded per vertex as c (ambient + (1-ambient) |n . l|)
@@ -209,30 +234,31 @@ def render_mesh(vertices: np.ndarray, faces: np.ndarray, colours=None, *, width:
     m = rendering.MaterialRecord()
     m.shader = "defaultUnlit"
     r.scene.add_geometry("mesh", tm, m)
+    _add_floor(r, camera, floor_z)
     return _finish(r, camera, width, height)
 
 
-def render_frame(frame, colours=None, *, faces=None, width=320, height=240, camera=None) -> np.ndarray:
+def render_frame(frame, colours=None, *, faces=None, width=320, height=240, camera=None, floor_z=None) -> np.ndarray:
     """Points (or mesh vertices when ``faces`` is given) of one frame -> image."""
     if faces is not None:
-        return render_mesh(frame, faces, colours, width=width, height=height, camera=camera)
-    return render_points(frame, colours, width=width, height=height, camera=camera)
+        return render_mesh(frame, faces, colours, width=width, height=height, camera=camera, floor_z=floor_z)
+    return render_points(frame, colours, width=width, height=height, camera=camera, floor_z=floor_z)
 
 
 def frame_strip(frames: list, colours=None, *, faces=None, width: int = 320, height: int = 240,
-                camera: Camera | None = None) -> np.ndarray:
+                camera: Camera | None = None, floor_z: float | None = None) -> np.ndarray:
     """Frames (list of (N_t,3) m) side by side under one camera -> (H, W*T, 3) uint8."""
     frames = [np.asarray(f, float) for f in frames]
     if not frames:
         raise ValueError("frame_strip: no frames")
     camera = camera or camera_for(frames, aspect=width / height)
-    return np.concatenate([render_frame(f, colours, faces=faces, width=width, height=height, camera=camera)
-                           for f in frames], axis=1)
+    return np.concatenate([render_frame(f, colours, faces=faces, width=width, height=height, camera=camera,
+                                        floor_z=floor_z) for f in frames], axis=1)
 
 
 def snapshot_grid(rows: dict, path, *, frame_ids=None, labels: bool = True, colours=None, faces=None,
                   width: int = 320, height: int = 240, camera: Camera | None = None, title: str | None = None,
-                  column_labels: list[str] | None = None):
+                  column_labels: list[str] | None = None, floor_z: float | None = None):
     """Write a PNG grid (atomically): one row per entry of ``rows`` (e.g. 'ground truth' then
     each method), one column per frame.
 
@@ -241,7 +267,7 @@ def snapshot_grid(rows: dict, path, *, frame_ids=None, labels: bool = True, colo
     (default 0..T-1). colours: None, one (3,)/(N,3) array for all rows, or {name: array}.
     faces: None, (F,3) for every row, or {name: (F,3)} (rows whose frames are mesh vertices).
     One camera frames the union of all frames. ``column_labels`` replaces the default
-    "frame <id>" titles. Returns the rendered grid (H_img, W_img, 3) uint8.
+    "frame <id>" titles; ``floor_z`` (m) draws the ground plane grid. Returns the rendered grid (H_img, W_img, 3) uint8.
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -258,8 +284,8 @@ def snapshot_grid(rows: dict, path, *, frame_ids=None, labels: bool = True, colo
             raise ValueError(f"snapshot_grid: row {k!r} has {len(v)} frames, expected {len(frame_ids)} (frame_ids)")
     camera = camera or camera_for([f for v in rows.values() for f in v], aspect=width / height)
     pick = lambda x, k: x.get(k) if isinstance(x, dict) else x  # noqa: E731
-    cells = {k: [render_frame(f, pick(colours, k), faces=pick(faces, k), width=width, height=height, camera=camera)
-                 for f in v] for k, v in rows.items()}
+    cells = {k: [render_frame(f, pick(colours, k), faces=pick(faces, k), width=width, height=height, camera=camera,
+                              floor_z=floor_z) for f in v] for k, v in rows.items()}
     nr, nc = len(rows), len(frame_ids)
     dpi = 100
     lab_w = 1.3 if labels else 0.0
@@ -325,7 +351,8 @@ def scene_grid(scene, path, *, n_cols: int = 5, width: int = 320, height: int = 
     col = scene_colours(scene)
     tracked = all(s.tracked for s in segs.values())
     return snapshot_grid(rows, path, colours=col if tracked else None, width=width, height=height,
-                         title=f"{scene.name} [{scene.representation}]", column_labels=labels)
+                         title=f"{scene.name} [{scene.representation}]", column_labels=labels,
+                         floor_z=None if scene.floor is None else scene.floor.z)
 
 
 def _bench(n_frames: int = 20) -> dict:

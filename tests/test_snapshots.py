@@ -159,3 +159,13 @@ def test_scene_grid_uses_splat_colours(tmp_path):
     np.testing.assert_array_equal(back, grid)
     green = (back[..., 1] > 120) & (back[..., 0] < 60) & (back[..., 2] < 60)
     assert green.sum() > 300  # splat colour, not the default blue
+
+
+def test_floor_grid_drawn_below_points():
+    cam = Camera(center=[0.0, 0.0, 0.0], eye=[0.0, -1.0, 0.4], fov=40.0, radius=0.2)
+    img = render_points(_blob([0, 0, 0.05]), (1, 0, 0), camera=cam, floor_z=-0.05)
+    grey = (np.abs(img.astype(int) - 204).max(-1) <= 3)  # grid colour 0.8 * 255
+    red = _mask(img, (1, 0, 0))
+    assert grey.sum() > 200 and red.sum() > 50
+    # the floor is below the points: grid pixels extend further down the image than the blob
+    assert np.argwhere(grey)[:, 0].max() > np.argwhere(red)[:, 0].max()
