@@ -29,6 +29,7 @@ class ReducedMethodConfig:
     solver: dict = field(default_factory=dict)
     calib: dict = field(default_factory=dict)
     calibrate: bool = True
+    calibrate_future: bool = True   # separate (s, gamma) for the future rollout (continuation fit)
     stiffness_scale: float = 1.0
     damping: float = 0.0
     progress: bool = False
@@ -52,10 +53,11 @@ def solver_and_calib_configs(cfg: ReducedMethodConfig):
 
     if cfg.preset == "quick":
         sc = SolverConfig(n_cubature=200, max_iter=15)
-        cc = CalibConfig(n_grid=5, n_golden=2, damping_grid=(0.0, 0.3), calib_cubature=100, calib_max_iter=8)
+        cc = CalibConfig(n_grid=5, n_golden=2, damping_grid=(0.0, 0.3), calib_cubature=100, calib_max_iter=8,
+                         calib_frames=15)
     else:
         sc = SolverConfig(n_cubature=600)
-        cc = CalibConfig()
+        cc = CalibConfig(n_grid=7, n_golden=4)
     return replace(sc, **cfg.solver), replace(cc, **cfg.calib)
 
 
@@ -70,12 +72,21 @@ def fit_reduced(name: str, scene, model, cfg: ReducedMethodConfig, info: dict, s
         skipped.append("no floor contact (scene has no floor)")
     if not np.asarray(scene.fixed).any():
         skipped.append("no fixed DOFs (no fixed points)")
+    cal_future = None
     if cfg.calibrate and scene.observed is not None:
         cal = calibrate(model, scene, solver_cfg, calib_cfg)
+        if cfg.calibrate_future:
+            from gdgen.sim.calibrate import calibrate_continuation
+
+            cal_future = calibrate_continuation(model, scene, solver_cfg, calib_cfg)
     else:
         cal = {"stiffness_scale": cfg.stiffness_scale, "damping": cfg.damping, "loss": float("nan")}
         skipped.append("no calibration (disabled or no observed window)")
+    future_cfg = solver_cfg if cal_future is None else replace(
+        solver_cfg, stiffness_scale=cal_future["stiffness_scale"], damping=cal_future["damping"])
     solver_cfg = replace(solver_cfg, stiffness_scale=cal["stiffness_scale"], damping=cal["damping"])
+    if cal_future is None:
+        future_cfg = solver_cfg
     from gdgen.sim.calibrate import make_solver
 
     probe = make_solver(model, scene, solver_cfg)
@@ -91,7 +102,10 @@ def fit_reduced(name: str, scene, model, cfg: ReducedMethodConfig, info: dict, s
         "calibration": {k: v for k, v in cal.items() if k not in ("stiffness_scale", "damping", "loss")},
         "J": int(model.n_handles - 1), "skipped": skipped, "solver": asdict(solver_cfg),
     })
-    payload = {"model": model, "solver_cfg": solver_cfg, "fit": info.pop("_fit", None)}
+    if cal_future is not None:
+        info.update({"future_stiffness_scale": cal_future["stiffness_scale"], "future_damping_s": cal_future["damping"],
+                     "future_calibration_loss": cal_future["loss"]})
+    payload = {"model": model, "solver_cfg": solver_cfg, "future_cfg": future_cfg, "fit": info.pop("_fit", None)}
     return Fitted(method=name, payload=payload, info=info)
 
 
@@ -99,7 +113,10 @@ def rollout_reduced(fitted: Fitted, scene, segment: str) -> np.ndarray:
     from gdgen.sim.calibrate import segment_rollout
 
     t0 = time.perf_counter()
-    pts, solver = segment_rollout(fitted.payload["model"], scene, segment, fitted.payload["solver_cfg"])
+    cfg = fitted.payload["solver_cfg"]
+    if segment == "future":
+        cfg = fitted.payload.get("future_cfg", cfg)
+    pts, solver = segment_rollout(fitted.payload["model"], scene, segment, cfg)
     fitted.info.setdefault("newton", {})[segment] = dict(solver.newton_summary(),
                                                          time_s=time.perf_counter() - t0)
     return check_rollout(pts, scene, segment)

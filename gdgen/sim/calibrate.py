@@ -15,7 +15,9 @@ distance to the observation (tracked) or the Chamfer distance (untracked), norma
 rest bbox diagonal. A diverged candidate scores +inf. Future rollouts start from the
 least-squares projection of the last two observed frames onto the reduced DOFs,
 Z_t = argmin |phi(Z) - x_t|^2_M, with the backward-Euler velocity (Z_T - Z_{T-1}) / dt
-(untracked observations: the end state of the simulated observed window instead).
+(untracked observations: the end state of the simulated observed window instead), and use
+their own (s, gamma) from :func:`calibrate_continuation`: the same search scoring rollouts
+started from the projected middle frame of the observed window against its second half.
 """
 from __future__ import annotations
 
@@ -56,30 +58,40 @@ def reference_scale(model, scene) -> float:
     return E_ref / max(E_med, 1e-30)
 
 
-def observed_loss(solver: ReducedSolver, scene, n_frames: int | None = None) -> float:
+def observed_loss(solver: ReducedSolver, scene, n_frames: int | None = None, start: int = 0) -> float:
+    """Normalised error of a rollout against the observed window: from rest (``start`` = 0)
+    or, for ``start`` > 0 (tracked only), from the projected state of frame ``start`` with the
+    finite-difference velocity of frames start-1, start (the continuation the future uses)."""
     seg = scene.observed
     T = seg.n_frames if n_frames is None else min(n_frames, seg.n_frames)
+    g = seg.gravity if seg.gravity is not None else scene.gravity
+    Z0 = V0 = None
+    if start > 0:
+        Z1 = solver.project_points(seg.points[start])
+        V0 = (Z1 - solver.project_points(seg.points[start - 1])) / scene.dt
+        Z0 = Z1
     try:
-        Zs, _ = solver.rollout(T, seg.gravity if seg.gravity is not None else scene.gravity,
-                               seg.external_force(scene.n_points))
+        Zs, _ = solver.rollout(T - start, g, seg.external_force(scene.n_points), Z0=Z0, V0=V0)
     except Diverged:
         return float("inf")
     pred = solver.frames_to_points(Zs)
-    sub = _truncate(seg, T)
+    sub = _truncate(seg, T, start)
     s = score_segment(pred, sub, scene.bbox_diag)
     return float(s.get("l2", s["chamfer"]))
 
 
-def _truncate(seg, T):
-    if T == seg.n_frames:
+def _truncate(seg, T, start=0):
+    if T == seg.n_frames and start == 0:
         return seg
-    return replace(seg, time=seg.time[:T], points=None if seg.points is None else seg.points[:T],
-                   frames=None if seg.frames is None else seg.frames[:T])
+    return replace(seg, time=seg.time[start:T], points=None if seg.points is None else seg.points[start:T],
+                   frames=None if seg.frames is None else seg.frames[start:T])
 
 
-def calibrate(model, scene, solver_cfg: SolverConfig, calib: CalibConfig | None = None) -> dict:
+def calibrate(model, scene, solver_cfg: SolverConfig, calib: CalibConfig | None = None, start: int = 0,
+              damping_grid=None) -> dict:
     """Fit stiffness scale and damping on ``scene.observed``; returns a dict with
-    ``stiffness_scale``, ``damping``, ``loss`` (normalised L2 or Chamfer), ``evaluations``, ``time_s``."""
+    ``stiffness_scale``, ``damping``, ``loss`` (normalised L2 or Chamfer), ``evaluations``, ``time_s``.
+    ``start`` > 0: score continuations from projected frame ``start`` (see :func:`observed_loss`)."""
     calib = calib or CalibConfig()
     t0 = time.perf_counter()
     if scene.observed is None:
@@ -95,7 +107,8 @@ def calibrate(model, scene, solver_cfg: SolverConfig, calib: CalibConfig | None 
         if key not in cache:
             solver.set_stiffness_scale(10.0**log_s)
             solver.cfg.damping = gamma
-            cache[key] = observed_loss(solver, scene, calib.calib_frames)
+            n = None if start > 0 else calib.calib_frames
+            cache[key] = observed_loss(solver, scene, n, start)
         return cache[key]
 
     grid = np.log10(s0) + np.linspace(-calib.decades, calib.decades, calib.n_grid)
@@ -123,7 +136,7 @@ def calibrate(model, scene, solver_cfg: SolverConfig, calib: CalibConfig | None 
             best_x, best_v = float(x), float(v)
     # damping at the calibrated stiffness
     best_g = 0.0
-    for gm in calib.damping_grid:
+    for gm in (calib.damping_grid if damping_grid is None else damping_grid):
         gamma = float(gm) * scene.dt
         if gamma == 0.0:
             continue
@@ -132,9 +145,23 @@ def calibrate(model, scene, solver_cfg: SolverConfig, calib: CalibConfig | None 
             best_v, best_g = v, gamma
     if not np.isfinite(best_v):
         raise Diverged("calibration: every stiffness candidate diverged on the observed window")
-    return {"stiffness_scale": float(10.0**best_x), "damping": best_g, "loss": best_v,
+    return {"stiffness_scale": float(10.0**best_x), "damping": best_g, "loss": best_v, "start_frame": start,
             "evaluations": len(cache), "reference_scale": s0, "time_s": time.perf_counter() - t0,
             "grid_log10_s": [float(x) for x in grid], "grid_loss": [float(v) for v in vals]}
+
+
+def calibrate_continuation(model, scene, solver_cfg: SolverConfig, calib: CalibConfig | None = None) -> dict | None:
+    """Calibration for the future rollout: the same search, scoring rollouts that start from
+    the projected state of the middle observed frame (with its finite-difference velocity)
+    against the rest of the observed window, with a wider damping grid (up to 30 dt: heavy
+    Rayleigh damping is how a physics rollout can hold a pose). None when the observation is
+    untracked or too short (the future then uses the main calibration)."""
+    obs = scene.observed
+    if obs is None or not obs.tracked or obs.n_frames < 6:
+        return None
+    calib = calib or CalibConfig()
+    return calibrate(model, scene, solver_cfg, calib, start=obs.n_frames // 2,
+                     damping_grid=tuple(calib.damping_grid) + (3.0, 10.0, 30.0))
 
 
 def segment_rollout(model, scene, segment: str, solver_cfg: SolverConfig, progress: bool = False):
