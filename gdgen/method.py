@@ -119,7 +119,25 @@ def rollout_reduced(fitted: Fitted, scene, segment: str) -> np.ndarray:
     pts, solver = segment_rollout(fitted.payload["model"], scene, segment, cfg)
     fitted.info.setdefault("newton", {})[segment] = dict(solver.newton_summary(),
                                                          time_s=time.perf_counter() - t0)
+    fitted.payload.setdefault("Zs", {})[segment] = solver.last_Zs  # (T,3,K) for covariances()
     return check_rollout(pts, scene, segment)
+
+
+def covariances_reduced(fitted: Fitted, scene, segment: str) -> np.ndarray:
+    """Deformed splat covariances Sigma'_t = F_t Sigma F_t^T (T,G,3,3) m^2 of a GS scene, F from
+    the reduced DOFs of the last ``rollout`` of ``segment`` at the splat centres (= sample points)."""
+    from gdgen.sim.outputs import deformation_gradients
+
+    if scene.gaussians is None:
+        raise ValueError(f"scene '{scene.name}' has no Gaussian splats")
+    Zs = fitted.payload.get("Zs", {}).get(segment)
+    if Zs is None:
+        rollout_reduced(fitted, scene, segment)
+        Zs = fitted.payload["Zs"][segment]
+    m = fitted.payload["model"]
+    F = deformation_gradients(Zs, m.rest_points, m.w, m.grad_w)
+    S = np.asarray(scene.gaussians.covariances, float)
+    return F @ S[None] @ np.swapaxes(F, -1, -2)
 
 
 class GDGenMethod:
@@ -145,3 +163,12 @@ class GDGenMethod:
 
     def rollout(self, fitted: Fitted, scene, segment: str) -> np.ndarray:
         return rollout_reduced(fitted, scene, segment)
+
+    def covariances(self, fitted: Fitted, scene, segment: str) -> np.ndarray:
+        return covariances_reduced(fitted, scene, segment)
+
+    @staticmethod
+    def budget_sweep():
+        return [("J4-steps600", {"fit": {"n_handles": 4, "steps_stage1": 400, "steps_stage2": 200}}),
+                ("J8-steps900", {"fit": {"steps_stage1": 600, "steps_stage2": 300}}),
+                ("J8-default", {}), ("J16-default", {"fit": {"n_handles": 16}})]

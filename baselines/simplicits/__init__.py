@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from gdgen.method import ReducedMethodConfig, fit_reduced, rollout_reduced
+from gdgen.method import ReducedMethodConfig, covariances_reduced, fit_reduced, rollout_reduced
 from gdgen.methods import Fitted
 
 
@@ -52,6 +52,14 @@ class SimplicitsMethod:
 
     def rollout(self, fitted: Fitted, scene, segment: str) -> np.ndarray:
         return rollout_reduced(fitted, scene, segment)
+
+    def covariances(self, fitted: Fitted, scene, segment: str) -> np.ndarray:
+        return covariances_reduced(fitted, scene, segment)
+
+    @staticmethod
+    def budget_sweep():
+        return [("J4-steps300", {"fit": {"n_handles": 4, "steps_notraj": 300}}),
+                ("J8-default", {}), ("J16-default", {"fit": {"n_handles": 16}})]
 
 
 __all__ = ["SimplicitsMethod"]

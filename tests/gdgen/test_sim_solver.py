@@ -24,11 +24,12 @@ def test_step_energy_gradient_and_hessian_match_finite_differences(aniso):
     X = model.rest_points
     fixed = X[:, 0] < X[:, 0].min() + 1e-9
     cfg = SolverConfig(project=0, damping=0.01)
-    s = ReducedSolver(model, 1 / 30, fixed=fixed, floor=Floor(z=X[:, 2].min() + 0.01, friction=0.0), config=cfg)
+    s = ReducedSolver(model, 1 / 30, fixed=fixed, floor=Floor(z=X[:, 2].min() + 0.01, friction=0.5), config=cfg)
     rng = np.random.default_rng(1)
     Zn = 0.02 * rng.standard_normal((3, s.K))
     ctx = s.make_context(Zn, 0.1 * rng.standard_normal((3, s.K)), s.external_load(G, 0.1 * rng.standard_normal(X.shape)))
     Z = Zn + 0.05 * rng.standard_normal((3, s.K))
+    assert (ctx["lam_n"] > 0).any()  # some points in contact at the step start: friction is active
     e, g, H = s.step_energy(Z, ctx)
     h = 1e-6
     gfd = np.zeros(g.size)
@@ -40,8 +41,8 @@ def test_step_energy_gradient_and_hessian_match_finite_differences(aniso):
         em, gm, _ = s.step_energy(Z - d.reshape(Z.shape), ctx, order=1)
         gfd[k] = (ep - em) / (2 * h)
         Hfd[:, k] = (gp - gm).ravel() / (2 * h)
-    # central differences, O(h^2) truncation; the floor penalty is C1 only (kink at contact),
-    # no point sits within h of it for this draw
+    # central differences, O(h^2) truncation; the floor penalty is C1 only (kink at contact) and
+    # the Huber friction C1 at |u_T| = eps: no point sits within h of either kink for this draw
     np.testing.assert_allclose(g.ravel(), gfd, rtol=1e-5, atol=1e-6 * np.abs(g).max())
     np.testing.assert_allclose(H, Hfd, rtol=1e-5, atol=1e-6 * np.abs(H).max())
 
