@@ -61,6 +61,12 @@ def cmd_validate(args) -> int:
             print(f"error: {e}", file=sys.stderr)
             rc = 2
             continue
+        except Exception as e:  # never a traceback for bad input unless --debug
+            if getattr(args, "debug", False):
+                raise
+            print(f"error: {path}: <file>: expected a valid scene file (got {type(e).__name__}: {e})", file=sys.stderr)
+            rc = 2
+            continue
         print(summarize(sc))
     return rc
 

@@ -321,7 +321,15 @@ def load_scene_file(path: str | os.PathLike, **kwargs) -> Scene:
             from scenes.registry import load_scene
         except ImportError:  # registry not available: plain reader
             from scenes.observation import read_observation as load_scene
-        return load_scene(key)
+        try:
+            return load_scene(key)
+        except SceneError:
+            raise
+        except (ValueError, TypeError, KeyError, OSError, IndexError) as e:
+            # safety net at the input boundary: a malformed file the reader did not anticipate
+            # (e.g. a string where a number belongs) still gets a one-line answer naming the file
+            raise SceneError(key, "<file>", "a valid observation file (docs/observation_format.md)",
+                             f"{type(e).__name__}: {str(e)[:120]}") from e
     if not os.path.exists(key) and not Path(key).suffix:
         try:
             from scenes.registry import SCENES, load_scene

@@ -287,3 +287,21 @@ def test_big_endian_ply_and_empty_face_element(tmp_path):
     s = load_geometry(p)
     assert s.representation == "points"
     np.testing.assert_allclose(s.rest_points, pts.astype(np.float32))
+
+
+def test_malformed_observation_gets_one_line(tmp_path, capsys):
+    import h5py
+
+    from gdgen.cli import main
+
+    p = tmp_path / "o.h5"
+    with h5py.File(p, "w") as f:
+        f.attrs["dt"] = "one thirtieth"  # a string where seconds belong
+        f.attrs["gravity"] = [0, 0, -9.81]
+        f["rest/points"] = _cloud()
+    with pytest.raises(SceneError) as ei:
+        load_scene_file(p)
+    assert str(p) in str(ei.value)
+    assert main(["validate", str(p)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"error: {p}: ")
