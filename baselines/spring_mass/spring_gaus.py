@@ -66,11 +66,12 @@ class SpringGausConfig:
     restitution: float = 0.2  # floor restitution (friction comes from the scene)
     drag: float = 0.0  # velocity drag 1/s
     damping_ratio: float = 0.05  # initial dashpot damping ratio c = 2 zeta sqrt(k m)
-    grid_points: int = 8  # global log-stiffness search before Adam
+    grid_points: int = 10  # global log-stiffness search before Adam (+4 refinement points)
     grid_span: float = 14.0  # searched range below the stability limit, in log(N/m)
     iters: int = 60  # Adam iterations
     lr: float = 0.05  # Adam step on log parameters
     fit_damping: bool = True
+    patience: int = 4  # iterations without a new best before restarting from it with lr/2
     max_fit_seconds: float = 120.0  # wall-clock safety cap on the Adam loop (iters is the budget)
     cfl: float = 0.7  # substep h = cfl * 2 / (omega_max + gamma_max) (the bound is conservative)
     min_substeps: int = 2
@@ -249,24 +250,38 @@ class SpringGausMethod:
                                         fused=cfg.gradient == "adjoint")
 
         # 1) coarse global search over a uniform log-stiffness
-        grid = np.linspace(th_hi - cfg.grid_span, th_hi - 0.3, max(cfg.grid_points, 1))
+        coarse = np.linspace(th_hi - cfg.grid_span, th_hi - 0.3, max(cfg.grid_points, 1))
         best = (np.inf, None)
         grid_losses = []
-        for th in grid:
+        grid = []
+
+        def try_theta(th):
+            nonlocal best
             tk, tc = solver.project_stable(np.full(A, th), damping_for(np.full(A, th)), dt)
             try:
                 X, _ = run(tk, tc, False)
                 val, _ = loss_grad(X)
             except Diverged:
                 val = np.inf
+            grid.append(float(th))
             grid_losses.append(val)
             if val < best[0]:
                 best = (val, th)
+
+        for th in coarse:
+            try_theta(th)
+        if best[1] is not None and len(coarse) > 1:  # refine around the best coarse point
+            step, centre = coarse[1] - coarse[0], best[1]
+            for frac in (-2 / 3, -1 / 3, 1 / 3, 2 / 3):
+                if centre + frac * step <= th_hi:
+                    try_theta(centre + frac * step)
         if best[1] is None:
             raise Diverged("spring_gaus: every initial stiffness diverged")
         theta_k, theta_c = solver.project_stable(np.full(A, best[1]), damping_for(np.full(A, best[1])), dt)
         # 2) Adam on per-anchor log-stiffness and log-damping
-        opt_k, opt_c = _Adam(cfg.lr), _Adam(cfg.lr)
+        lr = cfg.lr
+        opt_k, opt_c = _Adam(lr), _Adam(lr)
+        n_worse = 0
         best_state = (best[0], theta_k.copy(), theta_c.copy())
         history = []
         t_adam = time.perf_counter()
@@ -293,7 +308,18 @@ class SpringGausMethod:
             history.append(val)
             if val < best_state[0]:
                 best_state = (val, theta_k.copy(), theta_c.copy())
+                n_worse = 0
+            else:
+                n_worse += 1
             bar.set_postfix(loss=f"{val:.3e}")
+            if n_worse >= cfg.patience:
+                # the contact/oscillation loss is rough: restart from the best point with
+                # half the step (and fresh moments) instead of wandering
+                lr *= 0.5
+                opt_k, opt_c = _Adam(lr), _Adam(lr)
+                theta_k, theta_c = best_state[1].copy(), best_state[2].copy()
+                n_worse = 0
+                continue
             if not cfg.fit_damping:
                 gc = np.zeros_like(gc)
             theta_k = np.clip(opt_k.step(theta_k, gk), th_lo, th_hi)
@@ -319,7 +345,7 @@ class SpringGausMethod:
         info = dict(
             loss=loss_kind, final_loss=float(best_loss), initial_loss=float(history[0]) if history else float(best_loss),
             grid_log_k=[float(v) for v in grid], grid_losses=[float(v) for v in grid_losses],
-            loss_history=[float(v) for v in history], iters_run=len(history),
+            loss_history=[float(v) for v in history], iters_run=len(history), final_lr=float(lr),
             n_anchors=int(A), n_springs=int(system.n_springs), n_pinned=int(system.pinned.sum()),
             voxel=float(binding.voxel), substeps_per_frame=int(solver.last_substeps or 0),
             stiffness_median=float(np.median(k_e)), stiffness_min=float(k_e.min()) if len(k_e) else 0.0,
