@@ -91,6 +91,51 @@ def _o3d():
     return o3d, rendering
 
 
+_PROBE: dict = {}
+
+_PROBE_CODE = """
+import os
+os.environ.setdefault("EGL_PLATFORM", "surfaceless")
+import numpy as np
+from open3d.visualization import rendering
+r = rendering.OffscreenRenderer(16, 16)
+img = np.asarray(r.render_to_image())
+print("GDGEN_RENDER_OK", img.shape)
+"""
+
+
+def probe_renderer(timeout: float = 180.0) -> None:
+    """Check once per process, in a child process, that an OffscreenRenderer starts.
+
+    A broken EGL/GL stack does not raise in Open3D: it segfaults or aborts the interpreter
+    (e.g. ``eglInitialize failed`` then SIGSEGV), which would take a whole comparison run with
+    it. The child absorbs that and this raises :class:`SnapshotError` with its last message.
+    Costs ~1-3 s once; ``GDGEN_SNAPSHOT_PROBE=0`` skips it.
+    """
+    import subprocess
+    import sys
+
+    if os.environ.get("GDGEN_SNAPSHOT_PROBE", "1") == "0" or "ok" in _PROBE:
+        return
+    if "error" in _PROBE:
+        raise SnapshotError(_PROBE["error"])
+    env = dict(os.environ)
+    env.setdefault("EGL_PLATFORM", "surfaceless")
+    try:
+        r = subprocess.run([sys.executable, "-c", _PROBE_CODE], capture_output=True, text=True, timeout=timeout,
+                           env=env)
+        ok = r.returncode == 0 and "GDGEN_RENDER_OK" in r.stdout
+        why = f"exit code {r.returncode}: " + " | ".join((r.stderr or r.stdout).strip().splitlines()[-2:])
+    except subprocess.TimeoutExpired:
+        ok, why = False, f"no answer within {timeout:.0f} s"
+    if ok:
+        _PROBE["ok"] = True
+        return
+    _PROBE["error"] = (f"the Open3D offscreen renderer cannot start on this machine ({why}); headless "
+                       "rendering needs EGL: EGL_PLATFORM=surfaceless and the packages libegl1 libgl1 libgomp1")
+    raise SnapshotError(_PROBE["error"])
+
+
 def get_renderer(width: int, height: int):
     """The process's one OffscreenRenderer, at this size (created once, reused).
 
@@ -99,6 +144,8 @@ def get_renderer(width: int, height: int):
     """
     key = (int(width), int(height))
     if _RENDERER["size"] != key:
+        if _RENDERER["r"] is None:
+            probe_renderer()
         o3d, rendering = _o3d()
         release_renderer()
         try:

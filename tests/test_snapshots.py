@@ -169,3 +169,16 @@ def test_floor_grid_drawn_below_points():
     assert grey.sum() > 200 and red.sum() > 50
     # the floor is below the points: grid pixels extend further down the image than the blob
     assert np.argwhere(grey)[:, 0].max() > np.argwhere(red)[:, 0].max()
+
+
+def test_renderer_crash_becomes_snapshot_error(monkeypatch):
+    """A broken GL stack segfaults inside Open3D; the child-process probe turns that into an error."""
+    import gdgen.snapshots as snap
+
+    monkeypatch.setattr(snap, "_PROBE", {})
+    monkeypatch.setattr(snap, "_PROBE_CODE", "import ctypes; ctypes.string_at(0)")  # SIGSEGV like eglInitialize
+    monkeypatch.setenv("GDGEN_SNAPSHOT_PROBE", "1")
+    with pytest.raises(SnapshotError, match="cannot start"):
+        snap.probe_renderer()
+    with pytest.raises(SnapshotError, match="cannot start"):  # remembered: no second child
+        snap.probe_renderer()
