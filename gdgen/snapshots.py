@@ -13,7 +13,9 @@ here with a Lambert headlight, computed in NumPy, for a deterministic look).
 One renderer per image size is created lazily and reused for every frame (creating a
 Filament renderer costs ~1 s; a frame ~50 ms at 320x240 on 2 CPU cores). A renderer that
 cannot start, or a render that comes out uniform although geometry was given, raises
-:class:`SnapshotError`: a blank image is never returned silently.
+:class:`SnapshotError`: a blank image is never returned silently. Because a broken EGL stack
+segfaults inside Open3D rather than raising, the first renderer of a process is preceded by a
+one-off probe in a child process (:func:`probe_renderer`).
 """
 from __future__ import annotations
 
