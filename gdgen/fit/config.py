@@ -57,12 +57,12 @@ class FitConfig:
     contrast_gamma: float = 0.1  # alpha_e = 1 - gamma^(e/E_total)
     contrast_floor: float = 1e-6  # 1/(W_neg + floor): W_neg can approach 0 at alpha_e ~ 0
     # --- schedule (stage 1: recon + ortho; stage 2: full loss)
-    steps_stage1: int = 600
+    steps_stage1: int = 900
     steps_stage2: int = 300
     lr: float = 3e-3  # Adam, networks (paper: 1e-3; 3e-3 converges in our shorter budget)
     lr_handles: float = 1e-2  # Adam, handle quaternions/translations
     lr_decay: float = 0.1  # cosine decay to lr * lr_decay over each stage
-    stage2_field_lr: float = 0.3  # field/handle lr factor in stage 2 (same Adam state as stage 1)
+    stage2_field_lr: float = 0.1  # field/handle lr factor in stage 2 (= lr_decay: continues where stage 1 ended)
     # --- sub-sampling (per step, seeded)
     batch_points: int = 512  # points in the reconstruction term
     batch_frames: int = 32  # frames per step (recon and energy)
