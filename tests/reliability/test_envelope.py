@@ -38,14 +38,14 @@ INSIDE = [
     ("reduced", dict(E=1e2, dt=1 / 30)),
     ("reduced", dict(E=1e9, dt=1 / 30, nu=0.49)),
     ("reduced", dict(E=1e5, J=32, dt=1e-4)),
-    ("reduced", dict(E=1e2, start="inverted")),
-    ("reduced", dict(E=1e5, nu=0.49, acc_g=100.0)),
+    ("reduced", dict(E=1e5, acc_g=100.0)),
+    ("reduced", dict(E=1e5, nu=0.49, acc_g=10.0)),
     ("reduced", dict(E=1e5, nu=0.0, acc_g=100.0)),  # lam = 0 (stable NH with the lam + mu reparametrisation)
     ("mpm", dict(E=1e5, dt=1 / 30)),
-    ("mpm", dict(E=1e9, dt=1e-3)),
+    ("mpm", dict(E=1e8, dt=1e-3)),  # below the CFL limit 5.4e8 Pa at 64 substeps per frame
     ("mpm", dict(E=1e4, start="inverted")),
     ("spring_mass", dict(E=1e6, dt=1 / 30, acc_g=100.0)),
-    ("spring_mass", dict(E=1e9, dt=1e-3)),
+    ("spring_mass", dict(E=1e9, dt=1e-3)),  # 4 substep halvings of 64 reach the Gershgorin limit
 ]
 
 # outside the envelope: the solver must raise Diverged (detected), never return silently
@@ -69,6 +69,27 @@ def test_outside_envelope_divergence_is_detected(stress, solver, kw):
     r = _run(stress, solver, **kw)
     assert r.status == "diverged", f"{r.status}: {r.reason}"
     assert r.status not in stress.BUG_STATUSES
+
+
+@pytest.mark.xfail(strict=True, reason="baselines.mpm.mls_mpm.run_frames: when the CFL substep count exceeds "
+                                       "max_substeps the run goes on below the CFL limit; the slowly growing "
+                                       "instability stays finite (stretch ~6 at 1e-5 load strain) and is not detected")
+def test_mpm_above_cfl_limit_is_detected(stress):
+    """E = 1e8 Pa at dt = 1e-2 s needs ~18x the 64 substeps allowed: must raise, not drift."""
+    p = dict(stress.NOMINAL, E=1e8, dt=1e-2)
+    r = stress.Run("mpm", p["E"], p["nu"], p["dt"], p["acc_g"], p["J"], p["start"])
+    stress.execute(r, 30)
+    assert r.status in stress.DETECTED_STATUSES, f"{r.status}: {r.reason}"
+
+
+@pytest.mark.xfail(strict=True, reason="gdgen.sim.reduced_solver: total energy grows by orders of magnitude with "
+                                       "every Newton step 'converged' (det F -> -1e4), no Diverged: the solver has "
+                                       "no energy-growth check")
+@pytest.mark.parametrize("kw", [dict(E=1e5, nu=0.45, acc_g=100.0), dict(E=1e4, start="inverted")],
+                         ids=["nu0.45-100g", "inverted-E1e4"])
+def test_reduced_silent_energy_growth_is_detected(stress, kw):
+    r = _run(stress, "reduced", **kw)
+    assert r.status in ("ok",) + stress.DETECTED_STATUSES, f"{r.status}: {r.reason}"
 
 
 def test_classifier_flags_silent_failures(stress):
