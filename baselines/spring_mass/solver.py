@@ -15,7 +15,11 @@ Time integration is semi-implicit (symplectic) Euler with ``n_sub`` substeps per
 Pinned anchors keep x = X0, v = 0. An optional ground plane z = floor_z (only compiled in
 when the scene has a floor) stops penetration: an anchor whose predicted z falls below it
 with v_z < 0 gets v_z <- -e v_z (restitution e) and its tangential velocity reduced by a
-Coulomb impulse mu (1 + e) |v_z| (clamped at zero), then z is clamped to the plane.
+Coulomb impulse mu (1 + e) |v_z| (clamped at zero); its position moves with the old
+velocity up to the time of impact toi = (floor_z - z) / v_z and with the new one for the
+rest of the substep (difftaichi's TOI trick: without it the position is discontinuous in
+the parameters at contact events and the gradient misses d(toi)/d(theta)); z is finally
+clamped to the plane (bodies starting below it).
 
 Kernels. The kernels take per-spring k, c arrays (computed on the host once per rollout,
 so no exp() runs per substep). ``_run`` integrates a whole rollout in ONE launch with a
@@ -79,16 +83,22 @@ def _advance(xo, vo, fj, im, gx, gy, gz, h, drag_factor, floor_z, friction, rest
     vn = ti.Vector([0.0, 0.0, 0.0])
     if im > 0.0:
         g = ti.Vector([gx, gy, gz])
-        vn = (vo + h * (fj * im + g)) * drag_factor
+        vt = (vo + h * (fj * im + g)) * drag_factor
+        vn = vt
+        xn = xo + h * vt
         if ti.static(has_floor):
-            # branch-free so reverse mode sees straight-line code
-            vz = -vn[2]
-            vt = ti.sqrt(vn[0] * vn[0] + vn[1] * vn[1] + 1e-24)
-            sc = ti.max(0.0, 1.0 - friction * (1.0 + restitution) * vz / vt)
-            hit = (xo[2] + h * vn[2] < floor_z) and (vn[2] < 0.0)
-            vn = ti.select(hit, ti.Vector([vn[0] * sc, vn[1] * sc, restitution * vz]), vn)
-        xn = xo + h * vn
-        if ti.static(has_floor):
+            # branch-free so reverse mode sees straight-line code. Contact is resolved at the
+            # time of impact toi inside the substep (difftaichi's TOI trick): the position is
+            # then continuous in the parameters and its gradient includes d(toi)/d(theta).
+            vz = -vt[2]
+            r = ti.sqrt(vt[0] * vt[0] + vt[1] * vt[1] + 1e-24)
+            sc = ti.max(0.0, 1.0 - friction * (1.0 + restitution) * vz / r)
+            hit = (xo[2] + h * vt[2] < floor_z) and (vt[2] < 0.0)
+            vr = ti.Vector([vt[0] * sc, vt[1] * sc, restitution * vz])
+            toi = ti.min(ti.max((floor_z - xo[2]) / ti.min(vt[2], -1e-12), 0.0), h)
+            xr = xo + toi * vt + (h - toi) * vr
+            vn = ti.select(hit, vr, vt)
+            xn = ti.select(hit, xr, xn)
             xn = ti.Vector([xn[0], xn[1], ti.max(xn[2], floor_z)])
     return xn, vn
 
@@ -208,28 +218,29 @@ def _adjoint(
                     vo = v[s, j]
                     g = ti.Vector([gx, gy, gz])
                     vt = (vo + h * (f[s, j] * im + g)) * drag_factor
-                    vn = vt
-                    hit = 0
-                    sc = 1.0
-                    r = 1.0
+                    gxo = gxn
+                    gvt = gvn + h * gxn
                     if ti.static(has_floor):
                         vz = -vt[2]
                         r = ti.sqrt(vt[0] * vt[0] + vt[1] * vt[1] + 1e-24)
                         sc = ti.max(0.0, 1.0 - alpha * vz / r)
-                        if (xo[2] + h * vt[2] < floor_z) and (vt[2] < 0.0):
-                            hit = 1
-                            vn = ti.Vector([vt[0] * sc, vt[1] * sc, restitution * vz])
-                    gpre = gxn
-                    if ti.static(has_floor):
-                        if xo[2] + h * vn[2] < floor_z:  # clamped: z' = floor_z
+                        hit = (xo[2] + h * vt[2] < floor_z) and (vt[2] < 0.0)
+                        vr = ti.Vector([vt[0] * sc, vt[1] * sc, restitution * vz])
+                        toi_raw = (floor_z - xo[2]) / ti.min(vt[2], -1e-12)
+                        toi = ti.min(ti.max(toi_raw, 0.0), h)
+                        xpre = xo + h * vt
+                        if hit:
+                            xpre = xo + toi * vt + (h - toi) * vr
+                        gpre = gxn
+                        if xpre[2] < floor_z:  # clamped: z' = floor_z
                             gpre[2] = 0.0
-                    gx2[src, j] = gx2[src, j] + gpre
-                    gvtot = gvn + h * gpre
-                    gvt = gvtot
-                    if ti.static(has_floor):
-                        if hit == 1:
-                            vz = -vt[2]
-                            q = gvtot[0] * vt[0] + gvtot[1] * vt[1]
+                        if hit:
+                            # x' = xo + toi vt + (h - toi) vr(vt),  toi = (floor - xo_z) / vt_z
+                            gtoi = 0.0
+                            if toi_raw > 0.0 and toi_raw < h:
+                                gtoi = gpre.dot(vt - vr)
+                            gvr = gvn + (h - toi) * gpre
+                            q = gvr[0] * vt[0] + gvr[1] * vt[1]
                             dsx = 0.0
                             dsy = 0.0
                             dsz = 0.0
@@ -237,8 +248,16 @@ def _adjoint(
                                 dsx = alpha * vz * vt[0] / (r * r * r)
                                 dsy = alpha * vz * vt[1] / (r * r * r)
                                 dsz = alpha / r
-                            gvt = ti.Vector([gvtot[0] * sc + q * dsx, gvtot[1] * sc + q * dsy,
-                                             -restitution * gvtot[2] + q * dsz])
+                            gvt = ti.Vector([gvr[0] * sc + q * dsx, gvr[1] * sc + q * dsy,
+                                             -restitution * gvr[2] + q * dsz])
+                            gvt += toi * gpre
+                            gvt[2] += gtoi * (-toi / vt[2])
+                            gxo = gpre
+                            gxo[2] += gtoi * (-1.0 / vt[2])
+                        else:
+                            gxo = gpre
+                            gvt = gvn + h * gpre
+                    gx2[src, j] = gx2[src, j] + gxo
                     gv2[src, j] = gv2[src, j] + drag_factor * gvt
                     gf[j] = drag_factor * h * im * gvt
                 else:

@@ -236,3 +236,33 @@ def test_divergence_recovery_and_diverged():
     # the automatic choice is stable
     X, V = sol0.simulate_safe(tk, tc, x0, np.zeros_like(x0), G, np.zeros((A, 3)), 11, 1 / 30, 1.0)
     assert np.isfinite(X).all()
+
+
+def test_gradient_through_bounces_time_of_impact():
+    # A mass on a spring hanging from a pinned anchor bounces on the floor several times. With
+    # the time-of-impact contact the discrete positions are continuous in the stiffness, so
+    # the pathwise gradient of a loss on the whole trajectory matches central differences
+    # (without it the collision step jumps between substeps and the gradient misses
+    # d(toi)/dk: it can even have the wrong sign, as seen on the duck scene).
+    rest = np.array([[0.0, 0.0, 1.0], [0.05, 0.0, 0.6]])
+    sys_ = SpringSystem(rest, np.array([1.0, 0.2]), np.array([True, False]), np.array([[0, 1]]),
+                        np.array([np.linalg.norm(rest[1] - rest[0])]))
+    sol = SpringMassSolver(sys_, Contact(z=0.45, friction=0.3, restitution=0.6))
+    v0 = np.array([[0.0, 0.0, 0.0], [0.4, 0.2, -1.0]])
+    target = np.zeros((40, 2, 3))
+    target[:, 1] = [0.1, 0.0, 0.5]
+
+    def loss(th):
+        tk = np.full(2, th)
+        X, _ = sol.simulate(tk, np.full(2, np.log(0.02)), rest, v0, G, np.zeros((2, 3)), 40, 1 / 30, n_sub=20,
+                            store=True)
+        return 0.5 * np.sum((X - target) ** 2), X
+
+    for th in (np.log(5.0), np.log(8.0)):
+        L, X = loss(th)
+        dz = np.diff(X[:, 1, 2])
+        assert np.sum((dz[:-1] < 0) & (dz[1:] > 0)) >= 2 and X[:, 1, 2].min() < 0.45 + 1e-3  # bounces
+        gk, _ = sol.backward(X - target)
+        eps = 1e-7
+        fd = (loss(th + eps)[0] - loss(th - eps)[0]) / (2 * eps)
+        assert gk.sum() == pytest.approx(fd, rel=1e-4)
