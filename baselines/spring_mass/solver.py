@@ -351,6 +351,9 @@ class SpringMassSolver:
     """Runs (and differentiates) the spring network of a :class:`SpringSystem`.
 
     ``contact=None`` means no floor: the contact code is not even compiled in.
+    The one-launch kernels (``_run``, ``_adjoint``) are serial: right for a CPU; on a GPU use
+    ``simulate(..., store=True, fused=False)`` (parallel per-substep kernel + Taichi autodiff)
+    for large networks (not benchmarked here: no GPU was available).
     """
 
     def __init__(self, system: SpringSystem, contact: Contact | None = None, drag: float = 0.0,
