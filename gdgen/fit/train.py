@@ -182,7 +182,8 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
     """Fit GDGen's eigenmode field, handles and material field to ``scene.observed``.
 
     ``extra_observations``: further observed Segments of the same body (multi-trajectory
-    voting: one shared w, per-trajectory handles). ``config``: FitConfig, a dict of overrides
+    voting: one shared w, per-trajectory handles). A scene with no observation at all (and no
+    extra observations) gets :func:`fit_eigenmodes_geometry_only`, as in the paper. ``config``: FitConfig, a dict of overrides
     (``"preset"`` = "default"/"quick") or None. Every random choice uses ``seed``.
     """
     cfg = FitConfig.coerce(config)
@@ -190,8 +191,11 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
         return fit_eigenmodes_geometry_only(scene, cfg, seed, progress)
     segments = ([scene.observed] if scene.observed is not None else []) + list(extra_observations or [])
     if not segments:
-        raise ValueError(f"scene '{scene.name}' has no observed trajectory; use mode='no_trajectory' "
-                         "(fit_eigenmodes_geometry_only)")
+        # the paper (appendix "No observation trajectories"): without observations GDGen
+        # reduces to the Simplicits-like geometry-only fit
+        res = fit_eigenmodes_geometry_only(scene, cfg, seed, progress)
+        res.info["skipped"].insert(0, "no observed trajectory: geometry-only eigenmodes (mode no_trajectory)")
+        return res
     t_start = time.perf_counter()
     torch.set_num_threads(max(1, cfg.threads))
     dtype = getattr(torch, cfg.dtype)

@@ -140,10 +140,10 @@ def test_seeded_fits_are_reproducible():
     assert np.array_equal(a.eigenmodes(pts)[0], b.eigenmodes(pts)[0]) and np.array_equal(a.E, b.E)
 
 
-def test_bad_config_and_missing_observation():
+def test_bad_config_and_missing_observation_fallback():
     pts, _ = _two_boxes(3)
     sc = make_scene("no_obs", "points", pts)
-    with pytest.raises(ValueError, match="no observed trajectory"):
-        fit_gdgen(sc, {"preset": "quick"}, progress=False)
+    res = fit_gdgen(sc, {"preset": "quick", "steps_notraj": 3}, progress=False)  # no observation
+    assert res.config.mode == "no_trajectory" and "no observed trajectory" in res.info["skipped"][0]
     with pytest.raises(ValueError, match="unknown FitConfig field"):
         FitConfig.coerce({"preset": "quick", "not_a_knob": 1})
