@@ -66,8 +66,29 @@ def _finite_array(path, name, value, shape, dtype_kind="f") -> np.ndarray:
     return arr
 
 
+def _scalar(path, name, value) -> float:
+    try:
+        return float(np.asarray(value, dtype=float).reshape(-1)[0])
+    except (TypeError, ValueError, IndexError):
+        raise SceneError(path, name, "a number", repr(value)[:40]) from None
+
+
 def _vec3(path, name, value) -> np.ndarray:
-    return _finite_array(path, name, np.asarray(value, dtype=float).reshape(-1), (3,))
+    try:
+        arr = np.asarray(value, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        raise SceneError(path, name, "3 numbers", repr(value)[:40]) from None
+    return _finite_array(path, name, arr, (3,))
+
+
+def _dataset(path, f, key):
+    """f[key][()] for a dataset; a group or link under that name is a clear error."""
+    import h5py
+
+    obj = f[key]
+    if not isinstance(obj, h5py.Dataset):
+        raise SceneError(path, key, "a dataset", type(obj).__name__)
+    return obj[()]
 
 
 def validate_rest_points(path, pts: np.ndarray, name="rest/points") -> None:
@@ -86,7 +107,7 @@ def _read_segment(f, path, key, n, default_gravity, dt, t0=0.0) -> Segment | Non
     gravity = _vec3(path, f"{key}.attrs['gravity']", g.attrs["gravity"]) if "gravity" in g.attrs else default_gravity
     points = frames = None
     if "points" in g:
-        points = _finite_array(path, f"{key}/points", g["points"][()], (None, n, 3))
+        points = _finite_array(path, f"{key}/points", _dataset(path, g, "points"), (None, n, 3))
         T = points.shape[0]
     elif "frames" in g:
         fr = g["frames"]
@@ -102,11 +123,11 @@ def _read_segment(f, path, key, n, default_gravity, dt, t0=0.0) -> Segment | Non
     if T == 0:
         raise SceneError(path, f"{key}/points", "at least one frame", "0 frames")
     if "time" in g:
-        time = _finite_array(path, f"{key}/time", g["time"][()], (T,))
+        time = _finite_array(path, f"{key}/time", _dataset(path, g, "time"), (T,))
     else:
         time = t0 + dt * np.arange(T)
     force = _vec3(path, f"{key}.attrs['force']", g.attrs["force"]) if "force" in g.attrs else None
-    mask = _finite_array(path, f"{key}/force_mask", g["force_mask"][()], (n,), "b") if "force_mask" in g else None
+    mask = _finite_array(path, f"{key}/force_mask", _dataset(path, g, "force_mask"), (n,), "b") if "force_mask" in g else None
     if force is not None and mask is None:
         mask = np.ones(n, bool)  # a total force with no mask is spread over every point
     desc = _attr_str(g.attrs.get("force_desc", g.attrs.get("description", "")))
@@ -129,16 +150,16 @@ def read_observation(path: str | os.PathLike, representation: str | None = None)
         for a in ("dt", "gravity"):
             if a not in f.attrs:
                 raise SceneError(path, f"attrs['{a}']", "a root attribute" + (" (s)" if a == "dt" else " (3,) m/s^2"), "missing")
-        dt = float(np.asarray(f.attrs["dt"]).reshape(-1)[0])
+        dt = _scalar(path, "attrs['dt']", f.attrs["dt"])
         if not np.isfinite(dt) or dt <= 0:
             raise SceneError(path, "attrs['dt']", "a finite time step > 0 s", f"{dt}")
         gravity = _vec3(path, "attrs['gravity']", f.attrs["gravity"])
         if "rest/points" not in f:
             raise SceneError(path, "rest/points", "a dataset (N,3) m", "missing")
-        pts = _finite_array(path, "rest/points", f["rest/points"][()], (None, 3))
+        pts = _finite_array(path, "rest/points", _dataset(path, f, "rest/points"), (None, 3))
         validate_rest_points(path, pts)
         n = len(pts)
-        opt = lambda k, shape, kind="f": _finite_array(path, k, f[k][()], shape, kind) if k in f else None  # noqa: E731
+        opt = lambda k, shape, kind="f": _finite_array(path, k, _dataset(path, f, k), shape, kind) if k in f else None  # noqa: E731
         volume = opt("rest/volume", (n,))
         mass = opt("rest/mass", (n,))
         if mass is not None and (mass <= 0).any():
@@ -152,8 +173,8 @@ def read_observation(path: str | os.PathLike, representation: str | None = None)
             fixed = np.zeros(n, bool)
         floor = None
         if bool(np.asarray(f.attrs.get("has_floor", False))):
-            fz = float(np.asarray(f.attrs.get("floor_z", 0.0)))
-            mu = float(np.asarray(f.attrs.get("floor_friction", 0.5)))
+            fz = _scalar(path, "attrs['floor_z']", f.attrs.get("floor_z", 0.0))
+            mu = _scalar(path, "attrs['floor_friction']", f.attrs.get("floor_friction", 0.5))
             if not (np.isfinite(fz) and np.isfinite(mu) and mu >= 0):
                 raise SceneError(path, "attrs['floor_z'/'floor_friction']", "finite floor height (m) and friction >= 0")
             floor = Floor(z=fz, friction=mu)
@@ -165,8 +186,8 @@ def read_observation(path: str | os.PathLike, representation: str | None = None)
         novel = _read_segment(f, path, "novel", n, gravity, dt)
         mesh = None
         if "mesh/vertices" in f and "mesh/faces" in f:
-            verts = _finite_array(path, "mesh/vertices", f["mesh/vertices"][()], (None, 3))
-            faces = _finite_array(path, "mesh/faces", f["mesh/faces"][()], (None, 3), "i")
+            verts = _finite_array(path, "mesh/vertices", _dataset(path, f, "mesh/vertices"), (None, 3))
+            faces = _finite_array(path, "mesh/faces", _dataset(path, f, "mesh/faces"), (None, 3), "i")
             if len(faces) == 0:
                 raise SceneError(path, "mesh/faces", "at least one face (F,3)", "0 faces")
             if faces.min() < 0 or faces.max() >= len(verts):
@@ -229,6 +250,9 @@ def atomic_path(path: str | os.PathLike) -> tuple[str, callable]:
     os.close(fd)
 
     def commit():
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual mode
         os.replace(tmp, path)
 
     return tmp, commit

@@ -65,3 +65,31 @@ def test_bad_inputs_name_file_and_field(tmp_path):
     (tmp_path / "junk.h5").write_bytes(b"not hdf5")
     with pytest.raises(SceneError, match="readable HDF5"):
         read_observation(tmp_path / "junk.h5")
+
+
+def test_wrong_types_are_clear_errors(tmp_path):
+    import h5py
+
+    p = tmp_path / "types.h5"
+    with h5py.File(p, "w") as f:
+        f.attrs["dt"] = "fast"
+        f.attrs["gravity"] = [0, 0, -9.81]
+        f["rest/points"] = np.random.rand(10, 3)
+    with pytest.raises(SceneError, match=r"attrs\['dt'\]: expected a number"):
+        read_observation(p)
+    with h5py.File(p, "w") as f:
+        f.attrs["dt"] = 0.1
+        f.attrs["gravity"] = [0, 0, -9.81]
+        f.create_group("rest/points")
+    with pytest.raises(SceneError, match=r"rest/points: expected a dataset"):
+        read_observation(p)
+
+
+def test_written_files_have_normal_permissions(tmp_path):
+    from scenes.scene import make_scene
+
+    p = tmp_path / "perm.h5"
+    write_observation(p, make_scene("p", "points", np.random.rand(10, 3)))
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (os.stat(p).st_mode & 0o777) == (0o666 & ~umask)
