@@ -53,8 +53,8 @@ def solver_and_calib_configs(cfg: ReducedMethodConfig):
 
     if cfg.preset == "quick":
         sc = SolverConfig(n_cubature=200, max_iter=15)
-        cc = CalibConfig(n_grid=5, n_golden=2, damping_grid=(0.0, 0.3), calib_cubature=100, calib_max_iter=8,
-                         calib_frames=15)
+        cc = CalibConfig(n_grid=4, n_golden=1, damping_grid=(0.0,), calib_cubature=64, calib_max_iter=6,
+                         calib_frames=10)
     else:
         sc = SolverConfig(n_cubature=600)
         cc = CalibConfig(n_grid=7, n_golden=4)
