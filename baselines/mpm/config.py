@@ -62,7 +62,7 @@ class DiffMPMConfig:
     E_min: float = 1e2
     E_max: float = 1e8
     density: float | None = None
-    iters: int = 40
+    iters: int = 20
     lr: float = 0.1  # Adam step on log E (and on the nu logit)
     fit_frames: int | None = 30  # observed frames simulated in the fit (None = all)
     frame_stride: int = 1  # loss on every k-th frame
@@ -80,7 +80,7 @@ class DiffMPMConfig:
 
 _QUICK = {
     PhysGaussianConfig: {"mpm": {"n_grid": 24, "max_substeps": 12}},
-    DiffMPMConfig: {"iters": 3, "fit_frames": 8, "max_loss_points": 300, "mpm": {"n_grid": 20, "max_substeps": 8}},
+    DiffMPMConfig: {"iters": 3, "fit_frames": 8, "max_loss_points": 300, "mpm": {"n_grid": 20, "max_substeps": 12}},
 }
 
 

@@ -69,12 +69,40 @@ def stencil_base(Xp, n):
     return ti.max(0, ti.min(base, n - 3))
 
 
+#: scaled Newton iterations of the polar decomposition (quadratic convergence; 8 reach
+#: machine precision for stretch ratios up to ~1e3)
+POLAR_ITERS = 8
+
+
+@ti.func
+def polar_rotation(F):
+    """Orthogonal polar factor R of F = R S by scaled Newton iteration (Higham 1986),
+
+    R_{k+1} = (g R_k + R_k^{-T} / g) / 2, g = (|R_k^{-1}|_F / |R_k|_F)^(1/2).
+
+    Used instead of ``ti.svd`` because Taichi's 3D SVD has no reverse-mode autodiff; the
+    same function runs forward and backward, so gradients are exact for this stress. For
+    det F < 0 it returns the improper orthogonal factor (det R = -1); the volume term of
+    the energy then pushes the element back. Near-singular F (|det F| < 1e-12) gives R = I.
+    """
+    R = F
+    if ti.abs(F.determinant()) > 1e-12:
+        for _ in ti.static(range(POLAR_ITERS)):
+            Ri = R.inverse()
+            g = ti.sqrt(ti.sqrt(Ri.norm_sqr() / R.norm_sqr()))
+            R = 0.5 * (g * R + Ri.transpose() / g)
+    else:
+        R = ti.Matrix.identity(ti.f64, 3)
+    return R
+
+
 @ti.func
 def kirchhoff_stress(F, mu, lam, model: ti.template()):
     """Kirchhoff stress tau = P F^T (Pa) of an isotropic hyperelastic model.
 
     fixed corotated (Stomakhin et al. 2012): psi = mu |F - R|^2 + lam/2 (J-1)^2,
-        tau = 2 mu (F - R) F^T + lam (J - 1) J I, with F = R S the polar decomposition;
+        tau = 2 mu (F - R) F^T + lam (J - 1) J I, with F = R S the polar decomposition
+        (R from :func:`polar_rotation`);
     Neo-Hookean: psi = mu/2 (tr F^T F - 3) - mu log J + lam/2 log^2 J,
         tau = mu (F F^T - I) + lam log(J) I.
     """
@@ -82,8 +110,7 @@ def kirchhoff_stress(F, mu, lam, model: ti.template()):
     eye = ti.Matrix.identity(ti.f64, 3)
     tau = ti.Matrix.zero(ti.f64, 3, 3)
     if ti.static(model == FIXED_COROTATED):
-        U, sig, V = ti.svd(F)
-        R = U @ V.transpose()
+        R = polar_rotation(F)
         tau = 2.0 * mu * (F - R) @ F.transpose() + lam * (J - 1.0) * J * eye
     else:
         tau = mu * (F @ F.transpose() - eye) + lam * ti.log(ti.max(J, J_MIN)) * eye
@@ -103,8 +130,8 @@ def p2g(
     grid momentum_i += w_ip (m_p v_p + dt f_p + (m_p C_p - dt V_p 4/dx^2 tau_p)(x_i - x_p)),
     grid mass_i += w_ip m_p (MLS-MPM, quadratic B-spline: D_p^-1 = 4/dx^2).
     """
-    n = ti.Vector([grid_m.shape[0], grid_m.shape[1], grid_m.shape[2]])
     for p in range(x.shape[1]):
+        n = ti.Vector([grid_m.shape[0], grid_m.shape[1], grid_m.shape[2]])
         dx = 1.0 / inv_dx
         mu, lam = lame(E[0], nu[0])
         Xp = (x[s_in, p] - origin) * inv_dx
@@ -138,8 +165,8 @@ def grid_update(
       v_t <- v_t max(0, 1 + mu_f v_z / |v_t|);
     - nodes touched by fixed particles (``grid_fixed``) are held at zero velocity (sticky).
     """
-    n = ti.Vector([grid_m.shape[0], grid_m.shape[1], grid_m.shape[2]])
     for I in ti.grouped(grid_m):
+        n = ti.Vector([grid_m.shape[0], grid_m.shape[1], grid_m.shape[2]])
         v = ti.Vector.zero(ti.f64, 3)
         if grid_m[I] > 0.0:
             v = grid_mv[I] / grid_m[I] + dt * gravity
@@ -153,7 +180,9 @@ def grid_update(
                 if zn <= floor_z and v[2] < 0.0:
                     vn = v[2]
                     vt = ti.Vector([v[0], v[1], 0.0])
-                    vtn = vt.norm()
+                    # sqrt(|vt|^2 + tiny): |vt| has an infinite derivative at 0 that would
+                    # turn a zero adjoint into NaN in the backward pass
+                    vtn = ti.sqrt(vt.norm_sqr() + 1e-30)
                     if vtn > 1e-12:
                         vt = vt * ti.max(0.0, 1.0 + friction * vn / vtn)
                     else:
@@ -177,8 +206,8 @@ def g2p(
     to [origin + dx, origin + (n-2) dx] per axis (velocity into the wall zeroed) so the next
     stencil stays inside the grid.
     """
-    n = ti.Vector([grid_v.shape[0], grid_v.shape[1], grid_v.shape[2]])
     for p in range(x.shape[1]):
+        n = ti.Vector([grid_v.shape[0], grid_v.shape[1], grid_v.shape[2]])
         dx = 1.0 / inv_dx
         Xp = (x[s_in, p] - origin) * inv_dx
         base = stencil_base(Xp, n)
