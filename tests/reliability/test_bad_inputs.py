@@ -36,6 +36,24 @@ KNOWN_LOADER_FAILURES = {
 }
 
 
+#: extra known failures of the command-line entry points (what a terminal shows)
+KNOWN_CLI_FAILURES = dict(KNOWN_LOADER_FAILURES, gs_huge_scale="scenes.gaussians.read_gs_ply: numpy's 'overflow "
+                          "encountered in exp' RuntimeWarning is printed before the one error line")
+
+
+def _terminal_warnings():
+    """Show warnings on stderr as a terminal would (pytest would otherwise collect them)."""
+    import warnings
+
+    cm = warnings.catch_warnings()
+    cm.__enter__()
+    warnings.simplefilter("default")
+    warnings.filterwarnings("ignore", category=DeprecationWarning)
+    warnings.showwarning = lambda msg, cat, fn, ln, file=None, line=None: sys.stderr.write(
+        warnings.formatwarning(msg, cat, fn, ln, line))
+    return cm
+
+
 def _param(cases, known=KNOWN_LOADER_FAILURES):
     out = []
     for c in cases:
@@ -90,12 +108,16 @@ def test_gs_reader_rejects_bad_splats(case, tmp_path):
 
 
 # ---------------------------------------------------------------------------- gdgen validate
-@pytest.mark.parametrize("case", _param(ERROR_CASES))
+@pytest.mark.parametrize("case", _param(ERROR_CASES, KNOWN_CLI_FAILURES))
 def test_validate_cli_one_line_exit_2(case, tmp_path, capsys):
     from gdgen.cli import main
 
     p = case.build(str(tmp_path))
-    rc = main(["validate", p])
+    cm = _terminal_warnings()
+    try:
+        rc = main(["validate", p])
+    finally:
+        cm.__exit__(None, None, None)
     out, err = capsys.readouterr()
     assert rc == 2
     _assert_one_line(err, p, case.field)
