@@ -36,7 +36,7 @@ class FitConfig:
     attn_dim: int = 32
     attn_layers: int = 2  # local-kNN + global attention blocks
     n_global_anchors: int = 256  # keys/values of the global attention (seeded subset)
-    E_scale: float = 1e5  # Pa: E = softplus(net) * E_scale, ~E_scale at init
+    E_scale: float = 1e5  # Pa: E = exp(net) * E_scale, = E_scale at init
     nu: float = 0.3
     stable: bool = True  # stable Neo-Hookean correction -mu(J-1) (see gdgen.fit.energy); False = paper's form
     axes: tuple = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))  # rows a_k (world)
@@ -55,6 +55,9 @@ class FitConfig:
     energy_trains_field: str = "none"
     contrast_sigma: float = 0.05  # std of eps (zero-mean; the paper's N(1,0) read as N(0, sigma))
     contrast_gamma: float = 0.1  # alpha_e = 1 - gamma^(e/E_total)
+    # "reciprocal": the paper's 1/W(T_neg); "ratio": W(T_pos)/W(T_neg) with W(T_pos) held
+    # constant (scale-free in E: it shapes where E is high without pushing all of E up)
+    contrast_form: str = "reciprocal"
     contrast_floor: float = 1e-6  # 1/(W_neg + floor): W_neg can approach 0 at alpha_e ~ 0
     # --- schedule (stage 1: recon + ortho; stage 2: full loss)
     steps_stage1: int = 900

@@ -11,8 +11,8 @@ reads the eigenmodes, it does not reshape them):
 
 These [w, var, g, |g|, W_prev] form the key/value. Each block combines a local attention over
 the K nearest neighbours and a global attention over a fixed (seeded) anchor subset, with
-the per-point query refined residually. A final linear layer + softplus gives positive
-E~ = E / E_scale, initialised at 1 (uniform stiffness).
+the per-point query refined residually. A final linear layer + exp gives positive
+E~ = E / E_scale (log-parameterised), initialised at 1 (uniform stiffness).
 
 Ablations (appendix table): ``no_w`` drops w and its variance, ``no_g`` drops g and |g|,
 ``no_Wprev`` drops W_prev, ``none`` removes the attention (an MLP of x alone).
@@ -86,8 +86,6 @@ class _AttnBlock(nn.Module):
 class MaterialField(nn.Module):
     """f(x, w, g, W_prev) -> E~ (B,4) > 0 (column 0 isotropic, 1..3 directional)."""
 
-    SOFTPLUS_ONE = math.log(math.e - 1.0)  # softplus(b) = 1: uniform E~ = 1 at init
-
     def __init__(self, n_handles: int, inputs: str = "full", d: int = 32, layers: int = 2,
                  isotropic: bool = False):
         super().__init__()
@@ -107,7 +105,7 @@ class MaterialField(nn.Module):
         self.isotropic = isotropic
         with torch.no_grad():
             self.head[-1].weight.mul_(0.1)
-            self.head[-1].bias.fill_(self.SOFTPLUS_ONE)
+            self.head[-1].bias.zero_()  # exp(0) = 1: uniform E~ at init
 
     def features(self, w: torch.Tensor, g: torch.Tensor, var: torch.Tensor, Wprev: torch.Tensor) -> torch.Tensor:
         """Key/value features (N,d_feat) from learned w (N,J), g (N,J,3) (normalised units),
@@ -131,7 +129,9 @@ class MaterialField(nn.Module):
         if self.attention:
             for blk in self.blocks:
                 h = blk(h, feat, nbr, anchors)
-        out = Fn.softplus(self.head(h))
+        # log-parameterised: Adam steps change E multiplicatively, so E can spread over
+        # decades (rigid vs soft regions) in a few hundred steps (softplus grows only linearly)
+        out = torch.exp(self.head(h).clamp(-30.0, 30.0))
         if self.isotropic:
             out = torch.cat([out, torch.zeros_like(out).expand(-1, 3)], -1)
         return out

@@ -380,7 +380,12 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
         R_neg = quat_to_matrix(qn_ + alpha_e * eps_q)
         _, F_neg = deform_with_F(xn[cid], w_n, gw_n, R_neg, tn_ + alpha_e * eps_t)
         W_neg = (energy_terms(F_neg, E_c[None], cfg.nu, axes, cfg.stable).sum(-1) * vc).sum(-1).mean()
-        l_con = 1.0 / (W_neg.clamp_min(0.0) + cfg.contrast_floor)
+        if cfg.contrast_form == "reciprocal":
+            l_con = 1.0 / (W_neg.clamp_min(0.0) + cfg.contrast_floor)
+        elif cfg.contrast_form == "ratio":
+            l_con = W_pos.detach() / (W_neg.clamp_min(0.0) + cfg.contrast_floor)
+        else:
+            raise ValueError(f"contrast_form must be reciprocal/ratio, got {cfg.contrast_form!r}")
         l_invE = (1.0 / E_c[:, :n_E]).mean()
         loss = (cfg.w_recon * l_rec + cfg.w_ortho * l_orth + cfg.w_energy * W_pos
                 + cfg.w_contrast * l_con + cfg.w_inv_E * l_invE)
