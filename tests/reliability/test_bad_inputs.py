@@ -342,3 +342,28 @@ def test_simulate_cli_rejects_bad_input(cid, model_file, tmp_path, capsys):
     lines = [ln for ln in err.splitlines() if ln.strip() and ln.startswith("error")]
     assert rc == 2 and len(lines) == 1 and field in lines[0] and "Traceback" not in err, err
     assert not out_dir.exists() or not any(out_dir.iterdir())  # nothing half-written
+
+
+# ---------------------------------------------------------------------------- splat scenes
+@pytest.mark.parametrize("bad", ["missing_ply", "centres_differ", "nan_opacity"])
+def test_registry_splat_scene_with_bad_ply(bad, tmp_path):
+    """An observation naming its 3DGS PLY (attrs gs_ply): a missing or inconsistent PLY is one
+    SceneError naming the PLY (scenes.registry.load_scene, used by fit and compare)."""
+    import h5py
+
+    from badinputs import _gs_ply, _set_first
+    from scenes.registry import load_scene
+
+    p = write_base_h5(str(tmp_path / "gs.h5"))
+    if bad == "missing_ply":
+        ply = str(tmp_path / "missing.ply")
+    elif bad == "centres_differ":
+        ply = _gs_ply("shifted", lambda a: a.__setitem__("x", a["x"] + 1.0))(str(tmp_path))
+    else:
+        ply = _gs_ply("nanop", _set_first("opacity", np.nan))(str(tmp_path))
+    with h5py.File(p, "r+") as f:
+        f.attrs["representation"] = "gaussians"
+        f.attrs["gs_ply"] = os.path.basename(ply)
+    with pytest.raises(SceneError) as ei:
+        load_scene(p)
+    assert os.path.basename(ply) in str(ei.value) and "\n" not in str(ei.value)
