@@ -51,7 +51,7 @@ def model_for_scene(scene, cfg: MPMConfig, density: float | None) -> MPMModel:
                        floor=scene.floor, extra_points=observed_extent_points(scene))
 
 
-def _lsq_gradient(X: np.ndarray, Y: np.ndarray, k: int, reg: float = 1e-3) -> np.ndarray:
+def _lsq_gradient(X: np.ndarray, Y: np.ndarray, k: int, reg: float = 1e-6) -> np.ndarray:
     """Per-point least-squares gradient G_p (N,3,3) with (Y_j - Y_p) ~ G_p (X_j - X_p) over k neighbours.
 
     Weights w_j = 1 / (|X_j - X_p|^2 + h^2); regularisation reg * mean|dX|^2 * I added to both
