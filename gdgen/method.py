@@ -2,8 +2,10 @@
 
 fit: observation-driven eigenmodes + anisotropic material field (Torch, :mod:`gdgen.fit`),
 then the global stiffness scale and Rayleigh damping calibrated on the observed window
-(:mod:`gdgen.sim.calibrate`). rollout: the reduced anisotropic backward-Euler Newton
-simulator (:mod:`gdgen.sim.reduced_solver`) on the scene's sample points.
+(:mod:`gdgen.sim.calibrate`: once for rollouts from rest, once more for continuations,
+which the ``future`` rollout uses). rollout: the reduced anisotropic backward-Euler Newton
+simulator (:mod:`gdgen.sim.reduced_solver`) on the scene's sample points; ``covariances``
+gives Sigma' = F Sigma F^T for splat scenes.
 """
 from __future__ import annotations
 
@@ -57,7 +59,7 @@ def solver_and_calib_configs(cfg: ReducedMethodConfig):
                          calib_frames=10)
     else:
         sc = SolverConfig(n_cubature=600)
-        cc = CalibConfig(n_grid=7, n_golden=4)
+        cc = CalibConfig(n_grid=7, n_golden=3, calib_cubature=200)
     return replace(sc, **cfg.solver), replace(cc, **cfg.calib)
 
 
@@ -78,7 +80,7 @@ def fit_reduced(name: str, scene, model, cfg: ReducedMethodConfig, info: dict, s
         if cfg.calibrate_future:
             from gdgen.sim.calibrate import calibrate_continuation
 
-            cal_future = calibrate_continuation(model, scene, solver_cfg, calib_cfg)
+            cal_future = calibrate_continuation(model, scene, solver_cfg, calib_cfg, main=cal)
     else:
         cal = {"stiffness_scale": cfg.stiffness_scale, "damping": cfg.damping, "loss": float("nan")}
         skipped.append("no calibration (disabled or no observed window)")
@@ -104,7 +106,8 @@ def fit_reduced(name: str, scene, model, cfg: ReducedMethodConfig, info: dict, s
     })
     if cal_future is not None:
         info.update({"future_stiffness_scale": cal_future["stiffness_scale"], "future_damping_s": cal_future["damping"],
-                     "future_calibration_loss": cal_future["loss"]})
+                     "future_calibration_loss": cal_future["loss"],
+                     "future_calibration_time_s": cal_future["time_s"]})
     payload = {"model": model, "solver_cfg": solver_cfg, "future_cfg": future_cfg, "fit": info.pop("_fit", None)}
     return Fitted(method=name, payload=payload, info=info)
 

@@ -88,7 +88,7 @@ def _truncate(seg, T, start=0):
 
 
 def calibrate(model, scene, solver_cfg: SolverConfig, calib: CalibConfig | None = None, start: int = 0,
-              damping_grid=None) -> dict:
+              damping_grid=None, center_scale: float | None = None) -> dict:
     """Fit stiffness scale and damping on ``scene.observed``; returns a dict with
     ``stiffness_scale``, ``damping``, ``loss`` (normalised L2 or Chamfer), ``evaluations``, ``time_s``.
     ``start`` > 0: score continuations from projected frame ``start`` (see :func:`observed_loss`)."""
@@ -99,7 +99,7 @@ def calibrate(model, scene, solver_cfg: SolverConfig, calib: CalibConfig | None 
     cfg = replace(solver_cfg, n_cubature=min(solver_cfg.n_cubature, calib.calib_cubature),
                   max_iter=min(solver_cfg.max_iter, calib.calib_max_iter), damping=0.0)
     solver = make_solver(model, scene, cfg)
-    s0 = reference_scale(model, scene)
+    s0 = reference_scale(model, scene) if center_scale is None else float(center_scale)
     cache: dict[float, float] = {}
 
     def loss_at(log_s: float, gamma: float = 0.0) -> float:
@@ -150,18 +150,23 @@ def calibrate(model, scene, solver_cfg: SolverConfig, calib: CalibConfig | None 
             "grid_log10_s": [float(x) for x in grid], "grid_loss": [float(v) for v in vals]}
 
 
-def calibrate_continuation(model, scene, solver_cfg: SolverConfig, calib: CalibConfig | None = None) -> dict | None:
+def calibrate_continuation(model, scene, solver_cfg: SolverConfig, calib: CalibConfig | None = None,
+                           main: dict | None = None) -> dict | None:
     """Calibration for the future rollout: the same search, scoring rollouts that start from
     the projected state of the middle observed frame (with its finite-difference velocity)
     against the rest of the observed window, with a wider damping grid (up to 30 dt: heavy
     Rayleigh damping is how a physics rollout can hold a pose). None when the observation is
-    untracked or too short (the future then uses the main calibration)."""
+    untracked or too short (the future then uses the main calibration). With ``main`` (the
+    result of :func:`calibrate`), the stiffness search spans +-1 decade around its scale."""
     obs = scene.observed
     if obs is None or not obs.tracked or obs.n_frames < 6:
         return None
     calib = calib or CalibConfig()
+    if main is not None:  # search +-1 decade around the main calibration, cheaper
+        calib = replace(calib, decades=1.0, n_grid=max(3, calib.n_grid // 2 + 1), n_golden=max(1, calib.n_golden // 2))
     return calibrate(model, scene, solver_cfg, calib, start=obs.n_frames // 2,
-                     damping_grid=tuple(calib.damping_grid) + (3.0, 10.0, 30.0))
+                     damping_grid=tuple(calib.damping_grid) + (3.0, 10.0, 30.0),
+                     center_scale=None if main is None else main["stiffness_scale"])
 
 
 def segment_rollout(model, scene, segment: str, solver_cfg: SolverConfig, progress: bool = False):

@@ -233,8 +233,15 @@ class ReducedSolver:
         sel = np.flatnonzero(np.abs(Hd).sum((1, 2)) > 0)
         if len(sel) == 0:
             return e, g, np.zeros((3 * self.K, 3 * self.K))
-        Hs = np.einsum("np,nac,nq->apcq", hb[sel], Hd[sel], hb[sel], optimize=True).reshape(3 * self.K, 3 * self.K)
-        return e, g, Hs
+        hs = hb[sel]
+        K = self.K
+        Hs = np.zeros((3, K, 3, K))
+        for a in range(3):
+            for c in range(3):
+                wac = Hd[sel, a, c]
+                if np.any(wac):
+                    Hs[a, :, c, :] = (hs * wac[:, None]).T @ hs   # sum_n h_n H_n[a,c] h_n^T
+        return e, g, Hs.reshape(3 * K, 3 * K)
 
     def normal_force(self, Z: np.ndarray) -> np.ndarray:
         """lambda_n (N,) N: floor penalty force magnitude per sample point."""
