@@ -1,0 +1,140 @@
+"""PhysGaussian / DiffMPM baselines: autodiff gradient check and end-to-end method contract."""
+import math
+
+import numpy as np
+import pytest
+
+from baselines.mpm.common import estimate_deformation, model_for_scene
+from baselines.mpm.config import DiffMPMConfig, PhysGaussianConfig, resolve_config
+from baselines.mpm.diffmpm import DiffMPMMethod, DiffMPMObjective
+from baselines.mpm.mls_mpm import MPMControl
+from baselines.mpm.physgaussian import PhysGaussianMethod
+from gdgen.methods import check_rollout, get_method
+from scenes.scene import Floor, Gaussians, Segment, make_scene
+
+
+def cube(n, side, lo):
+    a = np.linspace(0, side, n)
+    return np.stack(np.meshgrid(a, a, a, indexing="ij"), -1).reshape(-1, 3) + np.asarray(lo, float)
+
+
+@pytest.mark.parametrize("model", ["fixed_corotated", "neo_hookean"])
+def test_autodiff_gradient_matches_central_differences(model):
+    """dL/dlogE and dL/dnu of the differentiable rollout (Taichi reverse mode through 10
+    substeps incl. floor contact) vs central differences. FD truncation error is
+    h^2 L'''/6: with h = 1e-4 in log E that is ~1e-8 relative; lambda(nu) has a pole at
+    nu = 1/2, so L''' in nu is large and nu uses h = 1e-5 (h = 1e-4 is off by 2e-4 there);
+    f64 round-off ~ 1e-16 L / h. rtol 1e-5 covers both with margin."""
+    rng = np.random.default_rng(0)
+    g = cube(4, 0.1, (0, 0, 0.02))
+    sc = make_scene("c", "points", g, floor=Floor(0.0, 0.5))
+    cfg = resolve_config(DiffMPMConfig, {"mpm": {"n_grid": 16, "max_substeps": 10, "model": model}})
+    m = model_for_scene(sc, cfg.mpm, None)
+    times = np.arange(6) / 60
+    targets = np.stack([g + 0.01 * rng.normal(size=g.shape)] * 6)
+    obj = DiffMPMObjective(m, cfg, targets, times, MPMControl(np.array([0, 0, -9.81])), range(1, 6),
+                           np.arange(len(g)), sc.bbox_diag, 1.0)
+    lE, nu, h = math.log(2e3), 0.3, 1e-4
+    L, dlE, dnu = obj.evaluate(lE, nu)
+    fd_E = (obj.evaluate(lE + h, nu, False)[0] - obj.evaluate(lE - h, nu, False)[0]) / (2 * h)
+    hn = 1e-5
+    fd_nu = (obj.evaluate(lE, nu + hn, False)[0] - obj.evaluate(lE, nu - hn, False)[0]) / (2 * hn)
+    assert abs(fd_E) > 1e-6 * L  # the loss does depend on E here (contact with the floor)
+    assert dlE == pytest.approx(fd_E, rel=1e-5)
+    assert dnu == pytest.approx(fd_nu, rel=1e-5, abs=1e-9 * L)
+
+
+def test_deformation_estimate_recovers_affine_map():
+    rng = np.random.default_rng(1)
+    X = cube(5, 0.1, (0, 0, 0))
+    A = np.eye(3) + 0.2 * rng.normal(size=(3, 3))
+    F = estimate_deformation(X, X @ A.T + [0.1, 0.2, 0.3], k=12)
+    np.testing.assert_allclose(F, np.broadcast_to(A, F.shape), atol=1e-4)  # reg 1e-6 bias only
+    # a rope (1D neighbourhoods): rotation about z is recovered, no blow-up off-axis
+    a = np.linspace(0, 1, 30)
+    rope = np.stack([a, 0 * a, 0 * a], 1)
+    c, s = math.cos(0.5), math.sin(0.5)
+    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    Fr = estimate_deformation(rope, rope @ R.T, k=6)
+    np.testing.assert_allclose(Fr[:, :, 0], np.broadcast_to(R[:, 0], (30, 3)), atol=1e-6)
+    assert np.isfinite(Fr).all()
+
+
+def toy_scene(gaussians=False, fixed=False, floor=True):
+    """A falling soft cube simulated by our own MPM (E = 3e4 Pa) as the 'observation'."""
+    g = cube(5, 0.1, (0, 0, 0.03))
+    fx = g[:, 2] > 0.125 if fixed else None
+    gs = None
+    if gaussians:
+        cov = np.tile(np.diag([1e-4, 2e-4, 3e-4]), (len(g), 1, 1))
+        gs = Gaussians(g.copy(), cov, np.full(len(g), 0.9), np.full((len(g), 3), 0.5), np.sqrt(np.tile([1e-4, 2e-4, 3e-4], (len(g), 1))),
+                       np.tile([1.0, 0, 0, 0], (len(g), 1)))
+    fl = Floor(0.0, 0.5) if floor else None
+    sc = make_scene("toy", "gaussians" if gaussians else "points", g, fixed=fx, floor=fl, gaussians=gs)
+    t = np.arange(10) / 30
+    grav = np.array([0, 0, -9.81])
+    sc.observed = Segment(time=t, gravity=grav, points=np.stack([g] * 10))
+    pg = PhysGaussianMethod()
+    f = pg.fit(sc, {"preset": "quick", "E": 3e4})
+    sc.observed = Segment(time=t, gravity=grav, points=pg.rollout(f, sc, "observed"))
+    sc.future = Segment(time=(10 + np.arange(4)) / 30, gravity=grav, points=np.stack([g] * 4))
+    mask = g[:, 0] > 0.05
+    sc.novel = Segment(time=np.arange(5) / 30, gravity=np.array([0, 0, -3.0]), points=np.stack([g] * 5),
+                       force=np.array([2.0, 0, 0]), force_mask=mask)
+    return sc
+
+
+@pytest.mark.parametrize("gaussians", [False, True])
+def test_physgaussian_contract(gaussians):
+    sc = toy_scene(gaussians=gaussians)
+    m = get_method("physgaussian")
+    f = m.fit(sc, {"preset": "quick"}, seed=0)
+    assert "no material fitting (PhysGaussian uses a predefined material)" in f.info["skipped"]
+    assert ("no covariance update (input is not splats)" in f.info["skipped"]) != gaussians
+    for seg in ("observed", "future", "novel"):
+        X = check_rollout(m.rollout(f, sc, seg), sc, seg)
+        if seg != "future":
+            np.testing.assert_allclose(X[0], sc.rest_points)  # frame 0 = rest
+    # novel: force +x on half the points, weaker gravity -> net +x drift of the centroid
+    Xn = m.rollout(f, sc, "novel")
+    assert Xn[-1, :, 0].mean() > sc.rest_points[:, 0].mean()
+    # future starts where the observation ended and keeps moving continuously
+    Xf = m.rollout(f, sc, "future")
+    step = np.abs(Xf[0] - sc.observed.points[-1]).max()
+    assert step < 0.5 * sc.bbox_diag
+    if gaussians:
+        S = m.covariances(f, sc, "observed")
+        assert S.shape == (sc.observed.n_frames, sc.n_points, 3, 3)
+        np.testing.assert_allclose(S[0], sc.gaussians.covariances, atol=1e-15)  # F = I at rest
+        np.testing.assert_allclose(S, np.swapaxes(S, -1, -2), atol=1e-15)
+        assert (np.linalg.eigvalsh(S) > 0).all()
+
+
+def test_physgaussian_no_floor_and_fixed():
+    sc = toy_scene(fixed=True, floor=False)
+    m = PhysGaussianMethod()
+    f = m.fit(sc, {"preset": "quick"})
+    assert "no floor contact (scene has no floor)" in f.info["skipped"]
+    assert f.info["floor_z"] is None
+    X = m.rollout(f, sc, "observed")
+    np.testing.assert_array_equal(X[:, sc.fixed], np.broadcast_to(sc.rest_points[sc.fixed], X[:, sc.fixed].shape))
+
+
+def test_diffmpm_fit_moves_towards_truth():
+    """Observation made with E = 3e4 Pa; starting from 3e3 Pa the fit must lower the loss and move E up."""
+    sc = toy_scene()
+    m = DiffMPMMethod()
+    f = m.fit(sc, {"preset": "quick", "iters": 4, "E_init": 3e3, "lr": 0.3, "fit_nu": False, "fit_frames": 10}, seed=0)
+    h = [x for x in f.info["loss_history"] if np.isfinite(x)]
+    assert f.info["final_loss"] < h[0]
+    assert f.info["E_Pa"] > 3e3
+    assert f.info["memory_per_step_bytes"] == 384 * sc.n_points
+    X = check_rollout(m.rollout(f, sc, "observed"), sc, "observed")
+    assert X.shape == sc.observed.points.shape
+
+
+def test_config_rejects_unknown_keys():
+    with pytest.raises(ValueError):
+        resolve_config(PhysGaussianConfig, {"E_typo": 1.0})
+    c = resolve_config(PhysGaussianConfig, {"preset": "quick", "mpm.n_grid": 20, "E": 5.0})
+    assert c.mpm.n_grid == 20 and c.E == 5.0
