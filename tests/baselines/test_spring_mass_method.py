@@ -217,3 +217,14 @@ def test_budgets_on_1000_points_30_frames():
     for seg in ("observed", "future", "novel"):
         assert np.isfinite(m.rollout(f, sc, seg)).all()
     assert time.process_time() - c0 < 10.0
+
+
+def test_fitted_pickles_and_info_is_json(beam, fitted):
+    # the comparison runner may cache fits and writes info into its results table
+    import json
+    import pickle
+
+    f2 = pickle.loads(pickle.dumps(fitted))
+    m = SpringGausMethod()
+    np.testing.assert_array_equal(m.rollout(f2, beam, "future"), m.rollout(fitted, beam, "future"))
+    json.dumps(fitted.info)
