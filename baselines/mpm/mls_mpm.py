@@ -330,7 +330,8 @@ def run_frames(
 
     state0: {'x','v' (N,3), optional 'C','F' (N,3,3)} at time t0. Returns positions (T,N,3)
     m at each frame time (a frame time equal to t0 returns the initial state), deformation
-    gradients (T,N,3,3) if ``record_F``, and stats {'substeps': total, 'max_per_frame'}.
+    gradients (T,N,3,3) if ``record_F``, and stats {'substeps': total, 'max_per_frame',
+    'frames_over_cfl': frames where ``max_substeps`` forced a step above the CFL bound}.
     Substeps per frame come from the CFL bound with the current max particle speed.
     Raises :class:`Diverged` on non-finite positions.
     """
@@ -345,7 +346,7 @@ def run_frames(
     X = np.zeros((T, model.n_particles, 3))
     Fs = np.zeros((T, model.n_particles, 3, 3)) if record_F else None
     cur = solver.get_state(0)
-    total, peak = 0, 0
+    total, peak, capped = 0, 0, 0
     lo, hi = model.interior()
     box = float(np.linalg.norm(hi - lo))
     for k in tqdm(range(T), disable=not progress, desc="mpm", leave=False):
@@ -356,6 +357,8 @@ def run_frames(
                 raise Diverged("MPM: non-finite particle velocity")
             n_sub = model.substeps(E, nu, v_max, span, cfg)
             dt = span / n_sub
+            if dt > cfg.cfl * model.dx / (v_max + model.wave_speed(E, nu)) * (1 + 1e-9):
+                capped += 1  # max_substeps reached: dt above the CFL bound this frame
             for _ in range(n_sub):
                 solver.step(slot, 1 - slot, None, dt)
                 slot = 1 - slot
@@ -371,4 +374,4 @@ def run_frames(
         X[k] = cur["x"]
         if record_F:
             Fs[k] = cur["F"]
-    return X, Fs, {"substeps": total, "max_per_frame": peak}
+    return X, Fs, {"substeps": total, "max_per_frame": peak, "frames_over_cfl": capped}

@@ -93,6 +93,7 @@ def rollout_fitted(fitted: Fitted, scene, segment: str) -> np.ndarray:
         p["F"][segment] = Fs  # kept for covariances(); (T,N,3,3)
     fitted.info.setdefault("rollouts", {})[segment] = {"substeps": st["substeps"],
                                                         "max_substeps_per_frame": st["max_per_frame"],
+                                                        "frames_over_cfl": st["frames_over_cfl"],
                                                         "start": st["start"]}
     return check_rollout(X, scene, segment)
 

@@ -138,3 +138,21 @@ def test_config_rejects_unknown_keys():
         resolve_config(PhysGaussianConfig, {"E_typo": 1.0})
     c = resolve_config(PhysGaussianConfig, {"preset": "quick", "mpm.n_grid": 20, "E": 5.0})
     assert c.mpm.n_grid == 20 and c.E == 5.0
+
+
+def test_untracked_chamfer_loss_gradient():
+    """Host-side Chamfer loss gradient used for untracked observations vs central differences
+    (piecewise quadratic in x: exact up to round-off away from nearest-neighbour ties, h = 1e-7)."""
+    rng = np.random.default_rng(5)
+    N = 30
+    targets = [rng.normal(size=(25, 3)) for _ in range(3)]
+    obj = DiffMPMObjective(None, None, targets, np.arange(3) / 30, None, [1, 2], np.arange(N), 2.0, 0.0, tracked=False)
+    X = rng.normal(size=(3, N, 3))
+    L, G = obj._loss_grad_frames(X, [0, 1, 2])
+    h = 1e-7
+    for f, p, d in [(1, 0, 0), (1, 7, 2), (2, 11, 1), (2, 29, 0)]:
+        Xp, Xm = X.copy(), X.copy()
+        Xp[f, p, d] += h
+        Xm[f, p, d] -= h
+        fd = (obj._loss_grad_frames(Xp, [0, 1, 2])[0] - obj._loss_grad_frames(Xm, [0, 1, 2])[0]) / (2 * h)
+        assert G[f][p, d] == pytest.approx(fd, rel=1e-5, abs=1e-9)
