@@ -46,6 +46,29 @@ class ReducedMethodConfig:
         cfg = cls(**config)
         if cfg.preset not in ("default", "quick"):
             raise ValueError(f"unknown preset '{cfg.preset}' (use 'default' or 'quick')")
+        from gdgen.sim.calibrate import CalibConfig
+        from gdgen.sim.reduced_solver import SolverConfig
+
+        for key, klass in (("solver", SolverConfig), ("calib", CalibConfig)):
+            sub = getattr(cfg, key)
+            if not isinstance(sub, dict):
+                raise ValueError(f"config '{key}': expected a dict of overrides, got {type(sub).__name__}")
+            known = {f.name for f in fields(klass)}
+            bad = [k for k in sub if k not in known]
+            if bad:
+                raise ValueError(f"unknown {key} config key(s) {bad}; known: {sorted(known)}")
+        sv = cfg.solver
+        for k in ("n_cubature", "substeps", "max_iter", "n_grid"):
+            for d in (cfg.solver, cfg.calib):
+                if k in d and (not isinstance(d[k], (int, np.integer)) or d[k] < 1):
+                    raise ValueError(f"config {k}: expected an integer >= 1, got {d[k]!r}")
+        for k in ("tol", "c_fix", "c_floor", "friction_eps", "stiffness_scale"):
+            if k in sv and not (np.isfinite(sv[k]) and sv[k] > 0):
+                raise ValueError(f"config solver.{k}: expected a finite number > 0, got {sv[k]!r}")
+        if "damping" in sv and not (np.isfinite(sv["damping"]) and sv["damping"] >= 0):
+            raise ValueError(f"config solver.damping: expected a finite number >= 0, got {sv['damping']!r}")
+        if not (np.isfinite(cfg.stiffness_scale) and cfg.stiffness_scale > 0) or not cfg.damping >= 0:
+            raise ValueError("config stiffness_scale must be > 0 and damping >= 0")
         return cfg
 
 

@@ -38,6 +38,19 @@ def _force_mask(spec: str, scene) -> np.ndarray:
     return mask.astype(bool)
 
 
+def _check_args(args) -> None:
+    """Reject nonsense numbers up front (one-line ValueError naming the option)."""
+    for opt, v in (("--gravity", args.gravity), ("--force", args.force)):
+        if v is not None and not np.isfinite(np.asarray(v, float)).all():
+            raise ValueError(f"{opt}: expected 3 finite numbers, got {' '.join(map(str, v))}")
+    if args.frames is not None and args.frames < 1:
+        raise ValueError(f"--frames: expected a positive frame count, got {args.frames}")
+    if args.stiffness_scale is not None and not (np.isfinite(args.stiffness_scale) and args.stiffness_scale > 0):
+        raise ValueError(f"--stiffness-scale: expected a finite number > 0, got {args.stiffness_scale}")
+    if args.damping is not None and not (np.isfinite(args.damping) and args.damping >= 0):
+        raise ValueError(f"--damping: expected a finite number >= 0 (s), got {args.damping}")
+
+
 def run(args) -> int:
     from gdgen.fit import load_model
     from gdgen.fit.cli import load_scene_arg
@@ -45,6 +58,7 @@ def run(args) -> int:
     from gdgen.sim.calibrate import calibrate, make_solver
     from gdgen.sim.outputs import write_outputs
 
+    _check_args(args)
     res = load_model(args.model)
     scene_name = args.scene or res.scene_name
     if not scene_name:

@@ -35,14 +35,10 @@ Hessian (used by the FD tests); the solver's ``project = 3`` clamps the full 9x9
 """
 
 
-import warnings
-
 import numpy as np
 
 from gdgen.ti_runtime import ensure_init
 
-# the 81-entry Hessian is unrolled on purpose (one compile, cached offline)
-warnings.filterwarnings("ignore", message=".*unrolling more than", category=SyntaxWarning)
 
 ti = ensure_init()
 
@@ -99,14 +95,17 @@ def point_eval(F: _nd3, mu: _nd1, lam: _nd1, alpha: _nd2, axes: _nd2, stable: ti
         for a, b in ti.static(ti.ndrange(3, 3)):
             P[n, a, b] = Pm[a, b]
         if mode == 1:
-            for a, b, cc, d in ti.static(ti.ndrange(3, 3, 3, 3)):
-                h = l * g[a, b] * g[cc, d]
-                if ti.static(a == cc and b == d):
-                    h += m
-                for i, si in ti.static(_EPS2[(a, cc)]):
-                    for j, sj in ti.static(_EPS2[(b, d)]):
-                        h += dpsi * (si * sj) * Fm[i, j]
-                H[n, 3 * a + b, 3 * cc + d] = h
+            for a in ti.static(range(3)):
+                for b in ti.static(range(3)):
+                    for cc in ti.static(range(3)):
+                        for d in ti.static(range(3)):
+                            h = l * g[a, b] * g[cc, d]
+                            if ti.static(a == cc and b == d):
+                                h += m
+                            for i, si in ti.static(_EPS2[(a, cc)]):
+                                for j, sj in ti.static(_EPS2[(b, d)]):
+                                    h += dpsi * (si * sj) * Fm[i, j]
+                            H[n, 3 * a + b, 3 * cc + d] = h
         if mode == 2:
             # analytic eigensystem of mu I + psi'' g g^T + psi' H_J (Smith et al. 2019): with
             # F = U S V^T, 6 twist/flip modes U (e_i e_j^T -+ e_j e_i^T) V^T / sqrt 2 with
@@ -118,21 +117,24 @@ def point_eval(F: _nd3, mu: _nd1, lam: _nd1, alpha: _nd2, axes: _nd2, stable: ti
             Ms = m * ti.Matrix.identity(ti.f64, 3) + l * gh.outer_product(gh) + dpsi * ti.Matrix(
                 [[0.0, s2, s1], [s2, 0.0, s0], [s1, s0, 0.0]], ti.f64)
             ev, Q = ti.sym_eig(Ms, ti.f64)
-            for r, c_ in ti.static(ti.ndrange(9, 9)):
-                H[n, r, c_] = 0.0
+            for r in ti.static(range(9)):
+                for c_ in ti.static(range(9)):
+                    H[n, r, c_] = 0.0
             for q in ti.static(range(3)):
                 lam_q = ti.max(ev[q], 0.0)
                 Bq = U @ ti.Matrix([[Q[0, q], 0.0, 0.0], [0.0, Q[1, q], 0.0], [0.0, 0.0, Q[2, q]]], ti.f64) @ V.transpose()
-                for r, c_ in ti.static(ti.ndrange(9, 9)):
-                    H[n, r, c_] += lam_q * Bq[r // 3, r % 3] * Bq[c_ // 3, c_ % 3]
+                for r in ti.static(range(9)):
+                    for c_ in ti.static(range(9)):
+                        H[n, r, c_] += lam_q * Bq[r // 3, r % 3] * Bq[c_ // 3, c_ % 3]
             for i, j, k, sk in ti.static([(1, 2, 0, 0), (0, 2, 1, 1), (0, 1, 2, 2)]):
                 sig = S[sk, sk]
                 for sgn in ti.static([1.0, -1.0]):
                     # A = (e_i e_j^T + sgn e_j e_i^T)/sqrt2: sgn=-1 twist (mu + psi' s_k), +1 flip (mu - psi' s_k)
                     lam_t = ti.max(m - sgn * dpsi * sig, 0.0)
                     Bt = (U[:, i].outer_product(V[:, j]) + sgn * U[:, j].outer_product(V[:, i])) * (0.5 ** 0.5)
-                    for r, c_ in ti.static(ti.ndrange(9, 9)):
-                        H[n, r, c_] += lam_t * Bt[r // 3, r % 3] * Bt[c_ // 3, c_ % 3]
+                    for r in ti.static(range(9)):
+                        for c_ in ti.static(range(9)):
+                            H[n, r, c_] += lam_t * Bt[r // 3, r % 3] * Bt[c_ // 3, c_ % 3]
         if mode > 0:
             for k in ti.static(range(3)):
                 ak = ti.Vector([axes[k, 0], axes[k, 1], axes[k, 2]], ti.f64)
@@ -141,11 +143,14 @@ def point_eval(F: _nd3, mu: _nd1, lam: _nd1, alpha: _nd2, axes: _nd2, stable: ti
                 c2 = 2.0 * alpha[n, k] * (I4 - 1.0)
                 if mode == 2 and c2 < 0.0:
                     c2 = 0.0
-                for a, b, cc, d in ti.static(ti.ndrange(3, 3, 3, 3)):
-                    h = 4.0 * alpha[n, k] * Fa[a] * ak[b] * Fa[cc] * ak[d]
-                    if ti.static(a == cc):
-                        h += c2 * ak[b] * ak[d]
-                    H[n, 3 * a + b, 3 * cc + d] += h
+                for a in ti.static(range(3)):
+                    for b in ti.static(range(3)):
+                        for cc in ti.static(range(3)):
+                            for d in ti.static(range(3)):
+                                h = 4.0 * alpha[n, k] * Fa[a] * ak[b] * Fa[cc] * ak[d]
+                                if ti.static(a == cc):
+                                    h += c2 * ak[b] * ak[d]
+                                H[n, 3 * a + b, 3 * cc + d] += h
 
 
 def lame(E_iso: np.ndarray, E_aniso: np.ndarray, nu: float):
