@@ -10,6 +10,12 @@ weights), T_neg = T_pos + alpha_e eps, eps ~ N(0, contrast_sigma^2) on the 7 han
 (the paper's "N(1,0)" read as a zero-mean normal; quaternions re-normalised), and
 alpha_e = 1 - gamma^(e/E_total) with e the stage-2 epoch (1-based).
 
+Deviations from the paper, each configurable (see :class:`~gdgen.fit.config.FitConfig`):
+``energy_trains_field="none"`` (energy terms train theta_E only; the paper trains all
+parameters with all terms, ``"all"``), the stable Neo-Hookean correction (``stable``), the
+log-parameterised E (exp instead of softplus), the input gain of the eigenmode MLP, and Adam's
+lr 3e-3 (paper 1e-3) for the shorter budget. Reasons are in the config comments.
+
 Per step the recon term uses ``batch_points`` random points on ``batch_frames`` random
 frames and the energy terms a random ``cubature_points`` subset (seeded generator): the
 estimates are unbiased, so sub-sampling changes the cost, not the optimum.
@@ -151,6 +157,15 @@ def _chamfer_torch(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Chamfer (metrics convention, squared distances, mean both ways) of (M,3), (K,3)."""
     d = torch.cdist(a, b) ** 2
     return d.min(1).values.mean() + d.min(0).values.mean()
+
+
+def _check_finite(loss: torch.Tensor, stage: str, step: int, **terms) -> None:
+    """Raise gdgen.methods.Diverged (never continue silently) on a non-finite loss."""
+    if not torch.isfinite(loss):
+        from gdgen.methods import Diverged
+
+        vals = ", ".join(f"{k}={v.item():.3g}" for k, v in terms.items())
+        raise Diverged(f"gdgen fit diverged in {stage} at step {step}: {vals}")
 
 
 class _f32_init:
@@ -300,6 +315,7 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
         l_rec = recon_loss(fr, R, t, pid, w)
         l_orth = ortho_loss(w[:, 1:])
         loss = cfg.w_recon * l_rec + cfg.w_ortho * l_orth
+        _check_finite(loss, "stage 1", step, recon=l_rec, ortho=l_orth)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -389,6 +405,7 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
         l_invE = (1.0 / E_c[:, :n_E]).mean()
         loss = (cfg.w_recon * l_rec + cfg.w_ortho * l_orth + cfg.w_energy * W_pos
                 + cfg.w_contrast * l_con + cfg.w_inv_E * l_invE)
+        _check_finite(loss, "stage 2", step, recon=l_rec, ortho=l_orth, energy=W_pos, contrast=l_con, inv_E=l_invE)
         opt2.zero_grad(set_to_none=True)
         loss.backward()
         opt2.step()
@@ -525,6 +542,7 @@ def fit_eigenmodes_geometry_only(scene, config: FitConfig | dict | None = None, 
         W = (energy_terms(F, E_t, cfg.nu, axes, cfg.stable).sum(-1) * vc).sum(-1).mean()
         l_orth = ortho_loss(field_net(xw[cid]))
         loss = cfg.w_energy * W + cfg.notraj_w_ortho * l_orth
+        _check_finite(loss, "geometry-only", step, energy=W, ortho=l_orth)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

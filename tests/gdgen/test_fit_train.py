@@ -147,3 +147,16 @@ def test_bad_config_and_missing_observation_fallback():
     assert res.config.mode == "no_trajectory" and "no observed trajectory" in res.info["skipped"][0]
     with pytest.raises(ValueError, match="unknown FitConfig field"):
         FitConfig.coerce({"preset": "quick", "not_a_knob": 1})
+
+
+def test_non_finite_loss_raises_diverged():
+    """A NaN in the observation must stop the fit with Diverged, not return garbage."""
+    from gdgen.methods import Diverged
+
+    pts, part = _two_boxes(3)
+    T = 4
+    obs = _hinge_motion(pts, part, T)
+    obs[2, 5, 0] = np.nan
+    sc = make_scene("nan_obs", "points", pts, observed=_seg(obs, T))
+    with pytest.raises(Diverged, match="stage 1"):
+        fit_gdgen(sc, FitConfig.preset("quick", steps_stage1=5, steps_stage2=0), progress=False)
