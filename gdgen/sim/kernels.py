@@ -94,7 +94,7 @@ def point_eval(F: _nd3, mu: _nd1, lam: _nd1, alpha: _nd2, axes: _nd2, stable: ti
         psi[n] = e
         for a, b in ti.static(ti.ndrange(3, 3)):
             P[n, a, b] = Pm[a, b]
-        if mode == 1:
+        if mode >= 1:
             for a in ti.static(range(3)):
                 for b in ti.static(range(3)):
                     for cc in ti.static(range(3)):
@@ -117,24 +117,24 @@ def point_eval(F: _nd3, mu: _nd1, lam: _nd1, alpha: _nd2, axes: _nd2, stable: ti
             Ms = m * ti.Matrix.identity(ti.f64, 3) + l * gh.outer_product(gh) + dpsi * ti.Matrix(
                 [[0.0, s2, s1], [s2, 0.0, s0], [s1, s0, 0.0]], ti.f64)
             ev, Q = ti.sym_eig(Ms, ti.f64)
-            for r in ti.static(range(9)):
-                for c_ in ti.static(range(9)):
-                    H[n, r, c_] = 0.0
+            # H_proj = H_exact - sum over negative modes of lambda_m b_m b_m^T (usually few)
             for q in ti.static(range(3)):
-                lam_q = ti.max(ev[q], 0.0)
-                Bq = U @ ti.Matrix([[Q[0, q], 0.0, 0.0], [0.0, Q[1, q], 0.0], [0.0, 0.0, Q[2, q]]], ti.f64) @ V.transpose()
-                for r in ti.static(range(9)):
-                    for c_ in ti.static(range(9)):
-                        H[n, r, c_] += lam_q * Bq[r // 3, r % 3] * Bq[c_ // 3, c_ % 3]
+                lam_q = ev[q]
+                if lam_q < 0.0:
+                    Bq = U @ ti.Matrix([[Q[0, q], 0.0, 0.0], [0.0, Q[1, q], 0.0], [0.0, 0.0, Q[2, q]]], ti.f64) @ V.transpose()
+                    for r in ti.static(range(9)):
+                        for c_ in ti.static(range(9)):
+                            H[n, r, c_] -= lam_q * Bq[r // 3, r % 3] * Bq[c_ // 3, c_ % 3]
             for i, j, k, sk in ti.static([(1, 2, 0, 0), (0, 2, 1, 1), (0, 1, 2, 2)]):
                 sig = S[sk, sk]
                 for sgn in ti.static([1.0, -1.0]):
                     # A = (e_i e_j^T + sgn e_j e_i^T)/sqrt2: sgn=-1 twist (mu + psi' s_k), +1 flip (mu - psi' s_k)
-                    lam_t = ti.max(m - sgn * dpsi * sig, 0.0)
-                    Bt = (U[:, i].outer_product(V[:, j]) + sgn * U[:, j].outer_product(V[:, i])) * (0.5 ** 0.5)
-                    for r in ti.static(range(9)):
-                        for c_ in ti.static(range(9)):
-                            H[n, r, c_] += lam_t * Bt[r // 3, r % 3] * Bt[c_ // 3, c_ % 3]
+                    lam_t = m - sgn * dpsi * sig
+                    if lam_t < 0.0:
+                        Bt = (U[:, i].outer_product(V[:, j]) + sgn * U[:, j].outer_product(V[:, i])) * (0.5 ** 0.5)
+                        for r in ti.static(range(9)):
+                            for c_ in ti.static(range(9)):
+                                H[n, r, c_] -= lam_t * Bt[r // 3, r % 3] * Bt[c_ // 3, c_ % 3]
         if mode > 0:
             for k in ti.static(range(3)):
                 ak = ti.Vector([axes[k, 0], axes[k, 1], axes[k, 2]], ti.f64)
@@ -195,8 +195,8 @@ def hessian_left(H: _nd3, Gv: _nd3, Y: _nd5):
     Y[a,p,c,n,d] = sum_b Gv[n,p,b] H[n,3a+b,3c+d]; H (N,9,9), Gv (N,K,3) (volume-weighted
     dF/dZ), Y (3,K,3,N,3). The reduced Hessian is then Y.reshape(9K, 3N) @ G.reshape(3N, K)."""
     for n, p in ti.ndrange(H.shape[0], Gv.shape[1]):
-        for a, c, d in ti.static(ti.ndrange(3, 3, 3)):
-            acc = 0.0
-            for b in ti.static(range(3)):
-                acc += Gv[n, p, b] * H[n, 3 * a + b, 3 * c + d]
-            Y[a, p, c, n, d] = acc
+        for a in ti.static(range(3)):
+            for c in ti.static(range(3)):
+                for d in ti.static(range(3)):
+                    Y[a, p, c, n, d] = (Gv[n, p, 0] * H[n, 3 * a, 3 * c + d] + Gv[n, p, 1] * H[n, 3 * a + 1, 3 * c + d]
+                                        + Gv[n, p, 2] * H[n, 3 * a + 2, 3 * c + d])
