@@ -75,6 +75,8 @@ class FitConfig:
     # --- no-trajectory (Simplicits-like) mode
     notraj_sigma: float = 0.1  # std of the random affine handle perturbations (normalised)
     notraj_w_ortho: float = 100.0
+    notraj_samples: int = 8  # random handle perturbations per step
+    notraj_orthonormalize: bool = True  # final linear orthonormalisation of w (same affine subspace)
     steps_notraj: int = 800
     notraj_input_gain: float = 1.0  # smooth (low-frequency) modes, as Simplicits
     # --- misc

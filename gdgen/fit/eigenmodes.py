@@ -56,6 +56,22 @@ class EigenmodeField(nn.Module):
         last.weight.mul_((std / sd)[:, None])
         last.bias.copy_(-(out.mean(0) * std / sd))
 
+    @torch.no_grad()
+    def orthonormalise(self, x: torch.Tensor) -> None:
+        """Mix the learned columns linearly so that w^T w / N = I exactly on x (M,3): the
+        last layer becomes L^{-1} (W, b) with L L^T = w^T w / N (Cholesky, float64). The span of
+        {w_j, w_j x} (the affine reduced-order subspace) is unchanged by an invertible mixing."""
+        import copy
+
+        w = copy.deepcopy(self).double()(x.double())
+        G = w.T @ w / len(w)
+        L = torch.linalg.cholesky(G)
+        last = self.lins[-1]
+        Wn = torch.linalg.solve_triangular(L, last.weight.double(), upper=False)
+        bn = torch.linalg.solve_triangular(L, last.bias.double()[:, None], upper=False)[:, 0]
+        last.weight.copy_(Wn.to(last.weight.dtype))
+        last.bias.copy_(bn.to(last.bias.dtype))
+
     def normalise(self, x: torch.Tensor) -> torch.Tensor:
         return (x - self.centre) / self.scale
 

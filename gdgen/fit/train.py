@@ -492,7 +492,9 @@ def fit_eigenmodes_geometry_only(scene, config: FitConfig | dict | None = None, 
     random affine handle perturbations z ~ N(0, notraj_sigma^2) (normalised coordinates; the
     learned handles only, the constant handle's energy does not depend on w; handle j's
     perturbation is divided by the RMS of w_j so the energy is invariant to each column's scale) plus
-    ``notraj_w_ortho`` * L_ortho. No recon term, no material network: E is constant
+    ``notraj_w_ortho`` * L_ortho; at the end the columns are linearly orthonormalised on the
+    rest points (``notraj_orthonormalize``: exact ortho, same affine subspace; the ortho term
+    alone converges slowly). No recon term, no material network: E is constant
     (E_iso = E_scale; isotropic unless ``isotropic=False``, then E_k = E_scale too).
     """
     cfg = FitConfig.coerce(config)
@@ -522,7 +524,7 @@ def fit_eigenmodes_geometry_only(scene, config: FitConfig | dict | None = None, 
         E_t[1:] = 1.0
     opt = torch.optim.Adam(field_net.parameters(), lr=cfg.lr)
     nc = min(cfg.cubature_points, N)
-    B = cfg.batch_frames
+    B = cfg.notraj_samples
     losses = {"total": [], "energy": [], "ortho": []}
     bar = _progress(cfg.steps_notraj, progress, f"gdgen eigenmodes {scene.name}")
     eye = torch.eye(3, dtype=dtype)
@@ -552,6 +554,8 @@ def fit_eigenmodes_geometry_only(scene, config: FitConfig | dict | None = None, 
             bar.set_postfix(W=f"{W.item():.2e}", ortho=f"{l_orth.item():.2e}")
         bar.update(1)
     bar.close()
+    if cfg.notraj_orthonormalize:
+        field_net.orthonormalise(xw)
     E = np.tile((E_t.double() * cfg.E_scale).numpy(), (N, 1))
     cfg_out = cfg.update({"mode": "no_trajectory"})
     result = FitResult(

@@ -98,3 +98,18 @@ def test_knn_lsq_gradient_exact_for_linear_field():
     # constant field: zero variance
     v = local_variance(torch.ones(300, 2, dtype=torch.float64), torch.as_tensor(idx))
     assert v.abs().max().item() == 0.0
+
+
+def test_orthonormalise_is_an_invertible_mixing():
+    """After orthonormalise(x): w'^T w'/N = I on x and w' = w M (same span, so the same
+    affine reduced subspace {w_j, w_j x}); gradients mix the same way."""
+    f = _field(3, J=4)
+    x = torch.randn(300, 3, dtype=torch.float64) * 0.5
+    w0, g0 = f.forward_with_grad(x)
+    f.orthonormalise(x)
+    w1, g1 = f.forward_with_grad(x)
+    w0, w1, g0, g1 = (a.detach().numpy() for a in (w0, w1, g0, g1))
+    np.testing.assert_allclose(w1.T @ w1 / len(w1), np.eye(4), atol=1e-10)
+    M, *_ = np.linalg.lstsq(w0, w1, rcond=None)
+    np.testing.assert_allclose(w0 @ M, w1, atol=1e-9)
+    np.testing.assert_allclose(np.einsum("njd,jk->nkd", g0, M), g1, atol=1e-8)

@@ -121,7 +121,8 @@ def test_geometry_only_eigenmodes():
     assert e[-20:].mean() < 0.5 * e[0]
     assert o[-20:].mean() < o[:5].mean()  # energy is not bought by collapsing the columns
     w = res.eigenmodes(pts)[0][:, 1:]
-    assert (np.mean(w**2, 0) > 0.1).all()  # no column collapsed to 0
+    # final orthonormalisation: w^T w / N = I up to the float32 storage of the last layer
+    np.testing.assert_allclose(w.T @ w / len(w), np.eye(w.shape[1]), atol=1e-4)
     rm = res.reduced_model()
     assert np.all(rm.E == rm.E[0]) and rm.E[0, 0] == res.config.E_scale
     assert res.config.mode == "no_trajectory" and res.handles == []
