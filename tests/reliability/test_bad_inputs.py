@@ -237,8 +237,7 @@ def test_compare_rejects_unknown_method_and_scene_name(tmp_path):
 #: config up front with ValueError (not run, not crash with another exception type)
 _CONFIG_CASES = [
     ("gdgen", {"bogus": 1}, "bogus", None),
-    ("gdgen", {"solver": {"bogus": 1}}, "bogus", "gdgen.method: an unknown solver key raises TypeError from the "
-                                                  "SolverConfig constructor, not ValueError"),
+    ("gdgen", {"solver": {"bogus": 1}}, "bogus", None),
     ("gdgen", {"fit": {"n_handles": -2}}, "n_handles", "gdgen.fit: J < 0 reaches torch (RuntimeError)"),
     ("gdgen", {"fit": {"lr": -1.0}}, "lr", "gdgen.fit: a negative learning rate is not rejected (fails late "
                                             "with \"'x' must be finite\")"),
@@ -309,23 +308,22 @@ def _simulate_cases(d, model, scene):
         ("bad_on_spec", [model, "--scene", scene, "--on", "bogus", "--force", "1", "0", "0"], "--on", None),
         ("part_without_parts", [model, "--scene", scene, "--on", "part:99", "--force", "1", "0", "0"], "part", None),
         ("gravity_nan", [model, "--scene", scene, "--gravity", "nan", "0", "0"], "gravity",
-         "gdgen.sim.cli: a NaN --gravity is not validated (the solver raises Diverged)"),
+         None),
         ("force_inf", [model, "--scene", scene, "--force", "inf", "0", "0"], "force",
-         "gdgen.sim.cli: an inf --force is not validated (the solver raises Diverged)"),
+         None),
         ("frames_negative", [model, "--scene", scene, "--frames", "-3"], "frames",
-         "gdgen.sim.cli: --frames <= 0 is accepted ('simulated -3 frames')"),
+         None),
         ("stiffness_negative", [model, "--scene", scene, "--stiffness-scale", "-1"], "stiffness",
-         "gdgen.sim.cli: a negative --stiffness-scale is not validated (the solver raises Diverged)"),
+         None),
         ("damping_negative", [model, "--scene", scene, "--damping", "-1"], "damping",
-         "gdgen.sim.cli: a negative --damping is accepted"),
+         None),
     ]
 
 
 _SIM_IDS = ["missing_model", "corrupt_model", "wrong_scene", "missing_scene", "mask_wrong_length", "bad_on_spec",
             "part_without_parts", "gravity_nan", "force_inf", "frames_negative", "stiffness_negative",
             "damping_negative"]
-_SIM_XFAIL = {"corrupt_model", "gravity_nan", "force_inf", "frames_negative", "stiffness_negative",
-              "damping_negative"}
+_SIM_XFAIL = {"corrupt_model"}
 
 
 @pytest.mark.parametrize("cid", [pytest.param(c, marks=[pytest.mark.xfail(strict=True, reason="see _simulate_cases")]
