@@ -403,13 +403,29 @@ class ReducedSolver:
             from tqdm import tqdm
 
             it = tqdm(it, desc="simulate", unit="frame")
+        # energy blow-up guard: backward Euler dissipates the mechanical energy
+        # E_mech = 1/2 |V|^2_M + Psi(Z) - <F_ext, Z> of a conservative system; a rise by more
+        # than 10 x max(|E_mech(0)|, m |a| L) (a = the load per unit mass) is a divergence
+        mtot = float(self.mass.sum())
+        f_abs = 0.0 if forces is None else float(np.linalg.norm(np.asarray(forces, float), axis=1).sum())
+        a_load = float(np.linalg.norm(np.asarray(gravity, float))) + f_abs / max(mtot, 1e-300)
+        e_mech0 = self.mechanical_energy(Z, V, Fext)
+        e_scale = max(abs(e_mech0), mtot * a_load * self.scale_len, 1e-12)
         with threadpool_limits(1, user_api="blas"):
             for _ in it:
                 for _ in range(max(1, int(self.cfg.substeps))):
                     Z, V = self._step(Z, V, Fext)
+                e_mech = self.mechanical_energy(Z, V, Fext)
+                if not np.isfinite(e_mech) or e_mech - e_mech0 > 10.0 * e_scale:
+                    raise Diverged(f"mechanical energy grew from {e_mech0:.3g} J to {e_mech:.3g} J "
+                                   f"(scale {e_scale:.3g} J): energy blow-up")
                 Zs.append(Z.copy())
                 Vs.append(V.copy())
         return np.array(Zs), np.array(Vs)
+
+    def mechanical_energy(self, Z: np.ndarray, V: np.ndarray, Fext: np.ndarray) -> float:
+        """1/2 |V|^2_M + elastic energy - <F_ext, Z> (J); floor and fixed penalties excluded."""
+        return 0.5 * float(np.sum((V @ self.M) * V)) + self.elastic(Z, order=0)[0] - float(np.sum(Fext * Z))
 
     def frames_to_points(self, Zs: np.ndarray, points=None, w=None) -> np.ndarray:
         """(T,3,K) -> (T,N,3) positions of the sample points (or of ``points`` with ``w``)."""

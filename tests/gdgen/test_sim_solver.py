@@ -171,3 +171,25 @@ def test_two_cube_lateral_gravity_rotates_top_vertical_barely_moves():
     assert ang_lat > 10.0          # the top cube turns about the vertical joint axis
     assert d_ver < 0.05 * d_lat    # vertical gravity barely moves it
     assert ang_ver < 1.0
+
+
+@pytest.mark.parametrize("E", [1e2, 1e5, 1e9])
+def test_compressed_start_is_bounded_or_reported(E):
+    """A 30 % compressed start releases elastic energy; backward Euler must not create energy.
+    Either the run stays within the mechanical-energy envelope or Diverged is raised."""
+    model = _bar(E=(E, 0.5 * E, 0.5 * E, 0.5 * E))
+    s = ReducedSolver(model, 1 / 30, config=SolverConfig(max_iter=20))
+    z = np.zeros((model.n_handles, 3, 4))
+    z[0, :, :3] = -0.3 * np.eye(3)
+    Z0 = handle_index(z)
+    Fext = s.external_load(G)
+    e0 = s.mechanical_energy(Z0, np.zeros_like(Z0), Fext)
+    try:
+        Zs, Vs = s.rollout(8, G, Z0=Z0)
+    except Diverged as exc:
+        assert "energy" in str(exc) or "non-finite" in str(exc) or "left" in str(exc)
+        return
+    scale = max(abs(e0), model.mass.sum() * 9.81 * s.scale_len)
+    e = [s.mechanical_energy(Z, V, Fext) for Z, V in zip(Zs, Vs)]
+    assert np.isfinite(s.frames_to_points(Zs)).all()
+    assert max(e) - e0 <= 10 * scale
