@@ -28,8 +28,12 @@ body starts 10 grid extents away from the grid it was built for).
 Each run simulates ``--frames`` frames and is classified:
 
 =================  ===========================================================================
-``ok``             finite and bounded: displacement <= 1/2 a t^2 + 5 body diagonals and
-                   max singular value of F <= 100 (where F is available)
+``ok``             finite and bounded: displacement <= 1/2 a t^2 + 5 body diagonals; total
+                   mechanical energy (kinetic + elastic - load work) never more than
+                   0.5 max(|E_0|, M a L) above its start (the integrators dissipate or
+                   oscillate by O(h)); from rest, max singular value of F <= 1 + max(1,
+                   20 rho a L / E) (the static strain of the load is ~ rho a L / E, dynamics
+                   at most double it, so a stiff body stretched 2x is a silent blow-up)
 ``diverged``       the solver raised :class:`gdgen.methods.Diverged` (detected: fine)
 ``rejected``       the solver refused the input up front with ValueError (detected: fine)
 ``SILENT_NAN``     non-finite output returned without an error (a bug)
@@ -69,7 +73,8 @@ G0 = 9.81
 SIZE = 0.1  # m, cube edge
 N_AXIS = 6  # lattice points per axis
 DENSITY = 1000.0  # kg/m^3
-F_BOUND = 100.0  # max singular value of F counted as bounded
+ENERGY_GAIN = 0.5  # allowed rise of the total energy, x max(|E_0|, M a L)
+STRAIN_FACTOR = 20.0  # allowed strain: max(1, STRAIN_FACTOR x the static load strain rho a L / E)
 DISP_BODIES = 5.0  # displacement bound beyond free fall, in body diagonals
 
 SOLVERS = ("reduced", "mpm", "spring_mass")
@@ -154,27 +159,45 @@ def start_state(start: str, X: np.ndarray):
     raise ValueError(f"unknown start '{start}'")
 
 
-def classify(run: Run, x: np.ndarray, x0: np.ndarray, t_total: float, F: np.ndarray | None = None) -> None:
-    """Set run.status from a returned trajectory x (T,N,3) (and deformation gradients F)."""
+def classify(run: Run, x: np.ndarray, x0: np.ndarray, t_total: float, F: np.ndarray | None = None,
+             energy: np.ndarray | None = None, mass: float = 0.0) -> None:
+    """Set run.status from a returned trajectory x (T,N,3), deformation gradients F
+    (T,N,3,3) and total mechanical energy per frame (T,) J (kinetic + elastic - load work).
+
+    Bounded means: displacement <= 1/2 a t^2 + 5 body diagonals; total energy never above its
+    start by more than ENERGY_GAIN x max(|E_0|, M a L) (backward Euler and MPM dissipate,
+    symplectic Euler oscillates by O(h): a real gain is a blow-up); and, from rest, max
+    singular value of F <= 1 + max(1, 20 rho a L / E). Past a bound at an extreme load
+    (rho a L / E > 10) the run is ``large``, else ``UNBOUNDED``.
+    """
     diag = math.sqrt(3) * SIZE
     a = run.acc_g * G0
     run.bound_m = 0.5 * a * t_total**2 + DISP_BODIES * diag
-    if not np.isfinite(x).all() or (F is not None and not np.isfinite(F).all()):
+    if not np.isfinite(x).all() or (F is not None and not np.isfinite(F).all()) or (
+            energy is not None and not np.isfinite(energy).all()):
         run.status, run.reason = "SILENT_NAN", "non-finite output returned without Diverged"
         return
     run.max_disp_m = float(np.abs(x - x0[None]).max())
+    run.max_stretch = None
+    load = load_ratio(run)
+    stretch_bound = 1.0 + max(1.0, STRAIN_FACTOR * load)
     if F is not None:
         sv = np.linalg.svd(F.reshape(-1, 3, 3), compute_uv=False)
         run.max_stretch = float(sv.max())
     why = None
-    if run.max_disp_m > run.bound_m:
+    if energy is not None:
+        scale = max(abs(float(energy[0])), mass * a * SIZE, 1e-12)
+        gain = float(np.max(energy) - energy[0])
+        run.stats["energy_gain_rel"] = gain / scale
+        if gain > ENERGY_GAIN * scale:
+            why = f"energy grew by {gain:.3g} J (scale {scale:.3g} J)"
+    if why is None and run.max_disp_m > run.bound_m:
         why = f"displacement {run.max_disp_m:.3g} m > bound {run.bound_m:.3g} m"
-    elif run.max_stretch is not None and run.max_stretch > F_BOUND:
-        why = f"stretch {run.max_stretch:.3g} > {F_BOUND:g}"
+    if why is None and run.start == "rest" and run.max_stretch is not None and run.max_stretch > stretch_bound:
+        why = f"stretch {run.max_stretch:.3g} > {stretch_bound:.3g}"
     if why is None:
         run.status = "ok"
         return
-    load = load_ratio(run)
     if load > LOAD_RATIO_EXTREME:
         run.status, run.reason = "large", f"{why}; load rho a L / E = {load:.3g}"
     else:
@@ -200,11 +223,14 @@ def run_reduced(run: Run, n_frames: int) -> None:
     if run.start != "rest":
         Z0 = solver.project_points(x0)
         x0 = solver.positions(Z0)
-    Zs, _ = solver.rollout(n_frames, np.array([0.0, 0.0, -run.acc_g * G0]), Z0=Z0)
+    Zs, Vs = solver.rollout(n_frames, np.array([0.0, 0.0, -run.acc_g * G0]), Z0=Z0)
     x = solver.frames_to_points(Zs)
     F = np.stack([solver.deformation_gradients(Z) for Z in Zs])
+    Fext = solver.external_load(np.array([0.0, 0.0, -run.acc_g * G0]))
+    energy = np.array([0.5 * float(np.sum((V @ solver.M) * V)) + solver.elastic(Z, 0)[0] - float(np.sum(Fext * Z))
+                       for Z, V in zip(Zs, Vs)])
     run.stats = dict(solver.newton_summary(), det_F0_min=float(np.linalg.det(F[0]).min()))
-    classify(run, x, x0, (n_frames - 1) * run.dt, F)
+    classify(run, x, x0, (n_frames - 1) * run.dt, F, energy, float(solver.mass.sum()))
     conv = run.stats.get("converged_fraction", 1.0)
     if run.status == "ok" and conv < 1.0:
         run.reason = f"Newton converged in {conv:.0%} of steps (cap {solver.cfg.max_iter} iterations)"
@@ -212,7 +238,7 @@ def run_reduced(run: Run, n_frames: int) -> None:
 
 def run_mpm(run: Run, n_frames: int) -> None:
     from baselines.mpm.config import MPMConfig
-    from baselines.mpm.mls_mpm import MPMControl, MPMSolver, build_model, run_frames
+    from baselines.mpm.mls_mpm import MPMControl, MPMSolver, build_model, elastic_energy_density, run_frames
 
     X, vol, h, fixed = body()
     x0, F0, use_fixed = start_state(run.start, X)
@@ -240,7 +266,14 @@ def run_mpm(run: Run, n_frames: int) -> None:
             run.reason = f"particles starting outside the grid were moved {moved:.3g} m into it, no error"
             run.max_disp_m = moved
             return
-    classify(run, x, x0, (n_frames - 1) * run.dt, F)
+    m = model.mass
+    g = np.array([0.0, 0.0, -run.acc_g * G0])
+    v = np.zeros_like(x)
+    v[1:] = (x[1:] - x[:-1]) / run.dt  # frame-difference velocity (the solver keeps v per substep only)
+    el = np.array([float(model.vol @ elastic_energy_density(Ft, run.E, run.nu, model.model)) for Ft in F]) \
+        if np.isfinite(F).all() else np.full(len(F), np.nan)
+    energy = 0.5 * np.einsum("n,tni->t", m, v * v) + el - np.einsum("n,tni,i->t", m, x, g)
+    classify(run, x, x0, (n_frames - 1) * run.dt, F, energy, float(m.sum()))
 
 
 def run_spring(run: Run, n_frames: int) -> None:
@@ -263,7 +296,8 @@ def run_spring(run: Run, n_frames: int) -> None:
     run.stats = {"substeps_per_frame": solver.last_substeps,
                  "stable_substeps_per_frame": int(math.ceil(run.dt * sum(system.max_rates(theta_k, theta_c))
                                                             / (2 * 0.5)))}
-    classify(run, x, x0, (n_frames - 1) * run.dt)
+    energy = system.energy(x, v, theta_k, g, np.zeros_like(x0))
+    classify(run, x, x0, (n_frames - 1) * run.dt, None, energy, float(m.sum()))
 
 
 RUNNERS = {"reduced": run_reduced, "mpm": run_mpm, "spring_mass": run_spring}
@@ -408,7 +442,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="small subset (< 60 s)")
     p.add_argument("--solvers", default=",".join(SOLVERS), help=f"comma-separated subset of {','.join(SOLVERS)}")
-    p.add_argument("--frames", type=int, default=None, help="frames per run (default 12, quick 8)")
+    p.add_argument("--frames", type=int, default=None, help="frames per run (default 30, quick 8)")
     p.add_argument("--out", default="runs/stress", help="output directory (default runs/stress)")
     p.add_argument("--arch", default="cpu", help="Taichi arch (default cpu)")
     args = p.parse_args(argv)
@@ -417,7 +451,7 @@ def main(argv=None) -> int:
     if bad:
         print(f"error: --solvers: unknown solver(s) {bad}; choose from {', '.join(SOLVERS)}", file=sys.stderr)
         return 2
-    n_frames = args.frames or (8 if args.quick else 12)
+    n_frames = args.frames or (8 if args.quick else 30)
     if n_frames < 2:
         print("error: --frames: expected at least 2 frames", file=sys.stderr)
         return 2
@@ -438,7 +472,9 @@ def main(argv=None) -> int:
     os.makedirs(args.out, exist_ok=True)
     data = {"frames": n_frames, "quick": args.quick, "total_s": total, "nominal": NOMINAL,
             "body": {"size_m": SIZE, "n_per_axis": N_AXIS, "density": DENSITY},
-            "bounds": {"F_max_singular_value": F_BOUND, "displacement": "0.5 a t^2 + 5 body diagonals"},
+            "bounds": {"F_max_singular_value": f"1 + max(1, {STRAIN_FACTOR:g} rho a L / E) (rest starts)",
+                       "energy_gain": f"{ENERGY_GAIN:g} x max(|E_0|, M a L)",
+                       "displacement": "0.5 a t^2 + 5 body diagonals"},
             "runs": [asdict(r) for r in runs]}
     _write_atomic(os.path.join(args.out, "stress.json"), json.dumps(data, indent=1, default=float))
     _write_atomic(os.path.join(args.out, "stress.md"), md)
