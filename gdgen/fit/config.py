@@ -47,6 +47,12 @@ class FitConfig:
     w_energy: float = 1.0
     w_inv_E: float = 1e2
     w_contrast: float = 1.0
+    # Dirichlet boundary (experimental, off by default): weight of mean |w_1..J|^2 over the
+    # scene's fixed points (which never move), so that the learned modes vanish there and
+    # pinning them constrains mainly the constant handle. Measured on cabinet: 1e2 cuts the
+    # modes' mean |w| on the fixed body ~10x but did not free the door in simulation and
+    # worsened the kinematic fit (Chamfer 1.4e-4 -> 2.4e-4), so it stays 0 for now.
+    w_fixed: float = 0.0
     # which energy terms also train theta_w and T: "all" (the paper: every term trains
     # everything), "positive" (W(T_pos) only; 1/W(T_neg) trains theta_E only) or "none" (energy
     # terms train theta_E only; theta_w, T keep training on recon + ortho). Default "none": at the

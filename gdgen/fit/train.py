@@ -191,6 +191,26 @@ def _progress(total, enabled, desc):
     return tqdm(total=total, disable=not (enabled and sys.stderr.isatty()), desc=desc, leave=False)
 
 
+def _fixed_sampler(scene, xw, gen, n: int):
+    """Returns f() -> world points of up to n random fixed points per call (None: no fixed)."""
+    fixed = np.nonzero(np.asarray(scene.fixed, bool))[0]
+    if len(fixed) == 0:
+        return None
+    fx = torch.as_tensor(fixed)
+
+    def sample():
+        return xw[fx[torch.randperm(len(fx), generator=gen)[:n]]]
+
+    return sample
+
+
+def _fixed_loss(field_net, sample) -> torch.Tensor:
+    """Mean squared learned weight (columns 1..J) on sampled fixed points (0 without any)."""
+    if sample is None:
+        return torch.zeros(())
+    return field_net(sample()).pow(2).mean()
+
+
 # ---------------------------------------------------------------------------------- fit
 def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, progress: bool = True,
               extra_observations: list | None = None) -> FitResult:
@@ -250,8 +270,11 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
     else:
         skipped.append("no multi-trajectory voting (one observed trajectory)")
 
-    losses: dict[str, list] = {k: [] for k in ("total", "recon", "ortho", "energy", "contrast", "inv_E")}
+    losses: dict[str, list] = {k: [] for k in ("total", "recon", "ortho", "energy", "contrast", "inv_E", "fixed")}
     nb = min(cfg.batch_points, N)
+    fixed_sample = _fixed_sampler(scene, xw, gen, nb)
+    if fixed_sample is None:
+        skipped.append("no fixed-point (Dirichlet) term (no fixed points)")
     nc = min(cfg.cubature_points, N)
 
     def sample_frames():
@@ -314,12 +337,13 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
         pid, w, _ = sample_points(0)
         l_rec = recon_loss(fr, R, t, pid, w)
         l_orth = ortho_loss(w[:, 1:])
-        loss = cfg.w_recon * l_rec + cfg.w_ortho * l_orth
-        _check_finite(loss, "stage 1", step, recon=l_rec, ortho=l_orth)
+        l_fix = _fixed_loss(field_net, fixed_sample).to(dtype)
+        loss = cfg.w_recon * l_rec + cfg.w_ortho * l_orth + cfg.w_fixed * l_fix
+        _check_finite(loss, "stage 1", step, recon=l_rec, ortho=l_orth, fixed=l_fix)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        record(total=loss, recon=l_rec, ortho=l_orth)
+        record(total=loss, recon=l_rec, ortho=l_orth, fixed=l_fix)
         if step % 20 == 0:
             bar.set_postfix(stage=1, recon=f"{l_rec.item():.2e}", ortho=f"{l_orth.item():.2e}")
         bar.update(1)
@@ -403,13 +427,14 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
         else:
             raise ValueError(f"contrast_form must be reciprocal/ratio, got {cfg.contrast_form!r}")
         l_invE = (1.0 / E_c[:, :n_E]).mean()
+        l_fix = _fixed_loss(field_net, fixed_sample).to(dtype)
         loss = (cfg.w_recon * l_rec + cfg.w_ortho * l_orth + cfg.w_energy * W_pos
-                + cfg.w_contrast * l_con + cfg.w_inv_E * l_invE)
+                + cfg.w_contrast * l_con + cfg.w_inv_E * l_invE + cfg.w_fixed * l_fix)
         _check_finite(loss, "stage 2", step, recon=l_rec, ortho=l_orth, energy=W_pos, contrast=l_con, inv_E=l_invE)
         opt2.zero_grad(set_to_none=True)
         loss.backward()
         opt2.step()
-        record(total=loss, recon=l_rec, ortho=l_orth, energy=W_pos, contrast=l_con, inv_E=l_invE)
+        record(total=loss, recon=l_rec, ortho=l_orth, energy=W_pos, contrast=l_con, inv_E=l_invE, fixed=l_fix)
         if step % 20 == 0:
             bar.set_postfix(stage=2, recon=f"{l_rec.item():.2e}", W=f"{W_pos.item():.2e}",
                             invE=f"{l_invE.item():.2e}")
@@ -525,7 +550,8 @@ def fit_eigenmodes_geometry_only(scene, config: FitConfig | dict | None = None, 
     opt = torch.optim.Adam(field_net.parameters(), lr=cfg.lr)
     nc = min(cfg.cubature_points, N)
     B = cfg.notraj_samples
-    losses = {"total": [], "energy": [], "ortho": []}
+    losses = {"total": [], "energy": [], "ortho": [], "fixed": []}
+    fixed_sample = _fixed_sampler(scene, xw, gen, nc)
     bar = _progress(cfg.steps_notraj, progress, f"gdgen eigenmodes {scene.name}")
     eye = torch.eye(3, dtype=dtype)
     for step in range(cfg.steps_notraj):
@@ -543,12 +569,13 @@ def fit_eigenmodes_geometry_only(scene, config: FitConfig | dict | None = None, 
         vc = vol[cid] / vol[cid].sum()
         W = (energy_terms(F, E_t, cfg.nu, axes, cfg.stable).sum(-1) * vc).sum(-1).mean()
         l_orth = ortho_loss(field_net(xw[cid]))
-        loss = cfg.w_energy * W + cfg.notraj_w_ortho * l_orth
-        _check_finite(loss, "geometry-only", step, energy=W, ortho=l_orth)
+        l_fix = _fixed_loss(field_net, fixed_sample).to(dtype)
+        loss = cfg.w_energy * W + cfg.notraj_w_ortho * l_orth + cfg.w_fixed * l_fix
+        _check_finite(loss, "geometry-only", step, energy=W, ortho=l_orth, fixed=l_fix)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        for k, v in (("total", loss), ("energy", W), ("ortho", l_orth)):
+        for k, v in (("total", loss), ("energy", W), ("ortho", l_orth), ("fixed", l_fix)):
             losses[k].append(v.item())
         if step % 20 == 0:
             bar.set_postfix(W=f"{W.item():.2e}", ortho=f"{l_orth.item():.2e}")

@@ -161,3 +161,22 @@ def test_non_finite_loss_raises_diverged():
     sc = make_scene("nan_obs", "points", pts, observed=_seg(obs, T))
     with pytest.raises(Diverged, match="stage 1"):
         fit_gdgen(sc, FitConfig.preset("quick", steps_stage1=5, steps_stage2=0), progress=False)
+
+
+def test_fixed_point_term_localises_modes_away_from_fixed_points():
+    """w_fixed penalises mean |w_1..J|^2 on the scene's fixed points: with it on, the learned
+    modes' magnitude on the (still, fixed) part must drop relative to the moving part."""
+    pts, part = _two_boxes(5)
+    T = 8
+    fixed = part == 0
+    scene = make_scene("hinge_fixed", "points", pts, fixed=fixed, observed=_seg(_hinge_motion(pts, part, T), T))
+
+    def ratio(wf):
+        res = fit_gdgen(scene, {"preset": "quick", "w_fixed": wf}, seed=0, progress=False)
+        w = res.eigenmodes(pts)[0][:, 1:]
+        return np.abs(w[fixed]).mean() / np.abs(w[~fixed]).mean(), res.losses["fixed"]
+
+    r_off, _ = ratio(0.0)
+    r_on, hist = ratio(1e2)
+    assert r_on < 0.5 * r_off, (r_on, r_off)
+    assert float(hist[-1]) < float(hist[0])  # the term is optimised, not just reported
