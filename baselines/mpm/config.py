@@ -62,9 +62,9 @@ class DiffMPMConfig:
     E_min: float = 1e2
     E_max: float = 1e8
     density: float | None = None
-    iters: int = 20
-    lr: float = 0.1  # Adam step on log E (and on the nu logit)
-    fit_frames: int | None = 30  # observed frames simulated in the fit (None = all)
+    iters: int = 12
+    lr: float = 0.2  # Adam step on log E (and on the nu logit)
+    fit_frames: int | None = 20  # first observed frames simulated in the fit (None = all)
     frame_stride: int = 1  # loss on every k-th frame
     max_loss_points: int | None = 2000  # loss on a random subset of points (seeded)
     mpm: MPMConfig = None  # type: ignore[assignment]
