@@ -166,22 +166,21 @@ def covariances_reduced(fitted: Fitted, scene, segment: str) -> np.ndarray:
     return F @ S[None] @ np.swapaxes(F, -1, -2)
 
 
-class GDGenMethod:
-    """GDGen: eigenmodes + anisotropic E fitted to the observed window, reduced Newton simulation."""
+class ReducedOrderMethod:
+    """Shared shape of the eigenmode methods (GDGen, Simplicits): ``eigenmodes(scene, cfg,
+    seed) -> (FitResult, ReducedModel, info)`` is what differs; calibration
+    (:func:`fit_reduced`) and the reduced-solver rollouts are the same."""
 
-    name = "gdgen"
+    name = "reduced"
+
+    def eigenmodes(self, scene, cfg: ReducedMethodConfig, seed: int):  # pragma: no cover - abstract
+        raise NotImplementedError
 
     def fit(self, scene, config: dict | None = None, seed: int = 0) -> Fitted:
-        from gdgen.fit import fit_gdgen
-
         cfg = ReducedMethodConfig.from_dict(config)
         t0 = time.perf_counter()
-        res = fit_gdgen(scene, dict(cfg.fit, preset=cfg.preset), seed=seed, progress=cfg.progress)
-        model = res.reduced_model()
-        info = {"kinematic_fit": dict(res.kinematic_fit), "fit_time_s": time.perf_counter() - t0,
-                "skipped": list(res.info.get("skipped", [])),
-                "final_losses": res.info.get("final_losses", {}),
-                "E_median_Pa": [float(v) for v in np.median(model.E, 0)]}
+        res, model, info = self.eigenmodes(scene, cfg, seed)
+        info = {"fit_time_s": time.perf_counter() - t0, "final_losses": res.info.get("final_losses", {}), **info}
         fitted = fit_reduced(self.name, scene, model, cfg, info, seed)
         fitted.payload["fit"] = res
         fitted.info["total_fit_time_s"] = time.perf_counter() - t0
@@ -192,6 +191,21 @@ class GDGenMethod:
 
     def covariances(self, fitted: Fitted, scene, segment: str) -> np.ndarray:
         return covariances_reduced(fitted, scene, segment)
+
+
+class GDGenMethod(ReducedOrderMethod):
+    """GDGen: eigenmodes + anisotropic E fitted to the observed window, reduced Newton simulation."""
+
+    name = "gdgen"
+
+    def eigenmodes(self, scene, cfg: ReducedMethodConfig, seed: int):
+        from gdgen.fit import fit_gdgen
+
+        res = fit_gdgen(scene, dict(cfg.fit, preset=cfg.preset), seed=seed, progress=cfg.progress)
+        model = res.reduced_model()
+        info = {"kinematic_fit": dict(res.kinematic_fit), "skipped": list(res.info.get("skipped", [])),
+                "E_median_Pa": [float(v) for v in np.median(model.E, 0)]}
+        return res, model, info
 
     @staticmethod
     def budget_sweep():

@@ -17,24 +17,19 @@ What we changed, and why:
 """
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
-from gdgen.method import ReducedMethodConfig, covariances_reduced, fit_reduced, rollout_reduced
-from gdgen.methods import Fitted
+from gdgen.method import ReducedMethodConfig, ReducedOrderMethod
 
 
-class SimplicitsMethod:
+class SimplicitsMethod(ReducedOrderMethod):
     """Geometry-only eigenmodes, one isotropic E, shared reduced solver (see module doc)."""
 
     name = "simplicits"
 
-    def fit(self, scene, config: dict | None = None, seed: int = 0) -> Fitted:
+    def eigenmodes(self, scene, cfg: ReducedMethodConfig, seed: int):
         from gdgen.fit import fit_eigenmodes_geometry_only
 
-        cfg = ReducedMethodConfig.from_dict(config)
-        t0 = time.perf_counter()
         fit_over = dict(cfg.fit, preset=cfg.preset)
         fit_over.setdefault("isotropic", True)
         res = fit_eigenmodes_geometry_only(scene, fit_over, seed=seed, progress=cfg.progress)
@@ -42,19 +37,8 @@ class SimplicitsMethod:
         E = np.asarray(model.E, float).copy()
         E[:, 1:] = 0.0  # isotropic only
         model.E = E
-        info = {"fit_time_s": time.perf_counter() - t0, "skipped": list(res.info.get("skipped", [])) +
-                ["no anisotropic stiffness (isotropic constant E)"],
-                "final_losses": res.info.get("final_losses", {})}
-        fitted = fit_reduced(self.name, scene, model, cfg, info, seed)
-        fitted.payload["fit"] = res
-        fitted.info["total_fit_time_s"] = time.perf_counter() - t0
-        return fitted
-
-    def rollout(self, fitted: Fitted, scene, segment: str) -> np.ndarray:
-        return rollout_reduced(fitted, scene, segment)
-
-    def covariances(self, fitted: Fitted, scene, segment: str) -> np.ndarray:
-        return covariances_reduced(fitted, scene, segment)
+        info = {"skipped": list(res.info.get("skipped", [])) + ["no anisotropic stiffness (isotropic constant E)"]}
+        return res, model, info
 
     @staticmethod
     def budget_sweep():
