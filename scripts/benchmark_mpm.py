@@ -18,7 +18,6 @@ import json
 import os
 import subprocess
 import sys
-import time
 
 MPM3D_RUNNER = r"""
 import json, os, sys, time
