@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from scenes.errors import SceneError
 
-SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=list(HealthCheck))
+SETTINGS = settings(max_examples=60, deadline=None, database=None, suppress_health_check=list(HealthCheck))
 
 CORRUPTIONS = ["none", "rest_nan", "observed_inf", "dt", "gravity_shape", "gravity_nan", "observed_shape",
                "missing_rest", "missing_dt", "mass_negative", "mask_length", "string_points", "time_length",
