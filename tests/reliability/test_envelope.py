@@ -89,10 +89,9 @@ def test_reduced_energy_growth_is_detected(stress):
     assert r.status in ("ok",) + stress.DETECTED_STATUSES, f"{r.status}: {r.reason}"
 
 
-@pytest.mark.xfail(strict=True, reason="baselines.mpm.kernels (working tree at 21:10, runtime bspline() stencil): a "
-                                       "particle far outside the grid gets zero B-spline weight and g2p clamps it "
-                                       "into the grid; no Diverged (the committed kernels produced NaN -> Diverged)")
 def test_mpm_particles_outside_grid_are_detected(stress):
+    """Particles 10 grid extents away: Diverged, not a silent clamp into the grid (a kernel
+    variant tried on 2026-12-14 clamped them silently; scripts/stress.py caught it)."""
     r = _run(stress, "mpm", start="outside_grid")  # 10 grid extents away from the grid it was built for
     assert r.status in stress.DETECTED_STATUSES, f"{r.status}: {r.reason}"
 
