@@ -74,20 +74,23 @@ def _lsq_gradient(X: np.ndarray, Y: np.ndarray, k: int, reg: float = 1e-6) -> np
     return A, B, lam
 
 
-def estimate_deformation(rest: np.ndarray, x: np.ndarray, k: int) -> np.ndarray:
-    """F (N,3,3) from rest (N,3) -> current (N,3) positions (see module docstring)."""
+def estimate_deformation(rest: np.ndarray, x: np.ndarray, k: int, max_stretch: float = 1.5) -> np.ndarray:
+    """F (N,3,3) from rest (N,3) -> current (N,3) positions (see module docstring), with the
+    principal stretches clamped to [1/max_stretch, max_stretch]."""
     A, B, lam = _lsq_gradient(rest, x, k)
     eye = np.eye(3)[None]
     F = np.linalg.solve((B + lam * eye).transpose(0, 2, 1), (A + lam * eye).transpose(0, 2, 1)).transpose(0, 2, 1)
-    # an (almost) inverted estimate would start MPM with an exploding stress: use its rotation
-    bad = np.linalg.det(F) < 0.05
-    if bad.any():
-        U, _, Vt = np.linalg.svd(F[bad])
-        R = U @ Vt
-        flip = np.linalg.det(R) < 0
-        U[flip, :, -1] *= -1
-        F[bad] = U @ Vt
-    return F
+    # Neighbourhoods that straddle a hinge or two separate bodies give spurious stretch (seen
+    # on cabinet: det F up to 15), and an (almost) inverted estimate would start MPM with an
+    # exploding stress. Keep each estimate's rotation and clamp its principal stretches to
+    # [1/max_stretch, max_stretch]; inverted estimates keep only the rotation.
+    U, S, Vt = np.linalg.svd(F)
+    flip = np.linalg.det(U @ Vt) < 0
+    U[flip, :, -1] *= -1
+    S[flip, -1] *= -1
+    S = np.clip(S, 1.0 / max_stretch, max_stretch)
+    S[np.linalg.det(F) < 0.05] = 1.0
+    return np.einsum("nij,nj,njk->nik", U, S, Vt)
 
 
 def estimate_velocity_gradient(x: np.ndarray, v: np.ndarray, k: int) -> np.ndarray:

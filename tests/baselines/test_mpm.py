@@ -262,3 +262,21 @@ def test_substeps_follow_cfl():
     assert span / n <= cfg.cfl * m.dx / (vmax + c) + 1e-15 < span / (n - 1)
     E_cap = m.max_stable_E(nu, vmax, span, MPMConfig(max_substeps=10))
     assert m.substeps(E_cap * 0.999, nu, vmax, span, MPMConfig(max_substeps=10_000)) <= 10
+
+
+def test_future_deformation_estimate_exact_for_affine_and_bounded_at_a_hinge():
+    """The future start F is a kNN least-squares gradient: exact for an affine motion, and
+    across a hinge (one block still, the other rotated 90 deg) its principal stretches stay in
+    [1/1.5, 1.5] (unclamped they reach ~4.4 here) so MPM does not start from spurious stress."""
+    from baselines.mpm.common import estimate_deformation
+
+    rng = np.random.default_rng(0)
+    X = rng.uniform(size=(400, 3))
+    A = np.array([[1.1, 0.2, 0.0], [0.0, 0.9, 0.1], [0.0, 0.0, 1.05]])
+    np.testing.assert_allclose(estimate_deformation(X, X @ A.T + 0.3, 12), np.broadcast_to(A, (400, 3, 3)), atol=1e-5)
+    moving = X[:, 0] > 0.5
+    R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    x = X.copy()
+    x[moving] = (X[moving] - [0.5, 0.0, 0.0]) @ R.T + [0.5, 0.0, 0.0]
+    s = np.linalg.svd(estimate_deformation(X, x, 12), compute_uv=False)
+    assert s.max() <= 1.5 + 1e-9 and s.min() >= 1 / 1.5 - 1e-9
