@@ -294,7 +294,11 @@ def load_geometry(path: str | os.PathLike, *, n_samples: int = 1500, seed: int =
         from scenes.gaussians import is_gs_ply, read_ply_header
 
         h = read_ply_header(path)
-        if is_gs_ply(h):
+        v = h.element("vertex")
+        gs_only = {"opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"}
+        if is_gs_ply(h) or (v is not None and gs_only & set(v.names)):
+            # some splat attributes but not all: a broken 3DGS file, not a point cloud
+            # (read_gs_ply names the missing attributes)
             return load_gaussians_file(path, min_opacity=min_opacity, density=density, max_points=max_points,
                                        seed=seed)
         face = h.element("face")
