@@ -275,7 +275,8 @@ def read_gs_ply(path: str | os.PathLike, min_opacity: float | None = None) -> Ga
 
     centres = stack(["x", "y", "z"], "x,y,z", "centres (m)")
     log_s = stack(["scale_0", "scale_1", "scale_2"], "scale_0..2", "log scales (log m)")
-    scales = np.exp(log_s)
+    with np.errstate(over="ignore"):  # an overflow is reported below as a SceneError, not a warning
+        scales = np.exp(log_s)
     if not (np.isfinite(scales).all() and (scales > 0).all()):
         raise SceneError(path, "scale_0..2", "log scales whose exp is a positive finite length (m)",
                          f"max {log_s.max():.3g}")
