@@ -90,6 +90,29 @@ class FitConfig:
     threads: int = 1  # torch intra-op threads (1 is fastest on a shared 2-core box)
     init_w_std: float = 0.3  # std of the last-layer init of the eigenmode MLP
 
+    def __post_init__(self):
+        """Reject nonsense values up front (one ValueError naming the field)."""
+        import math
+
+        def bad(name, expected):  # noqa: E306
+            raise ValueError(f"FitConfig.{name}: expected {expected} (got {getattr(self, name)!r})")
+
+        for name in ("n_handles", "mlp_layers", "mlp_width", "knn", "attn_dim", "n_global_anchors", "wprev_every",
+                     "batch_points", "batch_frames", "cubature_points", "chamfer_points", "threads"):
+            v = getattr(self, name, 1)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                bad(name, "an integer >= 1")
+        for name in ("steps_stage1", "steps_stage2", "steps_notraj", "attn_layers"):
+            v = getattr(self, name, 0)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                bad(name, "an integer >= 0")
+        for name in ("lr", "lr_handles", "E_scale", "input_gain"):
+            v = getattr(self, name, 1.0)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                bad(name, "a finite number > 0")
+        if not (isinstance(self.nu, (int, float)) and 0.0 <= self.nu < 0.5):
+            bad("nu", "a Poisson ratio in [0, 0.5)")
+
     @staticmethod
     def preset(name: str = "default", **overrides) -> "FitConfig":
         """``"default"`` (the paper's setting at this machine's budget) or ``"quick"``

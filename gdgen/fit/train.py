@@ -211,6 +211,16 @@ def _fixed_loss(field_net, sample) -> torch.Tensor:
     return field_net(sample()).pow(2).mean()
 
 
+def _check_handles(scene, cfg: FitConfig) -> None:
+    """J must not exceed the number of sample points (the eigenmode fit is rank-deficient)."""
+    n = int(scene.n_points)
+    if cfg.n_handles > n:
+        from scenes.errors import SceneError
+
+        raise SceneError(scene.source or scene.name, "n_handles", f"J <= N = {n} sample points",
+                         f"J = {cfg.n_handles}")
+
+
 # ---------------------------------------------------------------------------------- fit
 def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, progress: bool = True,
               extra_observations: list | None = None) -> FitResult:
@@ -222,6 +232,7 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
     (``"preset"`` = "default"/"quick") or None. Every random choice uses ``seed``.
     """
     cfg = FitConfig.coerce(config)
+    _check_handles(scene, cfg)
     if cfg.mode == "no_trajectory":
         return fit_eigenmodes_geometry_only(scene, cfg, seed, progress)
     segments = ([scene.observed] if scene.observed is not None else []) + list(extra_observations or [])
@@ -523,6 +534,7 @@ def fit_eigenmodes_geometry_only(scene, config: FitConfig | dict | None = None, 
     (E_iso = E_scale; isotropic unless ``isotropic=False``, then E_k = E_scale too).
     """
     cfg = FitConfig.coerce(config)
+    _check_handles(scene, cfg)
     t_start = time.perf_counter()
     torch.set_num_threads(max(1, cfg.threads))
     dtype = getattr(torch, cfg.dtype)
