@@ -83,7 +83,15 @@ def load_model(path, scene=None):
     (ValueError) a model fitted to a scene with another fingerprint."""
     from gdgen.fit.train import FitResult
 
-    d = torch.load(path, map_location="cpu", weights_only=True)
+    import os
+
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: no such model file")
+    try:
+        d = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated / corrupt / not a torch file: torch raises many types
+        msg = " ".join(str(e).split())[:120]
+        raise ValueError(f"{path}: not a readable gdgen model file ({type(e).__name__}: {msg})") from None
     if not isinstance(d, dict) or d.get("format") != FORMAT:
         raise ValueError(f"{path}: not a gdgen fit model (format key {d.get('format') if isinstance(d, dict) else type(d)})")
     if int(d["version"]) > FORMAT_VERSION:
