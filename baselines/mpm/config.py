@@ -113,7 +113,59 @@ def resolve_config(cls, config: dict | None):
     base.update(config)
     obj = cls(**base)
     obj.mpm = replace(obj.mpm, **mpm_over)
+    check_config(obj)
     return obj
+
+
+def check_config(cfg) -> None:
+    """One ValueError naming the key for values no run can use (E <= 0, nu outside [0, 0.5),
+    zero substeps, a grid too small for the boundary layers, ...)."""
+    import math
+
+    def num(obj, name, lo=None, lo_open=True, hi=None, hi_open=True, integer=False, optional=False, prefix=""):
+        if not hasattr(obj, name):
+            return  # a field this version of the config does not have
+        v = getattr(obj, name)
+        if v is None and optional:
+            return
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        if integer:
+            ok = ok and isinstance(v, int)
+        if ok and lo is not None:
+            ok = v > lo if lo_open else v >= lo
+        if ok and hi is not None:
+            ok = v < hi if hi_open else v <= hi
+        if not ok:
+            rng = f"{'(' if lo_open else '['}{lo}, {hi if hi is not None else 'inf'}{')' if hi_open else ']'}"
+            raise ValueError(f"{type(cfg).__name__}: {prefix}{name}: expected {'an integer' if integer else 'a number'} "
+                             f"in {rng} (got {v!r})")
+
+    m = cfg.mpm
+    num(m, "n_grid", 2 * (m.bound + 1) + 4 if isinstance(m.bound, int) else 0, False, integer=True, prefix="mpm.")
+    num(m, "bound", 1, False, integer=True, prefix="mpm.")
+    num(m, "dx_per_spacing", 0, prefix="mpm.")
+    num(m, "margin", 0, False, prefix="mpm.")
+    num(m, "cfl", 0, True, 1, False, prefix="mpm.")
+    num(m, "min_substeps", 1, False, integer=True, prefix="mpm.")
+    num(m, "max_substeps", max(1, m.min_substeps) if isinstance(m.min_substeps, int) else 1, False, integer=True,
+        prefix="mpm.")
+    num(m, "fixed_radius", 0, False, prefix="mpm.")
+    num(cfg, "density", 0, optional=True)
+    num(cfg, "neighbours", 4, False, integer=True)
+    if hasattr(cfg, "E"):  # PhysGaussian
+        num(cfg, "E", 0)
+        num(cfg, "nu", 0, False, 0.5)
+    else:  # DiffMPM
+        num(cfg, "E_init", 0)
+        num(cfg, "E_min", 0)
+        num(cfg, "E_max", cfg.E_min if isinstance(cfg.E_min, (int, float)) else 0)
+        num(cfg, "nu_init", 0, False, 0.5)
+        num(cfg, "nu_max", 0, False, 0.5)
+        num(cfg, "iters", 0, False, integer=True)
+        num(cfg, "lr", 0)
+        num(cfg, "fit_frames", 2, False, integer=True, optional=True)
+        num(cfg, "frame_stride", 1, False, integer=True)
+        num(cfg, "max_loss_points", 1, False, integer=True, optional=True)
 
 
 def config_dict(cfg) -> dict:
