@@ -99,7 +99,37 @@ def make_config(config: dict | None) -> SpringGausConfig:
     bad = set(cfg) - names
     if bad:
         raise ValueError(f"spring_gaus: unknown config keys {sorted(bad)}; known: {sorted(names)}")
-    return replace(base, **cfg)
+    out = replace(base, **cfg)
+    _check_config(out)
+    return out
+
+
+def _check_config(c: SpringGausConfig) -> None:
+    """One ValueError naming the key for values no fit can use (k_springs = 0, zero substeps, ...)."""
+    import math
+
+    def chk(name, ok, expected):
+        if hasattr(c, name) and not ok:
+            raise ValueError(f"spring_gaus: {name}: expected {expected} (got {getattr(c, name)!r})")
+
+    def is_int(v, lo):
+        return isinstance(v, int) and not isinstance(v, bool) and v >= lo
+
+    def is_num(v, lo, strict=True):
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and (
+            v > lo if strict else v >= lo)
+
+    for name, lo in (("n_anchors", 2), ("k_springs", 1), ("k_bind", 1), ("grid_points", 1), ("min_substeps", 1),
+                     ("iters", 0), ("max_halvings", 0)):
+        chk(name, is_int(getattr(c, name, lo), lo), f"an integer >= {lo}")
+    chk("max_substeps", is_int(c.max_substeps, max(1, c.min_substeps)), f"an integer >= min_substeps ({c.min_substeps})")
+    chk("loss", getattr(c, "loss", "auto") in ("auto", "l2", "chamfer"), "'auto', 'l2' or 'chamfer'")
+    for name in ("lr", "cfl", "spring_radius", "max_fit_seconds", "grid_span"):
+        chk(name, is_num(getattr(c, name, 1.0), 0), "a finite number > 0")
+    for name in ("random_anchor_frac", "drag", "damping_ratio", "grad_clip", "lsq_damp", "min_anchor_mass_frac"):
+        chk(name, is_num(getattr(c, name, 0.0), 0, strict=False), "a finite number >= 0")
+    for name in ("pin_fraction", "restitution"):
+        chk(name, is_num(getattr(c, name, 0.0), 0, strict=False) and getattr(c, name, 0.0) <= 1, "a number in [0, 1]")
 
 
 @dataclass
