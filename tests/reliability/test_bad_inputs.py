@@ -25,20 +25,11 @@ ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 
 #: case id -> why it is a known failure of another area's code
 KNOWN_LOADER_FAILURES = {
-    "duplicate_points": "scenes.observation.read_observation accepts exact duplicate rest points "
-                        "(scenes.loaders rejects them)",
-    "collinear_points": "scenes.observation.read_observation accepts collinear rest points "
-                        "(scenes.loaders rejects them)",
-    "gs_missing_scales": "scenes.loaders.load_geometry reads a PLY with partial 3DGS attributes as a plain "
-                         "point cloud instead of reporting the missing splat attributes",
-    "gs_missing_opacity": "scenes.loaders.load_geometry reads a PLY with partial 3DGS attributes as a plain "
-                          "point cloud instead of reporting the missing splat attributes",
 }
 
 
 #: extra known failures of the command-line entry points (what a terminal shows)
-KNOWN_CLI_FAILURES = dict(KNOWN_LOADER_FAILURES, gs_huge_scale="scenes.gaussians.read_gs_ply: numpy's 'overflow "
-                          "encountered in exp' RuntimeWarning is printed before the one error line")
+KNOWN_CLI_FAILURES = dict(KNOWN_LOADER_FAILURES)
 
 
 def _terminal_warnings():
@@ -153,17 +144,10 @@ def test_fit_cli_rejects_bad_observation(case, tmp_path, capsys):
 
 
 _FIT_ARG_CASES = [
-    pytest.param(["--handles", "0"], "handles", id="J_zero",
-                 marks=pytest.mark.xfail(strict=True, run=False, reason="gdgen.fit: J = 0 is not rejected "
-                                         "(fails late with 'cannot reshape array of size 0')")),
-    pytest.param(["--handles", "-1"], "handles", id="J_negative",
-                 marks=pytest.mark.xfail(strict=True, reason="gdgen.fit: J < 0 reaches torch (RuntimeError: "
-                                         "negative dimension)")),
-    pytest.param(["--handles", str(N + 5)], "handles", id="J_above_N",
-                 marks=pytest.mark.xfail(strict=True, run=False, reason="gdgen.fit: J > N is not rejected; it "
-                                         "fails late with \"'x' must be finite\"")),
-    pytest.param(["--steps", "-5"], "steps", id="steps_negative",
-                 marks=pytest.mark.xfail(strict=True, reason="gdgen.fit: negative step counts are accepted")),
+    pytest.param(["--handles", "0"], "handles", id="J_zero"),
+    pytest.param(["--handles", "-1"], "handles", id="J_negative"),
+    pytest.param(["--handles", str(N + 5)], "handles", id="J_above_N"),
+    pytest.param(["--steps", "-5"], "steps", id="steps_negative"),
     pytest.param(["--handles", "abc"], "handles", id="J_not_int"),
     pytest.param(["--preset", "bogus"], "preset", id="unknown_preset"),
 ]
@@ -238,19 +222,16 @@ def test_compare_rejects_unknown_method_and_scene_name(tmp_path):
 _CONFIG_CASES = [
     ("gdgen", {"bogus": 1}, "bogus", None),
     ("gdgen", {"solver": {"bogus": 1}}, "bogus", None),
-    ("gdgen", {"fit": {"n_handles": -2}}, "n_handles", "gdgen.fit: J < 0 reaches torch (RuntimeError)"),
-    ("gdgen", {"fit": {"lr": -1.0}}, "lr", "gdgen.fit: a negative learning rate is not rejected (fails late "
-                                            "with \"'x' must be finite\")"),
+    ("gdgen", {"fit": {"n_handles": -2}}, "n_handles", None),
+    ("gdgen", {"fit": {"lr": -1.0}}, "lr", None),
     ("simplicits", {"bogus": 1}, "bogus", None),
     ("physgaussian", {"bogus": 1}, "bogus", None),
-    ("physgaussian", {"E": -1.0}, "E", "baselines.mpm: E <= 0 is accepted by fit (rejected only at rollout)"),
-    ("physgaussian", {"nu": 0.7}, "nu", "baselines.mpm: nu >= 0.5 is accepted by fit (rejected only at rollout)"),
-    ("physgaussian", {"max_substeps": 0}, "max_substeps", "baselines.mpm: max_substeps = 0 is accepted "
-                                                          "(ZeroDivisionError at rollout)"),
+    ("physgaussian", {"E": -1.0}, "E", None),
+    ("physgaussian", {"nu": 0.7}, "nu", None),
+    ("physgaussian", {"max_substeps": 0}, "max_substeps", None),
     ("spring_gaus", {"bogus": 1}, "bogus", None),
-    ("spring_gaus", {"k_springs": 0}, "k_springs", "baselines.spring_mass: k_springs = 0 crashes with IndexError"),
-    ("spring_gaus", {"max_substeps": -1}, "max_substeps", "baselines.spring_mass: max_substeps < 0 crashes in "
-                                                          "Taichi (TaichiRuntimeError)"),
+    ("spring_gaus", {"k_springs": 0}, "k_springs", None),
+    ("spring_gaus", {"max_substeps": -1}, "max_substeps", None),
 ]
 
 
@@ -271,11 +252,7 @@ def test_method_rejects_nonsense_config(method, config, word):
     assert word in str(ei.value)
 
 
-#: nonsense values a fit currently ACCEPTS and runs with (a full fit each, so not run here):
-#: gdgen fit.n_handles = 0, fit.steps_stage1 < 0, solver.max_iter < 0; physgaussian n_grid < 0,
-#: cfl < 0; spring_gaus iters < 0, n_anchors = 0. Listed in the report; pinned below once fixed.
-@pytest.mark.xfail(strict=True, run=False, reason="negative/zero budgets are accepted by gdgen, physgaussian and "
-                                                  "spring_gaus configs (each runs a fit)")
+#: nonsense budgets (each used to run a full fit instead of failing)
 @pytest.mark.parametrize("method,config", [("gdgen", {"fit": {"n_handles": 0}}),
                                            ("gdgen", {"fit": {"steps_stage1": -5}}),
                                            ("physgaussian", {"n_grid": -3}), ("spring_gaus", {"iters": -1}),
@@ -323,7 +300,7 @@ def _simulate_cases(d, model, scene):
 _SIM_IDS = ["missing_model", "corrupt_model", "wrong_scene", "missing_scene", "mask_wrong_length", "bad_on_spec",
             "part_without_parts", "gravity_nan", "force_inf", "frames_negative", "stiffness_negative",
             "damping_negative"]
-_SIM_XFAIL = {"corrupt_model"}
+_SIM_XFAIL: set = set()
 
 
 @pytest.mark.parametrize("cid", [pytest.param(c, marks=[pytest.mark.xfail(strict=True, reason="see _simulate_cases")]

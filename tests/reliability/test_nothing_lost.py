@@ -197,8 +197,6 @@ def test_fitted_baseline_refuses_wrong_scene():
         m.rollout(fitted, base_scene(base_points(seed=1)), "observed")
 
 
-@pytest.mark.xfail(strict=True, reason="gdgen.fit.model_io.load_model: a truncated/corrupt model file raises "
-                                       "torch's RuntimeError/UnpicklingError, not a one-line error naming the file")
 @pytest.mark.parametrize("damage", ["truncate", "garbage"])
 def test_corrupt_model_file_is_one_clear_error(tmp_path, fitted_model, damage):
     from gdgen.fit import load_model, save_model
