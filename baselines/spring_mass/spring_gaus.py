@@ -201,6 +201,15 @@ class SpringGausMethod:
 
     name = "spring_gaus"
 
+    @staticmethod
+    def budget_sweep():
+        """(label, overrides) from cheap to expensive for scripts/benchmark.py: spring count
+        (anchors) x Adam iterations x substep cap (which bounds the fittable stiffness)."""
+        return [("a100-it15-s40", {"n_anchors": 100, "iters": 15, "max_substeps": 40}),
+                ("a200-it30-s80", {"n_anchors": 200, "iters": 30, "max_substeps": 80}),
+                ("a300-it60-s160", {}),
+                ("a600-it60-s160", {"n_anchors": 600})]
+
     # ------------------------------------------------------------------ helpers
     @staticmethod
     def _solver(system, scene, cfg):
