@@ -14,12 +14,22 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 
+def _check_diag(diag: float, who: str) -> float:
+    diag = float(diag)
+    if not (np.isfinite(diag) and diag > 0):
+        raise ValueError(f"{who}: diag (the rest bounding-box diagonal, m) must be finite and > 0, got {diag}")
+    return diag
+
+
 def chamfer(p: np.ndarray, q: np.ndarray, diag: float = 1.0) -> float:
-    """Chamfer distance between (M,3) and (K,3) sets after dividing by ``diag``."""
+    """Chamfer distance between (M,3) and (K,3) sets after dividing by ``diag`` (m, > 0)."""
+    diag = _check_diag(diag, "chamfer")
     p = np.asarray(p, float) / diag
     q = np.asarray(q, float) / diag
     if len(p) == 0 or len(q) == 0:
         raise ValueError("chamfer: both point sets need at least one point")
+    if not (np.isfinite(p).all() and np.isfinite(q).all()):
+        raise ValueError("chamfer: point sets must be finite")
     d_pq, _ = cKDTree(q).query(p, k=1)
     d_qp, _ = cKDTree(p).query(q, k=1)
     return float(np.mean(d_pq**2) + np.mean(d_qp**2))
@@ -34,6 +44,7 @@ def chamfer_sequence(pred, gt, diag: float = 1.0) -> float:
 
 def tracked_l2(pred: np.ndarray, gt: np.ndarray, diag: float = 1.0) -> float:
     """Mean point distance |pred - gt| / diag over (T,N,3) (or (N,3)) arrays."""
+    diag = _check_diag(diag, "tracked_l2")
     pred = np.asarray(pred, float)
     gt = np.asarray(gt, float)
     if pred.shape != gt.shape:

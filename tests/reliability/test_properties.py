@@ -154,8 +154,7 @@ def test_chamfer_rejects_non_finite_points(p, poison):
         chamfer(bad, p, 1.0)
 
 
-@pytest.mark.parametrize("diag", [0.0, np.nan, pytest.param(-1.0, marks=pytest.mark.xfail(
-    strict=True, reason="gdgen.metrics: a negative diag is accepted (the value equals that of |diag|)"))])
+@pytest.mark.parametrize("diag", [0.0, np.nan, -1.0, np.inf])
 def test_chamfer_rejects_bad_diag(diag):
     from gdgen.metrics import chamfer
 
