@@ -54,7 +54,7 @@ def ablate_material(scenes, seed, preset, out: Path, force: bool) -> str:
         rows[name] = {}
         for mi in MATERIAL_INPUTS:
             rec = run_method(scene, name, "gdgen", out / name, seed=seed, arch="cpu", preset=preset,
-                             overrides={"material_inputs": mi}, force=force, tag=f"gdgen@{mi}")
+                             overrides={"fit": {"material_inputs": mi}}, force=force, tag=f"gdgen@{mi}")
             seg = rec.get("segments", {}).get("observed", {})
             rows[name][mi] = seg.get("chamfer") if seg.get("status") == "ok" else None
             print(f"{name} {mi}: {rows[name][mi]}", flush=True)
