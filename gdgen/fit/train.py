@@ -191,6 +191,25 @@ def _progress(total, enabled, desc):
     return tqdm(total=total, disable=not (enabled and sys.stderr.isatty()), desc=desc, leave=False)
 
 
+def _setup(scene, cfg: FitConfig, seed: int):
+    """Shared start of both fits: torch threads and seeds, the rest points in world (xw) and
+    normalised (xn) coordinates, volumes and unit anisotropy axes, as tensors of cfg.dtype.
+    Returns (dtype, gen, rest, N, centre, scale, J, H, xw, xn, vol, axes)."""
+    torch.set_num_threads(max(1, cfg.threads))
+    dtype = getattr(torch, cfg.dtype)
+    gen = torch.Generator().manual_seed(int(seed))
+    torch.manual_seed(int(seed))  # network inits
+    rest = np.asarray(scene.rest_points, float)
+    centre, scale = _normalisation(rest)
+    xw = torch.as_tensor(rest, dtype=dtype)  # world (the field normalises internally)
+    xn = (xw - torch.as_tensor(centre, dtype=dtype)) / scale
+    vol = torch.as_tensor(np.asarray(scene.volume, float), dtype=dtype)
+    axes = torch.as_tensor(np.asarray(cfg.axes, float), dtype=dtype)
+    axes = axes / axes.norm(dim=-1, keepdim=True)
+    J = cfg.n_handles
+    return dtype, gen, rest, len(rest), centre, scale, J, J + 1, xw, xn, vol, axes
+
+
 def _fixed_sampler(scene, xw, gen, n: int):
     """Returns f() -> world points of up to n random fixed points per call (None: no fixed)."""
     fixed = np.nonzero(np.asarray(scene.fixed, bool))[0]
@@ -243,21 +262,7 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
         res.info["skipped"].insert(0, "no observed trajectory: geometry-only eigenmodes (mode no_trajectory)")
         return res
     t_start = time.perf_counter()
-    torch.set_num_threads(max(1, cfg.threads))
-    dtype = getattr(torch, cfg.dtype)
-    gen = torch.Generator().manual_seed(int(seed))
-    torch.manual_seed(int(seed))  # network inits
-
-    rest = np.asarray(scene.rest_points, float)
-    N = len(rest)
-    centre, scale = _normalisation(rest)
-    J = cfg.n_handles
-    H = J + 1
-    xw = torch.as_tensor(rest, dtype=dtype)  # world (the field normalises internally)
-    xn = (xw - torch.as_tensor(centre, dtype=dtype)) / scale
-    vol = torch.as_tensor(np.asarray(scene.volume, float), dtype=dtype)
-    axes = torch.as_tensor(np.asarray(cfg.axes, float), dtype=dtype)
-    axes = axes / axes.norm(dim=-1, keepdim=True)
+    dtype, gen, rest, N, centre, scale, J, H, xw, xn, vol, axes = _setup(scene, cfg, seed)
 
     with _f32_init():
         field_net = EigenmodeField(J, cfg.mlp_layers, cfg.mlp_width, centre, scale / cfg.input_gain)
@@ -536,20 +541,7 @@ def fit_eigenmodes_geometry_only(scene, config: FitConfig | dict | None = None, 
     cfg = FitConfig.coerce(config)
     _check_handles(scene, cfg)
     t_start = time.perf_counter()
-    torch.set_num_threads(max(1, cfg.threads))
-    dtype = getattr(torch, cfg.dtype)
-    gen = torch.Generator().manual_seed(int(seed))
-    torch.manual_seed(int(seed))
-    rest = np.asarray(scene.rest_points, float)
-    N = len(rest)
-    centre, scale = _normalisation(rest)
-    J = cfg.n_handles
-    H = J + 1
-    xw = torch.as_tensor(rest, dtype=dtype)
-    xn = (xw - torch.as_tensor(centre, dtype=dtype)) / scale
-    vol = torch.as_tensor(np.asarray(scene.volume, float), dtype=dtype)
-    axes = torch.as_tensor(np.asarray(cfg.axes, float), dtype=dtype)
-    axes = axes / axes.norm(dim=-1, keepdim=True)
+    dtype, gen, rest, N, centre, scale, J, H, xw, xn, vol, axes = _setup(scene, cfg, seed)
     with _f32_init():
         field_net = EigenmodeField(J, cfg.mlp_layers, cfg.mlp_width, centre, scale / cfg.notraj_input_gain)
     field_net = field_net.to(dtype)
