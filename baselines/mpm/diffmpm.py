@@ -35,7 +35,7 @@ import numpy as np
 from baselines.mpm.common import model_for_scene
 from baselines.mpm.config import DiffMPMConfig, config_dict, resolve_config
 from baselines.mpm.mls_mpm import MPMControl, MPMModel, MPMSolver
-from baselines.mpm.physgaussian import covariances_fitted, model_info, rollout_fitted, skipped_work
+from baselines.mpm.physgaussian import MPMMethodBase, model_info, skipped_work
 from gdgen.methods import Diverged, Fitted, NotApplicable
 
 BYTES_PER_PARTICLE_STEP = 2 * 24 * 8
@@ -148,7 +148,7 @@ class DiffMPMObjective:
         return 0 if self.solver is None else BYTES_PER_PARTICLE_STEP * self.model.n_particles * self.solver.n_slots
 
 
-class DiffMPMMethod:
+class DiffMPMMethod(MPMMethodBase):
     """Differentiable MLS-MPM fitting global log E and nu (see module docstring)."""
 
     name = "diffmpm"
@@ -243,13 +243,6 @@ class DiffMPMMethod:
         obj.solver = None
         payload = {"cfg": cfg, "model": model, "E": E, "nu": nu, "fingerprint": scene.fingerprint(), "F": {}}
         return Fitted(self.name, payload, info)
-
-    def rollout(self, fitted: Fitted, scene, segment: str) -> np.ndarray:
-        return rollout_fitted(fitted, scene, segment)
-
-    def covariances(self, fitted: Fitted, scene, segment: str) -> np.ndarray:
-        """Deformed splat covariances F Sigma F^T (T,G,3,3) m^2 of a GS scene."""
-        return covariances_fitted(self, fitted, scene, segment)
 
     @staticmethod
     def budget_sweep():

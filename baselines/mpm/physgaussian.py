@@ -49,7 +49,19 @@ def skipped_work(scene, extra=()) -> list[str]:
     return sk
 
 
-class PhysGaussianMethod:
+class MPMMethodBase:
+    """Shared rollout/covariance wrappers of the MPM baselines (PhysGaussian, DiffMPM): they
+    differ only in how ``fit`` chooses the material."""
+
+    def rollout(self, fitted: Fitted, scene, segment: str) -> np.ndarray:
+        return rollout_fitted(fitted, scene, segment)
+
+    def covariances(self, fitted: Fitted, scene, segment: str) -> np.ndarray:
+        """Deformed splat covariances Sigma'_t = F_t Sigma F_t^T (T,G,3,3) m^2 of a GS scene."""
+        return covariances_fitted(self, fitted, scene, segment)
+
+
+class PhysGaussianMethod(MPMMethodBase):
     """MLS-MPM with a predefined homogeneous material (see module docstring)."""
 
     name = "physgaussian"
@@ -68,13 +80,6 @@ class PhysGaussianMethod:
         }
         payload = {"cfg": cfg, "model": model, "E": cfg.E, "nu": cfg.nu, "fingerprint": scene.fingerprint(), "F": {}}
         return Fitted(self.name, payload, info)
-
-    def rollout(self, fitted: Fitted, scene, segment: str) -> np.ndarray:
-        return rollout_fitted(fitted, scene, segment)
-
-    def covariances(self, fitted: Fitted, scene, segment: str) -> np.ndarray:
-        """Deformed splat covariances Sigma'_t = F_t Sigma F_t^T (T,G,3,3) m^2 of a GS scene."""
-        return covariances_fitted(self, fitted, scene, segment)
 
     @staticmethod
     def budget_sweep():
