@@ -256,7 +256,7 @@ def run_mpm(run: Run, n_frames: int) -> None:
     control = MPMControl(np.array([0.0, 0.0, -run.acc_g * G0]))
     x, F, st = run_frames(solver, state0, times, 0.0, control, run.E, run.nu, cfg, record_F=True)
     run.stats = {"substeps": st["substeps"], "max_substeps_per_frame": st["max_per_frame"],
-                 "cfl_substeps_per_frame": model.substeps(run.E, run.nu, 0.0, run.dt, cfg),
+                 "cfl_substeps_per_frame": model.cfl_substeps(run.E, run.nu, 0.0, run.dt, cfg),
                  "max_stable_E_Pa": model.max_stable_E(run.nu, 0.0, run.dt, cfg)}
     if run.start == "outside_grid" and np.isfinite(x).all():
         lo, hi = model.interior()

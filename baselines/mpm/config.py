@@ -29,6 +29,7 @@ class MPMConfig:
     bound: int = 3  # node layers of the slip box boundary on each face
     cfl: float = 0.4
     max_substeps: int = 64  # per frame
+    over_cfl: str = "raise"  # CFL needs > max_substeps: "raise" Diverged, or "allow" (run above the bound)
     min_substeps: int = 1
     fixed_radius: float = 1.0  # grid nodes within this many cells of a fixed particle are held
 
@@ -79,7 +80,7 @@ class DiffMPMConfig:
 
 
 _QUICK = {
-    PhysGaussianConfig: {"mpm": {"n_grid": 24, "max_substeps": 12}},
+    PhysGaussianConfig: {"mpm": {"n_grid": 24, "max_substeps": 32}},  # E is fixed: the CFL count must fit
     DiffMPMConfig: {"iters": 3, "fit_frames": 8, "max_loss_points": 300, "mpm": {"n_grid": 20, "max_substeps": 12}},
 }
 
@@ -150,6 +151,8 @@ def check_config(cfg) -> None:
     num(m, "max_substeps", max(1, m.min_substeps) if isinstance(m.min_substeps, int) else 1, False, integer=True,
         prefix="mpm.")
     num(m, "fixed_radius", 0, False, prefix="mpm.")
+    if m.over_cfl not in ("raise", "allow"):
+        raise ValueError(f"{type(cfg).__name__}: mpm.over_cfl: expected 'raise' or 'allow' (got {m.over_cfl!r})")
     num(cfg, "density", 0, optional=True)
     num(cfg, "neighbours", 4, False, integer=True)
     if hasattr(cfg, "E"):  # PhysGaussian

@@ -73,11 +73,14 @@ class MPMModel:
         lam = E * nu / ((1 + nu) * (1 - 2 * nu))
         return math.sqrt((lam + 2 * mu) / self.rho_min)
 
-    def substeps(self, E: float, nu: float, v_max: float, frame_dt: float, cfg: MPMConfig) -> int:
-        """CFL substep count per frame: dt_sub <= cfl dx / (v_max + c_p), clipped to [min,max]_substeps."""
+    def cfl_substeps(self, E: float, nu: float, v_max: float, frame_dt: float, cfg: MPMConfig) -> int:
+        """Substeps per frame the CFL bound dt_sub <= cfl dx / (v_max + c_p) needs (not clipped)."""
         dt_cfl = cfg.cfl * self.dx / (v_max + self.wave_speed(E, nu))
-        n = int(math.ceil(frame_dt / dt_cfl - 1e-9))
-        return int(min(max(n, cfg.min_substeps, 1), cfg.max_substeps))
+        return max(int(math.ceil(frame_dt / dt_cfl - 1e-9)), cfg.min_substeps, 1)
+
+    def substeps(self, E: float, nu: float, v_max: float, frame_dt: float, cfg: MPMConfig) -> int:
+        """CFL substep count per frame, clipped to [min,max]_substeps."""
+        return int(min(self.cfl_substeps(E, nu, v_max, frame_dt, cfg), cfg.max_substeps))
 
     def max_stable_E(self, nu: float, v_max: float, frame_dt: float, cfg: MPMConfig) -> float:
         """Largest E whose CFL substep fits in ``max_substeps`` per frame (Pa)."""
@@ -333,7 +336,9 @@ def run_frames(
     gradients (T,N,3,3) if ``record_F``, and stats {'substeps': total, 'max_per_frame',
     'frames_over_cfl': frames where ``max_substeps`` forced a step above the CFL bound}.
     Substeps per frame come from the CFL bound with the current max particle speed.
-    Raises :class:`Diverged` on non-finite positions.
+    Raises :class:`Diverged` on non-finite positions, and when the CFL bound needs more than
+    ``cfg.max_substeps`` per frame unless ``cfg.over_cfl == "allow"`` (then counted in
+    'frames_over_cfl').
     """
     from tqdm import tqdm
 
@@ -355,10 +360,18 @@ def run_frames(
             v_max = float(np.sqrt((cur["v"] ** 2).sum(1).max())) if len(cur["v"]) else 0.0
             if not np.isfinite(v_max):
                 raise Diverged("MPM: non-finite particle velocity")
-            n_sub = model.substeps(E, nu, v_max, span, cfg)
+            need = model.cfl_substeps(E, nu, v_max, span, cfg)
+            n_sub = min(need, cfg.max_substeps)
             dt = span / n_sub
-            if dt > cfg.cfl * model.dx / (v_max + model.wave_speed(E, nu)) * (1 + 1e-9):
-                capped += 1  # max_substeps reached: dt above the CFL bound this frame
+            if need > n_sub:
+                # an explicit step above the CFL bound grows an instability that can stay finite
+                # for many frames (stress.py found stretch ~6 at 1e-5 load strain): stop here
+                # unless the caller asked to run above the bound
+                if cfg.over_cfl == "raise":
+                    raise Diverged(f"MPM: frame {k} needs {need} substeps for the CFL bound (E = {E:.3g} Pa, "
+                                   f"nu = {nu:.3g}, v_max = {v_max:.3g} m/s, frame dt = {span:.3g} s) but "
+                                   f"mpm.max_substeps = {cfg.max_substeps}: raise max_substeps, lower E or dt")
+                capped += 1  # over_cfl = "allow": dt above the CFL bound this frame
             for _ in range(n_sub):
                 solver.step(slot, 1 - slot, None, dt)
                 slot = 1 - slot

@@ -7,6 +7,7 @@ import pytest
 from baselines.mpm import kernels as K
 from baselines.mpm.config import MPMConfig
 from baselines.mpm.mls_mpm import (MPMControl, MPMModel, MPMSolver, build_model, run_frames, total_energy)
+from gdgen.methods import Diverged
 
 
 def cube(n=5, side=0.1, lo=(0.0, 0.0, 0.0)):
@@ -262,6 +263,24 @@ def test_substeps_follow_cfl():
     assert span / n <= cfg.cfl * m.dx / (vmax + c) + 1e-15 < span / (n - 1)
     E_cap = m.max_stable_E(nu, vmax, span, MPMConfig(max_substeps=10))
     assert m.substeps(E_cap * 0.999, nu, vmax, span, MPMConfig(max_substeps=10_000)) <= 10
+
+
+def test_step_above_cfl_bound_raises_unless_allowed():
+    """A frame whose CFL count exceeds max_substeps must stop with Diverged (an explicit step
+    above the bound drifts without turning non-finite); over_cfl="allow" runs it and counts it."""
+    pts = cube(4, 0.1) + [0.0, 0.0, 0.3]
+    vol = np.full(len(pts), 4e-5)
+    E, nu, span = 1e6, 0.3, 1 / 30
+    cfg = MPMConfig(max_substeps=4)
+    m = build_model(pts, 1000 * vol, vol, np.zeros(len(pts), bool), cfg)
+    need = m.cfl_substeps(E, nu, 0.0, span, cfg)
+    assert need > cfg.max_substeps  # the case under test
+    times = np.arange(3) * span
+    with pytest.raises(Diverged, match=f"needs {need} substeps for the CFL bound"):
+        run_frames(MPMSolver(m), {"x": pts}, times, 0.0, MPMControl(np.zeros(3)), E, nu, cfg)
+    allow = MPMConfig(max_substeps=4, over_cfl="allow")
+    _, _, st = run_frames(MPMSolver(m), {"x": pts}, times, 0.0, MPMControl(np.zeros(3)), E, nu, allow)
+    assert st["frames_over_cfl"] == 2 and st["max_per_frame"] == 4
 
 
 def test_future_deformation_estimate_exact_for_affine_and_bounded_at_a_hinge():

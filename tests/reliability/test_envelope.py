@@ -70,9 +70,6 @@ def test_outside_envelope_divergence_is_detected(stress, solver, kw):
     assert r.status not in stress.BUG_STATUSES
 
 
-@pytest.mark.xfail(strict=True, reason="baselines.mpm.mls_mpm.run_frames: when the CFL substep count exceeds "
-                                       "max_substeps the run goes on below the CFL limit; the slowly growing "
-                                       "instability stays finite (stretch ~6 at 1e-5 load strain) and is not detected")
 def test_mpm_above_cfl_limit_is_detected(stress):
     """E = 1e8 Pa at dt = 1e-2 s needs ~18x the 64 substeps allowed: must raise, not drift."""
     p = dict(stress.NOMINAL, E=1e8, dt=1e-2)
