@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 
-def run(J: int, n_cub: int, steps: int, project: int, n_points: int) -> dict:
+def run(J: int, n_cub: int, steps: int, project: int, n_points: int, reuse: bool = True) -> dict:
     from gdgen.sim.reduced_solver import ReducedSolver, SolverConfig
     from gdgen.sim.synthetic import lattice_box, smooth_model
 
@@ -30,12 +30,14 @@ def run(J: int, n_cub: int, steps: int, project: int, n_points: int) -> dict:
     if J == 0:
         raise ValueError("J >= 1")
     fixed = X[:, 0] < X[:, 0].min() + 1e-9
-    s = ReducedSolver(model, 1 / 30, fixed=fixed, config=SolverConfig(n_cubature=n_cub, project=project, damping=0.01))
+    s = ReducedSolver(model, 1 / 30, fixed=fixed, config=SolverConfig(n_cubature=n_cub, project=project, damping=0.01,
+                                                                       hessian_reuse=reuse))
     Fext = s.external_load([0.0, 0.0, -9.81])
     Z = np.zeros((3, s.K))
     V = np.zeros_like(Z)
     Z, V = s.step(Z, V, Fext)  # warm-up (kernel compile / caches)
     s.stats.clear()
+    s.hessian_assemblies = 0
     from threadpoolctl import threadpool_limits
 
     t0 = time.perf_counter()
@@ -46,6 +48,7 @@ def run(J: int, n_cub: int, steps: int, project: int, n_points: int) -> dict:
     its = np.array([st.iterations for st in s.stats])
     return {"J": J, "cubature": len(s.cub), "points": len(X), "K": s.K, "steps_per_s": steps / dt,
             "newton_per_step": float(its.mean()), "ms_per_newton_iter": 1e3 * dt / its.sum(),
+            "hessians_per_step": s.hessian_assemblies / steps,
             "converged": float(np.mean([st.converged for st in s.stats]))}
 
 
@@ -56,18 +59,21 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--project", type=int, default=2, help="2 analytic eigensystem clamp (default), 3 numpy 9x9 eigh clamp")
     p.add_argument("--points", type=int, default=4000, help="sample points of the bar")
+    p.add_argument("--no-reuse", action="store_true",
+                   help="assemble the elastic Hessian every Newton iteration (SolverConfig.hessian_reuse=False)")
     args = p.parse_args(argv)
     from gdgen.ti_runtime import ensure_init
 
     ensure_init()
-    print(f"# reduced solver benchmark, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}, project={args.project}")
-    print(f"{'J':>3} {'cub':>5} {'K':>4} {'steps/s':>9} {'newton/step':>11} {'ms/iter':>8} {'conv':>5}")
+    print(f"# reduced solver benchmark, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}, project={args.project}, "
+          f"hessian_reuse={not args.no_reuse}")
+    print(f"{'J':>3} {'cub':>5} {'K':>4} {'steps/s':>9} {'newton/step':>11} {'ms/iter':>8} {'H/step':>6} {'conv':>5}")
     for J in args.J:
         for c in args.cubature:
             steps = args.steps if (J + 1) * c <= 9 * 1000 else max(3, args.steps // 4)
-            r = run(J, c, steps, args.project, max(args.points, c))
+            r = run(J, c, steps, args.project, max(args.points, c), not args.no_reuse)
             print(f"{r['J']:>3} {r['cubature']:>5} {r['K']:>4} {r['steps_per_s']:>9.1f} {r['newton_per_step']:>11.2f} "
-                  f"{r['ms_per_newton_iter']:>8.2f} {r['converged']:>5.2f}", flush=True)
+                  f"{r['ms_per_newton_iter']:>8.2f} {r['hessians_per_step']:>6.2f} {r['converged']:>5.2f}", flush=True)
     return 0
 
 

@@ -53,6 +53,14 @@ class FitConfig:
     # modes' mean |w| on the fixed body ~10x but did not free the door in simulation and
     # worsened the kinematic fit (Chamfer 1.4e-4 -> 2.4e-4), so it stays 0 for now.
     w_fixed: float = 0.0
+    # Dirichlet gate: learned modes exactly 0 on the scene's fixed points (EigenmodeField.set_dirichlet),
+    # so the pin removes only the constant handle's DOFs. Off by default: measured 2026-12-14
+    # (default preset, seed 0; calibrated observed-window L2 / diagonal, static rest in brackets):
+    # cabinet off 0.0572, hard gate 0.0568 (kinematic L2 0.0068 -> 0.00046: the door is cut
+    # free and sags), ramp 1.5 0.0534 [0.0573]; robot_arm off 0.0451, ramp 1.5 0.0867 [0.1045];
+    # two_cube_articulated 0.0191 either way [0.0197]. See docs/results/README.md.
+    dirichlet_gate: bool = False
+    dirichlet_ramp: float = 0.0  # gate ramp length in median sample spacings (0: a hard cut)
     # which energy terms also train theta_w and T: "all" (the paper: every term trains
     # everything), "positive" (W(T_pos) only; 1/W(T_neg) trains theta_E only) or "none" (energy
     # terms train theta_E only; theta_w, T keep training on recon + ortho). Default "none": at the

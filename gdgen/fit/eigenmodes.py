@@ -41,6 +41,56 @@ class EigenmodeField(nn.Module):
         self.lins = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
         self.register_buffer("centre", torch.as_tensor(np.asarray(centre, float)).reshape(3).float())
         self.register_buffer("scale", torch.tensor(float(scale)).float())
+        self.register_buffer("dir_points", None)  # Dirichlet gate (see set_dirichlet)
+        self.register_buffer("dir_free", None)
+        self.register_buffer("dir_ramp", None)
+
+    def set_dirichlet(self, points, fixed, ramp: float = 0.0) -> None:
+        """Make the learned columns exactly 0 on fixed points: w_j(x) = g(x) f_j(x).
+
+        ``ramp`` = 0: g(x) = 0 where the nearest of ``points`` (S,3) m is ``fixed`` (S,) bool,
+        else 1 (piecewise constant: d w / d x = g d f / d x away from the cell boundaries).
+        ``ramp`` > 0 (m): g = smoothstep(d(x) / ramp), d the distance to the nearest fixed
+        point, so a free point next to a fixed body is elastically tied to it (its d w / d x
+        carries the ramp and the elastic energy sees the connection).
+
+        Why: pinning the fixed points then constrains only the constant handle (12 DOFs); with
+        smooth unconstrained modes nothing is exactly 0 on a pinned body, the pin couples
+        every handle and removes nearly all of them (cabinet: 34 of 36 per axis), so a hinged
+        door cannot move. Stored as buffers (saved with the model)."""
+        pts = torch.as_tensor(np.asarray(points, float)).reshape(-1, 3)
+        free = torch.as_tensor(~np.asarray(fixed, bool).reshape(-1)).to(pts.dtype)
+        if len(pts) != len(free):
+            raise ValueError(f"set_dirichlet: {len(pts)} points but {len(free)} fixed flags")
+        if not (np.isfinite(ramp) and ramp >= 0):
+            raise ValueError(f"set_dirichlet: ramp must be a length >= 0 m (got {ramp!r})")
+        dt = self.scale.dtype
+        self.register_buffer("dir_points", pts.to(dt))
+        self.register_buffer("dir_free", free.to(dt))
+        self.register_buffer("dir_ramp", torch.tensor(float(ramp), dtype=dt))
+
+    def gate(self, x: torch.Tensor, with_grad: bool = False):
+        """Dirichlet gate at world points x: g (M,1) (and d g / d x (M,3) 1/m with
+        ``with_grad``), or None without one."""
+        if self.dir_points is None:
+            return None
+        P = self.dir_points.to(x.dtype)
+        ramp = float(self.dir_ramp) if self.dir_ramp is not None else 0.0
+        if ramp <= 0:
+            idx = torch.cat([torch.cdist(x[s:s + 4096], P).argmin(1) for s in range(0, len(x), 4096)])
+            g = self.dir_free.to(x.dtype)[idx].unsqueeze(-1)
+            return (g, torch.zeros_like(x)) if with_grad else g
+        Pf = P[self.dir_free < 0.5]
+        idx = torch.cat([torch.cdist(x[s:s + 4096], Pf).argmin(1) for s in range(0, len(x), 4096)])
+        diff = x - Pf[idx]
+        d = diff.norm(dim=-1, keepdim=True)
+        # d below 1e-6 ramp: the point is a fixed point (stored at float32 it is ~1e-9 m away)
+        u = torch.where(d < 1e-6 * ramp, torch.zeros_like(d), (d / ramp).clamp(max=1.0))
+        g = u * u * (3 - 2 * u)
+        if not with_grad:
+            return g
+        dg = (6 * u * (1 - u) / ramp) * diff / d.clamp_min(1e-30)
+        return g, dg
 
     @torch.no_grad()
     def data_init(self, x: torch.Tensor, std: float = 1.0) -> None:
@@ -82,7 +132,8 @@ class EigenmodeField(nn.Module):
             h = lin(h)
             if i < len(self.lins) - 1:
                 h = Fn.elu(h)
-        return h
+        g = self.gate(x)
+        return h if g is None else h * g
 
     def forward_with_grad(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """w (M,J) and exact d w / d x (M,J,3) in 1/m at world points x (M,3) m."""
@@ -97,7 +148,12 @@ class EigenmodeField(nn.Module):
             if i < len(self.lins) - 1:
                 h, dsig = _elu_and_grad(h)
                 dh = dh * dsig.unsqueeze(-1)
-        return h, dh / self.scale  # chain rule through x~ = (x - c)/s
+        dh = dh / self.scale  # chain rule through x~ = (x - c)/s
+        gg = self.gate(x, with_grad=True)
+        if gg is not None:
+            g, dg = gg
+            h, dh = h * g, dh * g.unsqueeze(-1) + h.unsqueeze(-1) * dg.unsqueeze(1)
+        return h, dh
 
     # -------------------------------------------------------------- with handle 0
     def weights(self, x: torch.Tensor, with_grad: bool = False):

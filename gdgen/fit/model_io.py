@@ -105,7 +105,11 @@ def load_model(path, scene=None):
     cfg = FitConfig(**cfg_d)
     fa = d["field"]["arch"]
     field = EigenmodeField(fa["n_handles"], fa["layers"], fa["width"]).to(getattr(torch, d["field_dtype"]))
-    field.load_state_dict(d["field"]["state"])
+    st = d["field"]["state"]
+    if "dir_points" in st:  # Dirichlet gate buffers (models of scenes with fixed points)
+        field.set_dirichlet(st["dir_points"].numpy(), st["dir_free"].numpy() < 0.5,
+                            float(st["dir_ramp"]) if "dir_ramp" in st else 0.0)
+    field.load_state_dict(st)
     material = None
     if d["material"] is not None:
         ma = d["material"]["arch"]

@@ -223,6 +223,20 @@ def _fixed_sampler(scene, xw, gen, n: int):
     return sample
 
 
+def _apply_dirichlet(field_net, scene, cfg: FitConfig) -> None:
+    """Gate the learned modes to 0 on the scene's fixed points (``cfg.dirichlet_gate``)."""
+    fixed = np.asarray(scene.fixed, bool)
+    if cfg.dirichlet_gate and fixed.any():
+        rest = np.asarray(scene.rest_points, float)
+        ramp = 0.0
+        if cfg.dirichlet_ramp > 0:  # in median nearest-neighbour spacings of the sample points
+            from scipy.spatial import cKDTree
+
+            nn = cKDTree(rest).query(rest, k=2)[0][:, 1]
+            ramp = cfg.dirichlet_ramp * float(np.median(nn))
+        field_net.set_dirichlet(rest, fixed, ramp)
+
+
 def _fixed_loss(field_net, sample) -> torch.Tensor:
     """Mean squared learned weight (columns 1..J) on sampled fixed points (0 without any)."""
     if sample is None:
@@ -266,6 +280,7 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
 
     with _f32_init():
         field_net = EigenmodeField(J, cfg.mlp_layers, cfg.mlp_width, centre, scale / cfg.input_gain)
+    _apply_dirichlet(field_net, scene, cfg)
     field_net = field_net.to(dtype)
     field_net.data_init(xw, cfg.init_w_std)
     traj = _Trajectories(segments, centre, scale, N, dtype)
@@ -418,10 +433,14 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
         w_c = w[:nc]
         ef = slice(0, min(cfg.energy_frames, len(fr)))  # frames are already a random subset
         qe, Re, te = q_par[fr[ef]], R[ef], t[ef]
-        if cfg.energy_trains_field not in ("all", "positive", "none"):
-            raise ValueError(f"energy_trains_field must be all/positive/none, got {cfg.energy_trains_field!r}")
+        if cfg.energy_trains_field not in ("all", "positive", "field", "field_contrast", "none"):
+            raise ValueError("energy_trains_field must be all/positive/field/field_contrast/none, "
+                             f"got {cfg.energy_trains_field!r}")
         if cfg.energy_trains_field == "none":
             w_c, gw_c, qe, Re, te = w_c.detach(), gw_c.detach(), qe.detach(), Re.detach(), te.detach()
+        elif cfg.energy_trains_field in ("field", "field_contrast"):
+            # the energy terms shape theta_w (and theta_E); the handles follow recon only
+            qe, Re, te = qe.detach(), Re.detach(), te.detach()
         E_c = material(xn[cid], feat, nbr[cid], anchors)
         vc = vol[cid] / vol[cid].sum()
         _, F_pos = deform_with_F(xn[cid], w_c, gw_c, Re, te)
@@ -429,7 +448,7 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
         alpha_e = 1.0 - cfg.contrast_gamma ** (epoch / n_epochs)
         eps_q = torch.randn(qe.shape, generator=gen, dtype=dtype) * cfg.contrast_sigma
         eps_t = torch.randn(te.shape, generator=gen, dtype=dtype) * cfg.contrast_sigma
-        if cfg.energy_trains_field == "positive":
+        if cfg.energy_trains_field in ("positive", "field"):
             w_n, gw_n, qn_, tn_ = w_c.detach(), gw_c.detach(), qe.detach(), te.detach()
         else:
             w_n, gw_n, qn_, tn_ = w_c, gw_c, qe, te
@@ -544,6 +563,7 @@ def fit_eigenmodes_geometry_only(scene, config: FitConfig | dict | None = None, 
     dtype, gen, rest, N, centre, scale, J, H, xw, xn, vol, axes = _setup(scene, cfg, seed)
     with _f32_init():
         field_net = EigenmodeField(J, cfg.mlp_layers, cfg.mlp_width, centre, scale / cfg.notraj_input_gain)
+    _apply_dirichlet(field_net, scene, cfg)
     field_net = field_net.to(dtype)
     # unit-std columns: the ortho term starts near its optimum (no recon term to grow them)
     field_net.data_init(xw, 1.0)

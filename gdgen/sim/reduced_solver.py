@@ -19,7 +19,7 @@ with the reduced mass matrix M = sum_i m_i h_i h_i^T (K,K) over all sample point
 F_ext = sum_i (m_i g + f_i) h_i^T, and |X|^2_M = sum_a X_a M X_a^T. The elastic term sums
 over a cubature subset of the sample points with volumes rescaled to the total volume.
 K_n is the PSD elastic Hessian at Z_n (lagged, so rigid motions are undamped: they are in
-its null space). Fixed points: the directions of span{h_i : i fixed} with singular values
+its null space; with ``hessian_reuse`` the most recently assembled elastic Hessian). Fixed points: the directions of span{h_i : i fixed} with singular values
 above ``fix_rtol`` of the largest are eliminated exactly (hard constraint on the reduced
 space, "fixed DOFs removed"), the small remainder is penalised. Floor: penalty per sample
 point (stiffness relative to mass, so the static penetration is g h^2 / c_floor) with
@@ -29,7 +29,12 @@ the start of the step (lagged, as in IPC).
 Newton: PSD Hessian (see :mod:`gdgen.sim.kernels`), dense solve in numpy, Armijo
 backtracking; stops when the mass-weighted RMS update is below ``tol`` (m) or the cap
 ``max_iter`` is reached; per-step iterations/convergence are recorded in ``stats``. NaN or
-unbounded states raise :class:`gdgen.methods.Diverged`.
+unbounded states raise :class:`gdgen.methods.Diverged`. With ``hessian_reuse`` (default) the
+elastic Hessian is lagged (modified Newton): kept across iterations and steps while each
+iteration cuts the gradient norm by ``refresh_ratio`` or more, reassembled when one does not
+(and then used for the damping term K_n too); the kinetic, fixed and floor terms are exact
+every iteration. Every accepted iterate still decreases the energy (Armijo); only the
+direction uses the lagged matrix.
 """
 from __future__ import annotations
 
@@ -61,6 +66,11 @@ class SolverConfig:
     c_floor: float = 1e2            # floor penalty relative to mass / h^2
     friction_eps: float = 1e-3      # m/s, Huber velocity of the smoothed Coulomb friction
     max_extent: float = 1e3         # x bbox diag: a state further away is a divergence
+    # modified Newton: reuse the last assembled elastic Hessian (the costly part: ~35 MFlop at
+    # J = 8, 1000 cubature points) while the gradient norm falls by at least ``refresh_ratio``
+    # per iteration; reassemble it otherwise. False: a fresh Hessian every iteration.
+    hessian_reuse: bool = True
+    refresh_ratio: float = 0.5
     seed: int = 0
 
 
@@ -147,12 +157,15 @@ class ReducedSolver:
             self.n_removed = r
             self.M_fix = Hf.T @ Hf
         self.floor = floor
+        self._H_lag = None  # lagged elastic Hessian (3K,3K) for hessian_reuse
+        self.hessian_assemblies = 0
         self.stats: list[StepStats] = []
         self.energy_trace: list[list[float]] | None = None
 
     # ------------------------------------------------------------------ parameters
     def set_stiffness_scale(self, s: float):
         self.stiffness_scale = float(s)
+        self._H_lag = None
         E = self.E * self.stiffness_scale
         self.mu, self.lam, self.alpha = lame(E[:, 0], E[:, 1:4], self.model.nu)
         if self.cfg.stable:
@@ -192,6 +205,7 @@ class ReducedSolver:
             self._Y = np.empty((3, K, 3, n, 3))
         hessian_left(np.ascontiguousarray(H), self.Gv, self._Y)
         Hs = (self._Y.reshape(9 * K, 3 * n) @ self.Gt).reshape(3 * K, 3 * K)   # [(a,p),(c,q)]
+        self.hessian_assemblies += 1
         return e, g, 0.5 * (Hs + Hs.T)
 
     def _floor_terms(self, Z, x_start, lam_n, order):
@@ -258,13 +272,19 @@ class ReducedSolver:
         return f.T @ self.hbasis
 
     # ------------------------------------------------------------------ the step
-    def step_energy(self, Z, ctx, order=2):
-        """Total incremental potential at Z for the step context ``ctx`` (see :meth:`step`)."""
+    def step_energy(self, Z, ctx, order=2, H_el=None):
+        """Total incremental potential at Z for the step context ``ctx`` (see :meth:`step`);
+        ``H_el`` (order 2): use this elastic Hessian instead of assembling it at Z."""
         h = self.h
         Mk = self.M / h**2
         dZ = Z - ctx["Zpred"]
         e_k = 0.5 * float(np.sum((dZ @ Mk) * dZ))
-        e_el, g_el, H_el = self.elastic(Z, order)
+        if order >= 2 and H_el is not None:
+            e_el, g_el, _ = self.elastic(Z, 1)
+        else:
+            e_el, g_el, H_el = self.elastic(Z, order)
+            if order >= 2:
+                self._H_lag = H_el
         e = e_k + e_el - float(np.sum(ctx["Fext"] * Z))
         g = H = None
         if order >= 1:
@@ -300,7 +320,11 @@ class ReducedSolver:
         gamma = self.cfg.damping
         ctx["Kd"] = None
         if gamma > 0:
-            _, _, Hn = self.elastic(Zn, 2)
+            if self.cfg.hessian_reuse and self._H_lag is not None:
+                Hn = self._H_lag  # lagged: the Hessian of the last refresh
+            else:
+                _, _, Hn = self.elastic(Zn, 2)
+                self._H_lag = Hn
             ctx["Kd"] = (gamma / self.h) * Hn
         if self.floor is not None:
             ctx["x_start"] = self.positions(Zn)
@@ -322,8 +346,11 @@ class ReducedSolver:
         B = self.basis
         Q = None if self.n_removed == 0 else np.kron(np.eye(3), B)   # (3K, 3r)
         Z = self._project(ctx["Zpred"])
-        e, g, H = self.step_energy(Z, ctx)
+        reuse = bool(cfg.hessian_reuse)
+        fresh = not reuse or self._H_lag is None  # H assembled at the current Z
+        e, g, H = self.step_energy(Z, ctx, H_el=self._H_lag if reuse else None)
         e0 = e
+        gnorm = float(np.linalg.norm(g if Q is None else (g.ravel() @ Q)))
         tol = cfg.tol * self.scale_len
         mtot = float(self.mass.sum())
         trace = [e] if record_energy else None
@@ -346,20 +373,38 @@ class ReducedSolver:
                 slope = -float(gr @ gr)
             step_rms = np.sqrt(max(float(np.sum((dZ @ self.M) * dZ)), 0.0) / mtot)
             alpha = 1.0
+            trial = None
             while True:
                 Zt = Z + alpha * dZ
-                et, _, _ = self.step_energy(Zt, ctx, order=0)
+                if reuse and alpha == 1.0 and self._H_lag is not None:
+                    # full step usually accepted: its gradient (lagged H) costs ~ the energy alone
+                    trial = self.step_energy(Zt, ctx, H_el=self._H_lag)
+                    et = trial[0]
+                else:
+                    trial = None
+                    et, _, _ = self.step_energy(Zt, ctx, order=0)
                 if np.isfinite(et) and et <= e + 1e-4 * alpha * slope + 1e-14 * abs(e):
                     break
                 alpha *= 0.5
                 halvings += 1
                 if alpha < 1e-10:
                     break
-            if alpha < 1e-10:  # no decrease possible: at the minimum up to round-off
-                converged = step_rms < 1e3 * tol
+            if alpha < 1e-10:
+                if not fresh:  # the lagged direction failed: retry with the Hessian at Z
+                    e, g, H = self.step_energy(Z, ctx)
+                    fresh = True
+                    continue
+                converged = step_rms < 1e3 * tol  # no decrease possible: at the minimum up to round-off
                 break
             Z = Zt
-            e, g, H = self.step_energy(Z, ctx)
+            e, g, H = trial if trial is not None else self.step_energy(Z, ctx, H_el=self._H_lag if reuse else None)
+            fresh = not reuse
+            if reuse:
+                gn = float(np.linalg.norm(g if Q is None else (g.ravel() @ Q)))
+                if gn > cfg.refresh_ratio * gnorm:  # slow progress: reassemble the Hessian here
+                    e, g, H = self.step_energy(Z, ctx)
+                    fresh = True
+                gnorm = gn
             if trace is not None:
                 trace.append(e)
             if not np.isfinite(e):

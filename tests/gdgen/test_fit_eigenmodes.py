@@ -113,3 +113,54 @@ def test_orthonormalise_is_an_invertible_mixing():
     M, *_ = np.linalg.lstsq(w0, w1, rcond=None)
     np.testing.assert_allclose(w0 @ M, w1, atol=1e-9)
     np.testing.assert_allclose(np.einsum("njd,jk->nkd", g0, M), g1, atol=1e-8)
+
+
+def test_dirichlet_gate_zero_on_fixed_points_and_exact_gradient():
+    """Hard gate: w_j = 0 (exactly) at fixed points and = f_j at free ones. Ramp gate
+    g = smoothstep(d / ramp): forward-mode d w / d x matches central differences (g is C^1,
+    so the same FD bounds as the plain field apply away from the kink of the nearest-point
+    distance d, which random points avoid almost surely at h = 1e-6)."""
+    rng = np.random.default_rng(0)
+    P = rng.uniform(-0.5, 0.5, (80, 3))
+    fixed = P[:, 0] < -0.1
+    x = torch.as_tensor(rng.uniform(-0.5, 0.5, (30, 3)))
+    plain = _field(J=4)
+    hard = _field(J=4)
+    hard.set_dirichlet(P, fixed)
+    Pt = torch.as_tensor(P)
+    assert torch.all(hard(Pt)[torch.as_tensor(fixed)] == 0)
+    assert torch.equal(hard(Pt)[torch.as_tensor(~fixed)], plain(Pt)[torch.as_tensor(~fixed)])
+    w, g = hard.weights(Pt, with_grad=True)
+    assert torch.all(w[torch.as_tensor(fixed), 0] == 1) and torch.all(g[torch.as_tensor(fixed)] == 0)
+    ramp = _field(J=4)
+    ramp.set_dirichlet(P, fixed, ramp=0.2)
+    assert torch.all(ramp(Pt)[torch.as_tensor(fixed)] == 0)
+    w, g = ramp.forward_with_grad(x)
+    h = 1e-6
+    fd = torch.stack([(ramp(x + h * e) - ramp(x - h * e)) / (2 * h) for e in torch.eye(3, dtype=torch.float64)], -1)
+    assert (g - fd).abs().max().item() < 1e-6 * max(1.0, g.abs().max().item())
+    # far from the fixed set (d >= ramp) the ramp gate is the identity
+    far = torch.as_tensor(P[~fixed][np.min(np.linalg.norm(P[~fixed][:, None] - P[fixed][None], axis=-1), 1) > 0.2])
+    assert len(far) > 0 and torch.equal(ramp(far), plain(far))
+
+
+def test_dirichlet_gate_leaves_only_the_constant_handle_pinned():
+    """With gated modes, pinning the fixed points removes exactly the constant handle's
+    4 DOFs per axis in the reduced solver (ungated smooth modes lose more)."""
+    from gdgen.reduced_model import ReducedModel
+    from gdgen.fit.eigenmodes import evaluate
+    from gdgen.sim.reduced_solver import ReducedSolver
+
+    rng = np.random.default_rng(1)
+    P = rng.uniform(-0.5, 0.5, (200, 3))
+    fixed = P[:, 0] < -0.2
+    removed = {}
+    for gated in (False, True):
+        f = _field(J=4)
+        if gated:
+            f.set_dirichlet(P, fixed)
+        w, gw = evaluate(f, P)
+        m = ReducedModel(rest_points=P, w=w, grad_w=gw, volume=np.full(200, 1e-3 / 200), mass=np.full(200, 1e-3),
+                         E=np.tile([1e5, 0, 0, 0], (200, 1)), nu=0.3, axes=np.eye(3), info={})
+        removed[gated] = ReducedSolver(m, 1 / 30, fixed=fixed).n_removed
+    assert removed[True] == 4 and removed[False] > 4

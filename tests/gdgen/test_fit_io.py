@@ -70,3 +70,19 @@ def test_reduced_model_contract(fitted):
     pred = res.predict(res.handles[0])
     for t in range(len(z)):
         np.testing.assert_allclose(rm.positions(z[t]), pred[t], rtol=0, atol=1e-12)
+
+
+def test_save_load_keeps_the_dirichlet_gate(tmp_path):
+    """A model fitted with the Dirichlet ramp gate saves its buffers and loads bit-for-bit."""
+    sc = _small_scene()
+    sc.fixed = sc.rest_points[:, 0] < -0.03
+    cfg = FitConfig.preset("quick", steps_stage1=10, steps_stage2=5, wprev_every=5, dirichlet_gate=True,
+                           dirichlet_ramp=1.5)
+    res = fit_gdgen(sc, cfg, seed=0, progress=False)
+    w, _ = res.eigenmodes(sc.rest_points)
+    assert np.all(w[sc.fixed, 1:] == 0)
+    save_model(tmp_path / "g.pt", res, sc)
+    back = load_model(tmp_path / "g.pt", sc)
+    probe = np.random.default_rng(2).uniform(-0.06, 0.06, (40, 3))
+    for pts in (sc.rest_points, probe):
+        assert all(np.array_equal(a, b) for a, b in zip(res.eigenmodes(pts), back.eigenmodes(pts)))

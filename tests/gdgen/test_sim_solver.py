@@ -117,6 +117,28 @@ def test_newton_decreases_energy_every_accepted_iteration():
     assert all(st.converged for st in s.stats)
 
 
+def test_hessian_reuse_solves_the_same_backward_euler_steps():
+    """Modified Newton (lagged elastic Hessian) minimises the same incremental potential: an
+    undamped rollout matches the fresh-Hessian one to the Newton tolerance. Each step stops
+    once the mass-weighted RMS update is < tol * L = 1e-5 L; over 12 steps and a ~2x safety
+    on the last (unmeasured) update the trajectories may differ by ~12 * 2 * 1e-5 L in RMS;
+    per point (max) allow 10x that. It must also assemble fewer Hessians."""
+    model = _bar(E=(3e4, 1e4, 1e4, 6e4))
+    X = model.rest_points
+    fixed = X[:, 0] < X[:, 0].min() + 1e-9
+    out = {}
+    for reuse in (False, True):
+        s = ReducedSolver(model, 1 / 30, fixed=fixed, config=SolverConfig(hessian_reuse=reuse))
+        Zs, _ = s.rollout(13, G)
+        out[reuse] = (s.frames_to_points(Zs), s.hessian_assemblies, s)
+        assert all(st.converged for st in s.stats)
+    (x0, n0, s0), (x1, n1, _) = out[False], out[True]
+    L = s0.scale_len
+    assert np.abs(x1 - x0).max() < 10 * 12 * 2 * 1e-5 * L
+    assert (X[:, 2] - x0[-1, :, 2]).max() > 100 * 12 * 2 * 1e-5 * L  # the bar did sag: the test has teeth
+    assert n1 < n0  # how many fewer depends on the motion: scripts/benchmark_sim.py measures it
+
+
 @pytest.mark.parametrize("E", [1e2, 1e5, 1e9])
 def test_no_nan_across_stiffness_range_at_dt_one_thirtieth(E):
     model = _bar(E=(E, 0.5 * E, 0.5 * E, 0.5 * E))
