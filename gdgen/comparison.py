@@ -262,9 +262,31 @@ def run_method(scene, scene_spec: str, method: str, out: Path, *, seed: int, arc
     return rec
 
 
+def parse_variant(text: str) -> tuple[str, str, dict]:
+    """``TAG=METHOD:JSON`` -> (tag, method, overrides), e.g.
+    ``gdgen+gate=gdgen:{"fit": {"dirichlet_gate": true}}``: an extra table row of METHOD with
+    those config overrides (the JSON is the method's config dict, as ``fit(scene, config)`` takes)."""
+    tag, sep, rest = text.partition("=")
+    cut = rest.find(":{")  # METHOD may itself be package.module:Factory
+    method, js = (rest[:cut], rest[cut + 1:]) if cut >= 0 else (rest, "")
+    if not sep or cut < 0 or not tag.strip() or not method.strip():
+        raise ValueError(f"--variant {text!r}: expected TAG=METHOD:JSON, e.g. 'gdgen+gate=gdgen:{{\"fit\": {{}}}}'")
+    try:
+        overrides = json.loads(js)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"--variant {tag}: the config after ':' is not JSON ({e.msg} at column {e.colno})") from None
+    if not isinstance(overrides, dict):
+        raise ValueError(f"--variant {tag}: the config must be a JSON object, got {type(overrides).__name__}")
+    if method.strip() not in method_names() and ":" not in method:
+        raise ValueError(f"--variant {tag}: unknown method {method.strip()!r}; choose from {', '.join(method_names())}")
+    return tag.strip(), method.strip(), overrides
+
+
 def run_comparison(scene_spec: str, methods: list[str], out_dir: str | os.PathLike, *, seed: int = 0,
-                   arch: str = "cpu", preset: str = "default", force: bool = False, progress: bool = True) -> dict:
-    """Run ``methods`` on one scene; write results.json, results.md, predictions/, snapshots.png."""
+                   arch: str = "cpu", preset: str = "default", force: bool = False, progress: bool = True,
+                   variants: list[tuple[str, str, dict]] | None = None) -> dict:
+    """Run ``methods`` on one scene; write results.json, results.md, predictions/, snapshots.png.
+    ``variants``: extra rows (tag, method, config overrides), see :func:`parse_variant`."""
     from tqdm import tqdm
 
     out = Path(out_dir)
@@ -281,18 +303,22 @@ def run_comparison(scene_spec: str, methods: list[str], out_dir: str | os.PathLi
     # trivial predictors: the floor of every table
     triv = trivial_predictions(scene)
     results["trivial"] = {k: score_predictions(scene, v) for k, v in triv.items()}
-    bar = tqdm(total=len(methods), desc=f"{scene.name}", unit="method", disable=not progress)
-    for method in methods:
-        bar.set_postfix_str(method)
-        results["methods"][method] = run_method(scene, scene_spec, method, out, seed=seed, arch=arch, preset=preset,
-                                                force=force)
+    runs = [(m, m, None) for m in methods] + [tuple(v) for v in (variants or [])]
+    bar = tqdm(total=len(runs), desc=f"{scene.name}", unit="method", disable=not progress)
+    for tag, method, overrides in runs:
+        bar.set_postfix_str(tag)
+        rec = run_method(scene, scene_spec, method, out, seed=seed, arch=arch, preset=preset,
+                         overrides=overrides, force=force, tag=tag)
+        if overrides:
+            rec["variant_of"] = method
+        results["methods"][tag] = rec
         _write_json_atomic(out / "results.json", results)  # after every method: nothing lost
         bar.update(1)
     bar.close()
     md = results_markdown(results)
     (out / "results.md").write_text(md)
     try:
-        render_snapshots(scene, out, methods)
+        render_snapshots(scene, out, [r[0] for r in runs])
         results["snapshots"] = str(out / "snapshots.png")
     except Exception as e:  # rendering is a report artefact: record why it is missing
         results["snapshots"] = f"not rendered: {type(e).__name__}: {e}"
@@ -440,6 +466,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="tiny budgets (smoke test; numbers are not the paper's)")
     p.add_argument("--force", action="store_true", help="recompute methods whose results are cached")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
+    p.add_argument("--variant", action="append", default=[], metavar="TAG=METHOD:JSON",
+                   help="an extra row: METHOD with config overrides, e.g. "
+                        "'gdgen+gate=gdgen:{\"fit\": {\"dirichlet_gate\": true}}' (repeatable)")
     return p
 
 
@@ -463,18 +492,20 @@ def main(argv=None) -> int:
         return 2
     preset = "quick" if args.quick else "default"
     try:
+        variants = [parse_variant(v) for v in args.variant]
         specs = scene_list(args.scene)
         all_results = []
         for spec in specs:
             name = Path(spec).stem if os.path.exists(spec) else spec
             # one scene: --out DIR as given; several: DIR/<scene>/ (default runs/<scene>/)
             out = args.out if (args.out and len(specs) == 1) else os.path.join(args.out or "runs", name)
-            r = run_comparison(spec, methods, out, seed=args.seed, arch=args.arch, preset=preset, force=args.force)
+            r = run_comparison(spec, methods, out, seed=args.seed, arch=args.arch, preset=preset, force=args.force,
+                               variants=variants)
             print(results_markdown(r))
             print(f"wrote {out}/results.json, results.md, predictions/, snapshots.png")
             all_results.append(r)
         if len(all_results) > 1:
-            tables = paper_tables(all_results, methods)
+            tables = paper_tables(all_results, methods + [v[0] for v in variants])
             base = Path(args.out or "runs")
             base.mkdir(parents=True, exist_ok=True)
             (base / "tables.md").write_text(tables)

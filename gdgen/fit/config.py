@@ -32,6 +32,10 @@ class FitConfig:
     input_gain: float = 5.0  # MLP input = gain * x~: >1 lets the field form sharp part boundaries sooner
     # --- material field f(x, w, g, W_prev; theta_E) -> E in R^4_+
     material_inputs: MaterialInputs = "full"  # appendix ablation switches
+    # "network": the paper's material attention field; "closed_form": per-point E that exactly
+    # minimises the same energy + 1/E terms for the fitted motion (gdgen.fit.train._closed_form_moduli)
+    material_mode: str = "network"
+    closed_form_power: float = 0.5  # E ~ psi^-p; 1/2 is the minimiser of the paper's terms
     knn: int = 20  # K of the least-squares gradient and of the local attention
     attn_dim: int = 32
     attn_layers: int = 2  # local-kNN + global attention blocks
@@ -118,6 +122,10 @@ class FitConfig:
             v = getattr(self, name, 1.0)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 bad(name, "a finite number > 0")
+        if self.material_mode not in ("network", "closed_form"):
+            bad("material_mode", "'network' or 'closed_form'")
+        if not (isinstance(self.closed_form_power, (int, float)) and 0 < self.closed_form_power <= 4):
+            bad("closed_form_power", "a number in (0, 4]")
         if not (isinstance(self.nu, (int, float)) and 0.0 <= self.nu < 0.5):
             bad("nu", "a Poisson ratio in [0, 0.5)")
 

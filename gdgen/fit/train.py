@@ -490,6 +490,10 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
             feat = refresh_features(E_all)
             E_tilde = _material_all(material, xn, feat, nbr, anchors).double()
             material_out = material
+        if cfg.material_mode == "closed_form":
+            E_tilde = _closed_form_moduli(cfg, field_net, xw, xn, scale, vol, axes, handles_of, n_fr, n_E)
+            material_out = None
+            skipped.append(f"no material network (closed-form E, power {cfg.closed_form_power:g})")
         E = (E_tilde * cfg.E_scale).numpy()
         # world handles, frame 0 = identity, per trajectory
         qn = (q_par / q_par.norm(dim=-1, keepdim=True)).double().numpy()
@@ -521,6 +525,44 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
         "skipped": skipped,
     }
     return result
+
+
+@torch.no_grad()
+def _closed_form_moduli(cfg: FitConfig, field_net, xw, xn, scale, vol, axes, handles_of, n_fr: int,
+                        n_E: int) -> torch.Tensor:
+    """Per-point moduli E~ (N,4) that minimise the paper's material terms for the fitted motion.
+
+    Per point i and term k the stage-2 loss has w_energy v_i E_ik psi_ik + w_inv_E / (N n_E E_ik)
+    (v_i = vol_i / sum vol, psi_ik the frame-mean energy density of term k at unit modulus
+    under the fitted handles: iso = mu + lambda terms per unit E_iso, aniso per unit E_k),
+    minimised at E_ik = sqrt(w_inv_E / (N n_E w_energy v_i psi_ik)) (power 1/2; the contrastive
+    term is left out). ``closed_form_power`` p != 1/2 uses (that)^(2p) rescaled to the same
+    median. psi is floored at 1e-4 of its maximum over points (a dynamic range of 1e2 at p = 1/2)
+    so unstrained points get a finite stiffness."""
+    N = len(xw)
+    fr = torch.arange(n_fr)
+    R, t = handles_of(fr)
+    w, gw = field_net.weights(xw, with_grad=True)
+    unit = torch.ones(4, dtype=xw.dtype)
+    psi = torch.zeros(N, 4, dtype=torch.float64)
+    for s0 in range(0, n_fr, 8):
+        _, F = deform_with_F(xn, w, gw * scale, R[s0:s0 + 8], t[s0:s0 + 8])
+        terms = energy_terms(F, unit, cfg.nu, axes, cfg.stable).double()  # (b,N,5)
+        iso = (terms[..., 0] + terms[..., 1]).clamp_min(0.0)
+        psi[:, 0] += iso.sum(0)
+        psi[:, 1:] += terms[..., 2:].clamp_min(0.0).sum(0)
+    psi = psi / n_fr
+    psi = torch.maximum(psi, 1e-4 * psi.max(0).values.clamp_min(1e-300))
+    v = (vol / vol.sum()).double()[:, None]
+    E = torch.sqrt(cfg.w_inv_E / (N * n_E * cfg.w_energy * v * psi))
+    p = float(cfg.closed_form_power)
+    if p != 0.5:
+        med = E.median(0).values
+        E = E ** (2 * p)
+        E = E * med / E.median(0).values
+    if n_E == 1:
+        E[:, 1:] = 0.0
+    return E
 
 
 def _material_all(material, xn, feat, nbr, anchors, chunk: int = 4096) -> torch.Tensor:

@@ -72,6 +72,24 @@ def test_bad_method_name_is_a_clear_error(tmp_path, scene_file):
     assert r.returncode == 2 and "unknown method" in r.stderr
 
 
+def test_variant_rows_run_a_method_with_config_overrides(scene_file, tmp_path):
+    """--variant TAG=METHOD:JSON adds a row: the same method with its config overridden
+    (g_scale 0 = a static prediction, so the variant must score exactly the static floor)."""
+    out = tmp_path / "var"
+    r = _run(["--scene", str(scene_file), "--methods", "toy_method:ScaledFall", "--out", str(out),
+              "--variant", 'still=toy_method:ScaledFall:{"g_scale": 0.0}'], tmp_path)
+    assert r.returncode == 0, r.stderr
+    res = json.loads((out / "results.json").read_text())
+    full, still = res["methods"]["toy_method:ScaledFall"], res["methods"]["still"]
+    assert full["segments"]["observed"]["chamfer"] < 1e-10
+    assert still["variant_of"] == "toy_method:ScaledFall" and still["config"]["g_scale"] == 0.0
+    assert still["segments"]["observed"]["chamfer"] == pytest.approx(res["trivial"]["static_rest"]["observed"]["chamfer"])
+    assert "| still |" in (out / "results.md").read_text()
+    bad = _run(["--scene", str(scene_file), "--methods", "toy_method:ScaledFall", "--out", str(out),
+                "--variant", "still=toy_method:ScaledFall:{not json"], tmp_path)
+    assert bad.returncode == 2 and "--variant still" in bad.stderr
+
+
 def test_hold_last_uses_last_observed_frame(scene_file):
     s = read_observation(scene_file)
     tp = trivial_predictions(s)

@@ -20,6 +20,19 @@ class FreeFall:
         return x
 
 
+class ScaledFall(FreeFall):
+    """FreeFall under gravity scaled by config["g_scale"] (a config-driven variant for the runner)."""
+
+    name = "scaledfall"
+
+    def fit(self, scene, config=None, seed=0):
+        return Fitted(self.name, payload=float((config or {}).get("g_scale", 1.0)), info={})
+
+    def rollout(self, fitted, scene, segment):
+        x = super().rollout(fitted, scene, segment)
+        return scene.rest_points[None] + fitted.payload * (x - scene.rest_points[None])
+
+
 class Crashes:
     name = "crashes"
 
