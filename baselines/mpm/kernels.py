@@ -19,7 +19,9 @@ Arrays (all float64, SI units):
 
 The substep is ``p2g`` -> ``grid_update`` -> ``g2p``; each kernel only reads arrays it does
 not write (Taichi's autodiff rule), so ``kernel.grad(...)`` of each is exact once the grid
-has been recomputed (difftaichi's recompute-in-backward scheme).
+has been recomputed (difftaichi's recompute-in-backward scheme). Forward substeps on the CPU
+use ``p2g_binned`` instead of ``clear_grid`` + ``p2g``: the same sums, scattered without
+atomics (particles binned, bins coloured); it is not differentiable and never used backward.
 
 Out-of-bounds safety: particle positions are clamped into the grid interior in ``g2p``
 (velocity component into the wall zeroed), and ``p2g``/``g2p`` additionally clamp the
@@ -88,9 +90,14 @@ def polar_rotation(F):
     R = F
     if ti.abs(F.determinant()) > 1e-12:
         for _ in ti.static(range(POLAR_ITERS)):
-            Ri = R.inverse()
-            g = ti.sqrt(ti.sqrt(Ri.norm_sqr() / R.norm_sqr()))
-            R = 0.5 * (g * R + Ri.transpose() / g)
+            # R^-T = cof(R) / det R (cofactor matrix), so |R^-1|_F = |cof|_F / |det R| and
+            # R_{k+1} = g/2 R_k + 1/(2 g det R_k) cof(R_k): one division instead of an inverse + 9
+            cof = ti.Matrix([[R[(i + 1) % 3, (j + 1) % 3] * R[(i + 2) % 3, (j + 2) % 3]
+                              - R[(i + 1) % 3, (j + 2) % 3] * R[(i + 2) % 3, (j + 1) % 3]
+                              for j in ti.static(range(3))] for i in ti.static(range(3))])
+            det = R[0, 0] * cof[0, 0] + R[0, 1] * cof[0, 1] + R[0, 2] * cof[0, 2]
+            g = ti.sqrt(ti.sqrt(cof.norm_sqr() / (det * det * R.norm_sqr())))
+            R = (0.5 * g) * R + (0.5 / (g * det)) * cof
     else:
         R = ti.Matrix.identity(ti.f64, 3)
     return R
@@ -117,6 +124,24 @@ def kirchhoff_stress(F, mu, lam, model: ti.template()):
     return tau
 
 
+@ti.func
+def particle_p2g(p, s_in, s_out, x: ti.template(), v: ti.template(), C: ti.template(), F: ti.template(),
+                 mass: ti.template(), vol: ti.template(), fext: ti.template(), mu, lam, origin, inv_dx, dt, n,
+                 model: ti.template()):
+    """Per-particle part of P2G: writes F[s_out, p] = (I + dt C) F[s_in, p]; returns the stencil
+    ``base``, ``fx`` = X/dx - base, APIC momentum ``mom`` = m v + dt f and ``affine`` =
+    -dt V 4/dx^2 tau + m C (the scatter is done by the caller)."""
+    Xp = (x[s_in, p] - origin) * inv_dx
+    base = stencil_base(Xp, n)
+    fx = Xp - ti.cast(base, ti.f64)
+    new_F = (ti.Matrix.identity(ti.f64, 3) + dt * C[s_in, p]) @ F[s_in, p]
+    F[s_out, p] = new_F
+    tau = kirchhoff_stress(new_F, mu, lam, model)
+    affine = (-dt * vol[p] * 4.0 * inv_dx * inv_dx) * tau + mass[p] * C[s_in, p]
+    mom = mass[p] * v[s_in, p] + dt * fext[p]
+    return base, fx, mom, affine
+
+
 @ti.kernel
 def p2g(
     s_in: ti.i32, s_out: ti.i32,
@@ -129,25 +154,86 @@ def p2g(
 
     grid momentum_i += w_ip (m_p v_p + dt f_p + (m_p C_p - dt V_p 4/dx^2 tau_p)(x_i - x_p)),
     grid mass_i += w_ip m_p (MLS-MPM, quadratic B-spline: D_p^-1 = 4/dx^2).
+
+    Atomic scatter: the differentiable form (``p2g.grad``) and the GPU forward path; the CPU
+    forward path is :func:`p2g_binned` (same sums, no atomics).
     """
     for p in range(x.shape[1]):
         n = ti.Vector([grid_m.shape[0], grid_m.shape[1], grid_m.shape[2]])
         dx = 1.0 / inv_dx
         mu, lam = lame(E[0], nu[0])
-        Xp = (x[s_in, p] - origin) * inv_dx
-        base = stencil_base(Xp, n)
-        fx = Xp - ti.cast(base, ti.f64)
+        base, fx, mom, affine = particle_p2g(p, s_in, s_out, x, v, C, F, mass, vol, fext, mu, lam, origin,
+                                             inv_dx, dt, n, model)
         w = bspline_weights(fx)
-        new_F = (ti.Matrix.identity(ti.f64, 3) + dt * C[s_in, p]) @ F[s_in, p]
-        F[s_out, p] = new_F
-        tau = kirchhoff_stress(new_F, mu, lam, model)
-        affine = (-dt * vol[p] * 4.0 * inv_dx * inv_dx) * tau + mass[p] * C[s_in, p]
-        mom = mass[p] * v[s_in, p] + dt * fext[p]
         for off in ti.static(ti.grouped(ti.ndrange(3, 3, 3))):
             dpos = (ti.cast(off, ti.f64) - fx) * dx
             weight = w[off[0]][0] * w[off[1]][1] * w[off[2]][2]
             grid_mv[base + off] += weight * (mom + affine @ dpos)
             grid_m[base + off] += weight * mass[p]
+
+
+#: edge (cells) of the particle bins of :func:`p2g_binned`; >= 3 so the stencils (bin + 2 nodes)
+#: of two same-colour bins (2 bins apart per axis) never share a node
+BIN = 4
+
+
+@ti.kernel
+def p2g_binned(
+    s_in: ti.i32, s_out: ti.i32,
+    x: PV, v: PV, C: PM, F: PM,
+    mass: CS, vol: CS, fext: CV, E: CS, nu: CS,
+    origin: vec3, inv_dx: ti.f64, dt: ti.f64, model: ti.template(),
+    grid_mv: GV, grid_m: GS,
+    pbin: CI, prank: CI, order: CI, bin_count: CI, bin_start: CI,
+):
+    """Grid clear + :func:`p2g` without atomics (forward only; not differentiable).
+
+    Particles are counting-sorted into bins of BIN^3 cells (by stencil base); the bins are
+    split into 8 colours by the parity of their bin index, and the bins of one colour are
+    scattered in parallel with plain read-add-write (their stencils are disjoint), one colour
+    after the other. Every particle adds exactly the terms of :func:`p2g`; only the order of the
+    floating-point sums differs (it is unspecified with atomics too).
+    pbin, prank, order: (N,) i32 scratch; bin_count (nbins,), bin_start (nbins + 1,) i32.
+    """
+    n = ti.Vector([grid_m.shape[0], grid_m.shape[1], grid_m.shape[2]])
+    nb = (n + BIN - 1) // BIN  # bins per axis
+    for I in ti.grouped(grid_m):
+        grid_mv[I] = ti.Vector.zero(ti.f64, 3)
+        grid_m[I] = 0.0
+    for b in range(nb[0] * nb[1] * nb[2]):
+        bin_count[b] = 0
+    for p in range(x.shape[1]):
+        bb = stencil_base((x[s_in, p] - origin) * inv_dx, n) // BIN
+        b = (bb[0] * nb[1] + bb[1]) * nb[2] + bb[2]
+        pbin[p] = b
+        prank[p] = ti.atomic_add(bin_count[b], 1)
+    ti.loop_config(serialize=True)
+    for b in range(nb[0] * nb[1] * nb[2]):
+        if b == 0:
+            bin_start[0] = 0
+        bin_start[b + 1] = bin_start[b] + bin_count[b]
+    for p in range(x.shape[1]):
+        order[bin_start[pbin[p]] + prank[p]] = p
+    for colour in ti.static(range(8)):
+        ti.loop_config(block_dim=1)
+        for b in range(nb[0] * nb[1] * nb[2]):
+            bz = b % nb[2]
+            by = (b // nb[2]) % nb[1]
+            bx = b // (nb[1] * nb[2])
+            if (bx % 2) * 4 + (by % 2) * 2 + (bz % 2) == colour:
+                dx = 1.0 / inv_dx
+                mu, lam = lame(E[0], nu[0])
+                for k in range(bin_start[b], bin_start[b + 1]):
+                    p = order[k]
+                    base, fx, mom, affine = particle_p2g(p, s_in, s_out, x, v, C, F, mass, vol, fext, mu, lam,
+                                                         origin, inv_dx, dt, n, model)
+                    w = bspline_weights(fx)
+                    for off in ti.static(ti.grouped(ti.ndrange(3, 3, 3))):
+                        dpos = (ti.cast(off, ti.f64) - fx) * dx
+                        weight = w[off[0]][0] * w[off[1]][1] * w[off[2]][2]
+                        I = base + off
+                        grid_mv[I] = grid_mv[I] + weight * (mom + affine @ dpos)
+                        grid_m[I] = grid_m[I] + weight * mass[p]
 
 
 @ti.kernel

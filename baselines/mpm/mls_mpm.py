@@ -17,7 +17,7 @@ import numpy as np
 from baselines.mpm import kernels as K
 from baselines.mpm.config import MPMConfig
 from gdgen.methods import Diverged
-from gdgen.ti_runtime import ensure_init
+from gdgen.ti_runtime import current_arch, ensure_init
 
 ti = ensure_init()
 
@@ -205,6 +205,15 @@ class MPMSolver:
         self._model_id = K.MODELS[model.model]
         self.last_slot = 0  # slot holding the latest state after run_frames
         self._origin = K.vec3(*model.origin)
+        # CPU forward P2G without atomics (K.p2g_binned): particle bins + scratch; GPUs keep the
+        # atomic K.p2g (fast there), as does every backward pass (p2g_binned is not differentiable)
+        self._binned = current_arch() == "cpu"
+        nbins = int(np.prod([-(-s // K.BIN) for s in model.shape]))
+        self._pbin = ti.ndarray(ti.i32, (N,))
+        self._prank = ti.ndarray(ti.i32, (N,))
+        self._order = ti.ndarray(ti.i32, (N,))
+        self._bin_count = ti.ndarray(ti.i32, (nbins,))
+        self._bin_start = ti.ndarray(ti.i32, (nbins + 1,))
         self.set_material(1e5, 0.3)
 
     # ------------------------------------------------------------- setup
@@ -265,8 +274,12 @@ class MPMSolver:
         """Advance slot ``s_in`` by one substep ``dt`` (s) into slot ``s_out``."""
         if control is not None:
             self.set_control(control)
-        self.clear_grid()
-        K.p2g(*self._p2g_args(s_in, s_out, dt))
+        if self._binned:  # grid clear + P2G in one launch, no atomics on the grid
+            K.p2g_binned(*self._p2g_args(s_in, s_out, dt), self._pbin, self._prank, self._order,
+                         self._bin_count, self._bin_start)
+        else:
+            self.clear_grid()
+            K.p2g(*self._p2g_args(s_in, s_out, dt))
         K.grid_update(*self._grid_args(dt))
         K.g2p(*self._g2p_args(s_in, s_out, dt))
 
