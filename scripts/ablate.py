@@ -35,12 +35,12 @@ def ablate_handles(scenes, seed, preset, out: Path) -> str:
             t0 = time.perf_counter()
             res = fit_gdgen(scene, {"preset": preset, "n_handles": J}, seed=seed, progress=False)
             rows[name][J] = {**res.kinematic_fit, "fit_time_s": time.perf_counter() - t0}
-            print(f"{name} J={J}: kinematic-fit Chamfer {res.kinematic_fit['chamfer']:.4f} "
+            print(f"{name} J={J}: kinematic-fit Chamfer {res.kinematic_fit['chamfer']:.3g} "
                   f"({rows[name][J]['fit_time_s']:.1f} s)", flush=True)
     md = ["Kinematic-fit Chamfer (free per-frame handles, / bbox diag) vs number of learned handles J", "",
           "| scene | " + " | ".join(f"J={J}" for J in HANDLES) + " |", "|---|" + "---|" * len(HANDLES)]
     for name, r in rows.items():
-        md.append(f"| {name} | " + " | ".join(f"{r[J]['chamfer']:.4f}" for J in HANDLES) + " |")
+        md.append(f"| {name} | " + " | ".join(f"{r[J]['chamfer']:.3g}" for J in HANDLES) + " |")
     (out / "handles.json").write_text(json.dumps(rows, indent=2))
     return "\n".join(md) + "\n"
 
