@@ -46,10 +46,12 @@ class PhysGaussianConfig:
     neighbours: int = 12  # k for the least-squares F / velocity-gradient estimate of the future start
 
     def __post_init__(self):
+        # the material is fixed, so the substep budget must cover its CFL count (duck/torus at
+        # E = 1e5 Pa need 71-73 per 1/30 s frame; the count adapts, so easy scenes pay nothing)
         if self.mpm is None:
-            self.mpm = MPMConfig()
+            self.mpm = MPMConfig(max_substeps=128)
         elif isinstance(self.mpm, dict):
-            self.mpm = replace(MPMConfig(), **self.mpm)
+            self.mpm = replace(MPMConfig(max_substeps=128), **self.mpm)
 
 
 @dataclass
@@ -80,7 +82,7 @@ class DiffMPMConfig:
 
 
 _QUICK = {
-    PhysGaussianConfig: {"mpm": {"n_grid": 24, "max_substeps": 32}},  # E is fixed: the CFL count must fit
+    PhysGaussianConfig: {"mpm": {"n_grid": 24, "max_substeps": 64}},  # E is fixed: the CFL count must fit
     DiffMPMConfig: {"iters": 3, "fit_frames": 8, "max_loss_points": 300, "mpm": {"n_grid": 20, "max_substeps": 12}},
 }
 
