@@ -290,14 +290,14 @@ class ReducedSolver:
         if order >= 1:
             g = dZ @ Mk + g_el - ctx["Fext"]
         if order >= 2:
-            H = np.kron(np.eye(3), Mk) + H_el
+            H = self._kron_blocks()[0] + H_el
         if self.fixed.any():
             Mf = self.cfg.c_fix / h**2 * self.M_fix
             e += 0.5 * float(np.sum((Z @ Mf) * Z))
             if order >= 1:
                 g = g + Z @ Mf
             if order >= 2:
-                H = H + np.kron(np.eye(3), Mf)
+                H = H + self._kron_blocks()[1]
         if ctx.get("Kd") is not None:
             D = (Z - ctx["Zn"]).ravel()
             Kd = ctx["Kd"]
@@ -314,6 +314,17 @@ class ReducedSolver:
             if order >= 2:
                 H = H + H_f
         return e, g, H
+
+    def _kron_blocks(self):
+        """(I3 x M/h^2, I3 x c_fix/h^2 M_fix, I3 x basis): constant per solver, built once
+        (np.kron of 108 x 108 blocks was ~10 % of a lagged-Hessian step)."""
+        key = (self.h, self.cfg.c_fix)
+        if getattr(self, "_kron_key", None) != key:
+            I3 = np.eye(3)
+            self._kron = (np.kron(I3, self.M / self.h**2), np.kron(I3, self.cfg.c_fix / self.h**2 * self.M_fix),
+                          np.kron(I3, self.basis))
+            self._kron_key = key
+        return self._kron
 
     def make_context(self, Zn, Vn, Fext):
         ctx = {"Zn": Zn, "Zpred": Zn + self.h * Vn, "Fext": Fext}
@@ -344,7 +355,7 @@ class ReducedSolver:
         cfg = self.cfg
         ctx = self.make_context(Zn, Vn, Fext)
         B = self.basis
-        Q = None if self.n_removed == 0 else np.kron(np.eye(3), B)   # (3K, 3r)
+        Q = None if self.n_removed == 0 else self._kron_blocks()[2]   # (3K, 3r)
         Z = self._project(ctx["Zpred"])
         reuse = bool(cfg.hessian_reuse)
         fresh = not reuse or self._H_lag is None  # H assembled at the current Z
