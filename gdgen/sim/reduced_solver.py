@@ -158,6 +158,7 @@ class ReducedSolver:
             self.M_fix = Hf.T @ Hf
         self.floor = floor
         self._H_lag = None  # lagged elastic Hessian (3K,3K) for hessian_reuse
+        self._kron_key = None  # (h, c_fix) of the cached _kron_blocks
         self.hessian_assemblies = 0
         self.stats: list[StepStats] = []
         self.energy_trace: list[list[float]] | None = None
@@ -319,7 +320,7 @@ class ReducedSolver:
         """(I3 x M/h^2, I3 x c_fix/h^2 M_fix, I3 x basis): constant per solver, built once
         (np.kron of 108 x 108 blocks was ~10 % of a lagged-Hessian step)."""
         key = (self.h, self.cfg.c_fix)
-        if getattr(self, "_kron_key", None) != key:
+        if self._kron_key != key:
             I3 = np.eye(3)
             self._kron = (np.kron(I3, self.M / self.h**2), np.kron(I3, self.cfg.c_fix / self.h**2 * self.M_fix),
                           np.kron(I3, self.basis))
@@ -354,14 +355,17 @@ class ReducedSolver:
     def _step(self, Zn, Vn, Fext, record_energy=False):
         cfg = self.cfg
         ctx = self.make_context(Zn, Vn, Fext)
-        B = self.basis
         Q = None if self.n_removed == 0 else self._kron_blocks()[2]   # (3K, 3r)
+
+        def reduced(v):  # gradient in the free (non-fixed) directions
+            return v.ravel() if Q is None else Q.T @ v.ravel()
+
         Z = self._project(ctx["Zpred"])
         reuse = bool(cfg.hessian_reuse)
         fresh = not reuse or self._H_lag is None  # H assembled at the current Z
         e, g, H = self.step_energy(Z, ctx, H_el=self._H_lag if reuse else None)
         e0 = e
-        gnorm = float(np.linalg.norm(g if Q is None else (g.ravel() @ Q)))
+        gnorm = float(np.linalg.norm(reduced(g)))
         tol = cfg.tol * self.scale_len
         mtot = float(self.mass.sum())
         trace = [e] if record_energy else None
@@ -369,7 +373,7 @@ class ReducedSolver:
         halvings = 0
         it = 0
         for it in range(1, cfg.max_iter + 1):
-            gr = g.ravel() if Q is None else Q.T @ g.ravel()
+            gr = reduced(g)
             Hr = H if Q is None else Q.T @ H @ Q
             try:
                 d = -np.linalg.solve(Hr + 1e-12 * np.trace(Hr) / len(Hr) * np.eye(len(Hr)), gr)
@@ -411,7 +415,7 @@ class ReducedSolver:
             e, g, H = trial if trial is not None else self.step_energy(Z, ctx, H_el=self._H_lag if reuse else None)
             fresh = not reuse
             if reuse:
-                gn = float(np.linalg.norm(g if Q is None else (g.ravel() @ Q)))
+                gn = float(np.linalg.norm(reduced(g)))
                 if gn > cfg.refresh_ratio * gnorm:  # slow progress: reassemble the Hessian here
                     e, g, H = self.step_energy(Z, ctx)
                     fresh = True

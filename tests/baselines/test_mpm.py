@@ -33,6 +33,16 @@ def random_state(rng, N, lo, hi, stretch=0.1):
     return x, v, C, F
 
 
+def loaded_solver(m, E, nu, fext, state):
+    """MPMSolver on model m with material (E Pa, nu), per-particle forces fext (N,3) N, no
+    gravity, and slot 0 set to state = (x, v, C, F)."""
+    s = MPMSolver(m)
+    s.set_material(E, nu)
+    s.set_control(MPMControl(np.zeros(3), fext))
+    s.set_state(0, *state)
+    return s
+
+
 # ---------------------------------------------------------------- slow NumPy reference
 def polar_R(F):
     U, _, Vt = np.linalg.svd(F)
@@ -78,10 +88,7 @@ def test_p2g_matches_numpy_reference(model_name):
     m = manual_model(np.zeros((N, 3)), shape=(8, 8, 8), dx=dx, model=model_name)
     x, v, C, F = random_state(rng, N, 1.0 * dx, 6.0 * dx)
     fext = rng.normal(size=(N, 3))
-    s = MPMSolver(m)
-    s.set_material(3e4, 0.35)
-    s.set_control(MPMControl(np.zeros(3), fext))
-    s.set_state(0, x, v, C, F)
+    s = loaded_solver(m, 3e4, 0.35, fext, (x, v, C, F))
     dt = 1e-3
     s.clear_grid()
     K.p2g(*s._p2g_args(0, 1, dt))
@@ -90,6 +97,29 @@ def test_p2g_matches_numpy_reference(model_name):
     np.testing.assert_allclose(s.grid_m.to_numpy(), gm, rtol=1e-12, atol=1e-14 * gm.max())
     np.testing.assert_allclose(s.grid_mv.to_numpy(), gmv, rtol=1e-9, atol=1e-11 * np.abs(gmv).max())
     np.testing.assert_allclose(s.get_state(1)["F"], Fn, rtol=1e-13, atol=1e-14)
+
+
+@pytest.mark.parametrize("model_name", ["fixed_corotated", "neo_hookean"])
+def test_binned_p2g_matches_atomic_p2g(model_name):
+    """The CPU forward path K.p2g_binned (grid clear + colour-scheduled scatter, no atomics)
+    adds exactly the terms of the atomic K.p2g: equal up to float64 summation order. Particles
+    fill several 4^3 bins and share nodes across bin borders, so a colouring error would show."""
+    rng = np.random.default_rng(4)
+    N, dx = 300, 0.05
+    m = manual_model(np.zeros((N, 3)), shape=(16, 16, 16), dx=dx, model=model_name)
+    state = random_state(rng, N, 3 * dx, 13 * dx)
+    fext = rng.normal(size=(N, 3))
+    s = loaded_solver(m, 3e4, 0.35, fext, state)
+    dt = 1e-3
+    s.clear_grid()
+    K.p2g(*s._p2g_args(0, 1, dt))
+    gm, gmv, F1 = s.grid_m.to_numpy(), s.grid_mv.to_numpy(), s.get_state(1)["F"]
+    s.grid_m.fill(np.nan)  # poisoned: the binned kernel must clear and write every node itself
+    s.grid_mv.fill(np.nan)
+    K.p2g_binned(*s._p2g_args(0, 1, dt), s._pbin, s._prank, s._order, s._bin_count, s._bin_start)
+    np.testing.assert_allclose(s.grid_m.to_numpy(), gm, rtol=1e-12, atol=1e-14 * gm.max())
+    np.testing.assert_allclose(s.grid_mv.to_numpy(), gmv, rtol=1e-9, atol=1e-11 * np.abs(gmv).max())
+    np.testing.assert_array_equal(s.get_state(1)["F"], F1)
 
 
 def test_polar_rotation_matches_svd():
@@ -120,10 +150,7 @@ def test_transfers_conserve_mass_and_momentum():
     m = manual_model(np.zeros((N, 3)), shape=(16, 16, 16), dx=dx)
     x, v, C, F = random_state(rng, N, 5 * dx, 11 * dx)
     f = rng.normal(size=(N, 3))
-    s = MPMSolver(m)
-    s.set_material(1e4, 0.3)
-    s.set_control(MPMControl(np.zeros(3), f))
-    s.set_state(0, x, v, C, F)
+    s = loaded_solver(m, 1e4, 0.3, f, (x, v, C, F))
     dt = 1e-4
     s.step(0, 1, None, dt)
     gm, gp = s.grid_totals()
