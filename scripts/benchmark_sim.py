@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 
-def run(J: int, n_cub: int, steps: int, project: int, n_points: int, reuse: bool = True) -> dict:
+def run(J: int, n_cub: int, steps: int, project: int, n_points: int, reuse: bool = True, **solver_kw) -> dict:
     from gdgen.sim.reduced_solver import ReducedSolver, SolverConfig
     from gdgen.sim.synthetic import lattice_box, smooth_model
 
@@ -31,7 +31,7 @@ def run(J: int, n_cub: int, steps: int, project: int, n_points: int, reuse: bool
         raise ValueError("J >= 1")
     fixed = X[:, 0] < X[:, 0].min() + 1e-9
     s = ReducedSolver(model, 1 / 30, fixed=fixed, config=SolverConfig(n_cubature=n_cub, project=project, damping=0.01,
-                                                                       hessian_reuse=reuse))
+                                                                       hessian_reuse=reuse, **solver_kw))
     Fext = s.external_load([0.0, 0.0, -9.81])
     Z = np.zeros((3, s.K))
     V = np.zeros_like(Z)
@@ -61,17 +61,26 @@ def main(argv=None) -> int:
     p.add_argument("--points", type=int, default=4000, help="sample points of the bar")
     p.add_argument("--no-reuse", action="store_true",
                    help="assemble the elastic Hessian every Newton iteration (SolverConfig.hessian_reuse=False)")
+    p.add_argument("--refresh-ratio", type=float, default=None,
+                   help="SolverConfig.refresh_ratio: reassemble the lagged Hessian when an iteration cuts the "
+                        "gradient norm by less than this factor")
+    p.add_argument("--no-predictor", action="store_true", help="SolverConfig.predictor=False: start Newton at Z + h V")
     args = p.parse_args(argv)
+    kw = {}
+    if args.refresh_ratio is not None:
+        kw["refresh_ratio"] = args.refresh_ratio
+    if args.no_predictor:
+        kw["predictor"] = False
     from gdgen.ti_runtime import ensure_init
 
     ensure_init()
     print(f"# reduced solver benchmark, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}, project={args.project}, "
-          f"hessian_reuse={not args.no_reuse}")
+          f"hessian_reuse={not args.no_reuse}, {kw or 'default refresh/predictor'}")
     print(f"{'J':>3} {'cub':>5} {'K':>4} {'steps/s':>9} {'newton/step':>11} {'ms/iter':>8} {'H/step':>6} {'conv':>5}")
     for J in args.J:
         for c in args.cubature:
             steps = args.steps if (J + 1) * c <= 9 * 1000 else max(3, args.steps // 4)
-            r = run(J, c, steps, args.project, max(args.points, c), not args.no_reuse)
+            r = run(J, c, steps, args.project, max(args.points, c), not args.no_reuse, **kw)
             print(f"{r['J']:>3} {r['cubature']:>5} {r['K']:>4} {r['steps_per_s']:>9.1f} {r['newton_per_step']:>11.2f} "
                   f"{r['ms_per_newton_iter']:>8.2f} {r['hessians_per_step']:>6.2f} {r['converged']:>5.2f}", flush=True)
     return 0

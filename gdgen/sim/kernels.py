@@ -65,6 +65,27 @@ def _cof(F):
     ], ti.f64)
 
 
+@ti.func
+def _energy_stress(Fm, m, l, al0, al1, al2, axes: ti.template(), stable):
+    """(W(F) J/m^3, P = dW/dF Pa, cof(F), psi'(J) Pa) of one point (see module docstring)."""
+    J = Fm.determinant()
+    g = _cof(Fm)
+    trC = 0.0
+    for a, b in ti.static(ti.ndrange(3, 3)):
+        trC += Fm[a, b] * Fm[a, b]
+    e = 0.5 * m * (trC - 3.0) + 0.5 * l * (J - 1.0) ** 2 - stable * m * (J - 1.0)
+    dpsi = l * (J - 1.0) - stable * m
+    Pm = m * Fm + dpsi * g
+    al = ti.Vector([al0, al1, al2], ti.f64)
+    for k in ti.static(range(3)):
+        ak = ti.Vector([axes[k, 0], axes[k, 1], axes[k, 2]], ti.f64)
+        Fa = Fm @ ak
+        I4 = Fa.dot(Fa)
+        e += 0.5 * al[k] * (I4 - 1.0) ** 2
+        Pm += 2.0 * al[k] * (I4 - 1.0) * Fa.outer_product(ak)
+    return e, Pm, g, dpsi
+
+
 @ti.kernel
 def point_eval(F: _nd3, mu: _nd1, lam: _nd1, alpha: _nd2, axes: _nd2, stable: ti.f64, mode: ti.i32,
                psi: _nd1, P: _nd3, H: _nd3):
@@ -75,22 +96,9 @@ def point_eval(F: _nd3, mu: _nd1, lam: _nd1, alpha: _nd2, axes: _nd2, stable: ti
         Fm = ti.Matrix.zero(ti.f64, 3, 3)
         for a, b in ti.static(ti.ndrange(3, 3)):
             Fm[a, b] = F[n, a, b]
-        J = Fm.determinant()
-        g = _cof(Fm)
-        trC = 0.0
-        for a, b in ti.static(ti.ndrange(3, 3)):
-            trC += Fm[a, b] * Fm[a, b]
         m = mu[n]
         l = lam[n]
-        e = 0.5 * m * (trC - 3.0) + 0.5 * l * (J - 1.0) ** 2 - stable * m * (J - 1.0)
-        dpsi = l * (J - 1.0) - stable * m
-        Pm = m * Fm + dpsi * g
-        for k in ti.static(range(3)):
-            ak = ti.Vector([axes[k, 0], axes[k, 1], axes[k, 2]], ti.f64)
-            Fa = Fm @ ak
-            I4 = Fa.dot(Fa)
-            e += 0.5 * alpha[n, k] * (I4 - 1.0) ** 2
-            Pm += 2.0 * alpha[n, k] * (I4 - 1.0) * Fa.outer_product(ak)
+        e, Pm, g, dpsi = _energy_stress(Fm, m, l, alpha[n, 0], alpha[n, 1], alpha[n, 2], axes, stable)
         psi[n] = e
         for a, b in ti.static(ti.ndrange(3, 3)):
             P[n, a, b] = Pm[a, b]
@@ -186,17 +194,40 @@ def energy_density_numpy(F, mu, lam, alpha, axes=None, stable=True):
     return W + 0.5 * np.sum(alpha * (I4 - 1) ** 2, axis=1)
 
 
-_nd5 = ti.types.ndarray(dtype=ti.f64, ndim=5)
+@ti.kernel
+def stress_eval(F: _nd3, mat: _nd2, axes: _nd2, stable: ti.f64, Pv: _nd3, out: _nd1):
+    """Per-cubature-point energy and stress in the GEMM layout of the reduced solver:
+    F (3,C,3) with F[a,c,b] = F_c[a,b]; mat (C,6) rows (vol m^3, mu, lam, alpha_1..3 Pa);
+    axes (3,3) rows a_k; stable 0/1. Writes out[0] = sum_c vol_c W(F_c) (J) and
+    Pv[a,c,b] = vol_c P_c[a,b] (N m), so that the reduced gradient is one GEMM
+    Pv.reshape(3, 3C) @ G.reshape(3C, K)."""
+    out[0] = 0.0
+    for n in range(F.shape[1]):
+        Fm = ti.Matrix.zero(ti.f64, 3, 3)
+        for a, b in ti.static(ti.ndrange(3, 3)):
+            Fm[a, b] = F[a, n, b]
+        e, Pm, _g, _d = _energy_stress(Fm, mat[n, 1], mat[n, 2], mat[n, 3], mat[n, 4], mat[n, 5], axes, stable)
+        v = mat[n, 0]
+        out[0] += v * e
+        for a, b in ti.static(ti.ndrange(3, 3)):
+            Pv[a, n, b] = v * Pm[a, b]
+
+
+_nd4 = ti.types.ndarray(dtype=ti.f64, ndim=4)
+
+# the 6 blocks (a <= c) of the symmetric reduced Hessian
+HESSIAN_BLOCKS = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
 
 
 @ti.kernel
-def hessian_left(H: _nd3, Gv: _nd3, Y: _nd5):
-    """First half of the reduced Hessian assembly, written in GEMM-ready layout:
-    Y[a,p,c,n,d] = sum_b Gv[n,p,b] H[n,3a+b,3c+d]; H (N,9,9), Gv (N,K,3) (volume-weighted
-    dF/dZ), Y (3,K,3,N,3). The reduced Hessian is then Y.reshape(9K, 3N) @ G.reshape(3N, K)."""
-    for n, p in ti.ndrange(H.shape[0], Gv.shape[1]):
-        for a in ti.static(range(3)):
-            for c in ti.static(range(3)):
-                for d in ti.static(range(3)):
-                    Y[a, p, c, n, d] = (Gv[n, p, 0] * H[n, 3 * a, 3 * c + d] + Gv[n, p, 1] * H[n, 3 * a + 1, 3 * c + d]
-                                        + Gv[n, p, 2] * H[n, 3 * a + 2, 3 * c + d])
+def hessian_left_upper(H: _nd3, Gv: _nd3, Y: _nd4):
+    """First half of the reduced Hessian assembly for the blocks a <= c (``HESSIAN_BLOCKS``),
+    in GEMM-ready layout: Y[t,p,n,d] = sum_b Gv[n,p,b] H[n,3a+b,3c+d] with (a,c) = block t;
+    H (N,9,9), Gv (N,K,3) (volume-weighted dF/dZ), Y (6,K,N,3). Block (a,c) of the reduced
+    Hessian is then Y[t].reshape(K, 3N) @ G.reshape(3N, K); the others follow by symmetry."""
+    for p, n in ti.ndrange(Gv.shape[1], H.shape[0]):
+        for t in ti.static(range(6)):
+            a, c = ti.static(HESSIAN_BLOCKS[t])
+            for d in ti.static(range(3)):
+                Y[t, p, n, d] = (Gv[n, p, 0] * H[n, 3 * a, 3 * c + d] + Gv[n, p, 1] * H[n, 3 * a + 1, 3 * c + d]
+                                 + Gv[n, p, 2] * H[n, 3 * a + 2, 3 * c + d])

@@ -26,15 +26,23 @@ point (stiffness relative to mass, so the static penetration is g h^2 / c_floor)
 Huber-smoothed Coulomb friction mu lambda_n f(|u_T|) using the normal force lambda_n from
 the start of the step (lagged, as in IPC).
 
-Newton: PSD Hessian (see :mod:`gdgen.sim.kernels`), dense solve in numpy, Armijo
-backtracking; stops when the mass-weighted RMS update is below ``tol`` (m) or the cap
-``max_iter`` is reached; per-step iterations/convergence are recorded in ``stats``. NaN or
-unbounded states raise :class:`gdgen.methods.Diverged`. With ``hessian_reuse`` (default) the
-elastic Hessian is lagged (modified Newton): kept across iterations and steps while each
-iteration cuts the gradient norm by ``refresh_ratio`` or more, reassembled when one does not
-(and then used for the damping term K_n too); the kinetic, fixed and floor terms are exact
-every iteration. Every accepted iterate still decreases the energy (Armijo); only the
-direction uses the lagged matrix.
+Newton: PSD Hessian (see :mod:`gdgen.sim.kernels`), Cholesky solve (scipy), Armijo
+backtracking; a step stops when the Newton update computed at the current iterate has a
+mass-weighted RMS below ``tol`` (x bbox diagonal, m), or at the cap ``max_iter``; that iterate is
+returned (every returned iterate has had its energy checked). Per-step iterations/convergence are
+recorded in ``stats``. NaN or unbounded states raise :class:`gdgen.methods.Diverged`. With
+``hessian_reuse`` (default) the elastic Hessian is lagged (modified Newton): kept across
+iterations and steps while each iteration cuts the gradient norm by ``refresh_ratio`` or more,
+reassembled when one does not (and then used for the damping term K_n too); the kinetic, fixed
+and floor terms are exact every iteration. Without a floor the Newton matrix is then constant
+between refreshes and its Cholesky factor is reused. Every accepted iterate still decreases the
+energy (Armijo); only the direction uses the lagged matrix. Newton starts from a
+constant-acceleration prediction Z_n + h V_n + h (V_n - V_{n-1}) when a step continues the
+previous one (``predictor``); the minimiser does not depend on the start.
+
+Cost per Newton iteration (J = 8, 1000 cubature points): F of all points in one GEMM, energy and
+stress in one Taichi launch, the gradient in one GEMM (~0.3 ms, mostly the Taichi launch); one
+Hessian assembly ~5 ms (per-point 9x9 Hessians + PSD projection, then six K x K blocks by GEMM).
 """
 from __future__ import annotations
 
@@ -46,7 +54,7 @@ from threadpoolctl import threadpool_limits
 
 from gdgen.methods import Diverged
 from gdgen.reduced_model import ReducedModel
-from gdgen.sim.kernels import eval_points, hessian_left, lame
+from gdgen.sim.kernels import HESSIAN_BLOCKS, eval_points, hessian_left_upper, lame, stress_eval
 
 
 @dataclass
@@ -71,6 +79,8 @@ class SolverConfig:
     # per iteration; reassemble it otherwise. False: a fresh Hessian every iteration.
     hessian_reuse: bool = True
     refresh_ratio: float = 0.5
+    # Newton start from a constant-acceleration extrapolation of the previous step (else Z_n + h V_n)
+    predictor: bool = True
     seed: int = 0
 
 
@@ -126,6 +136,7 @@ class ReducedSolver:
         self.hbasis = point_basis(X, model.w)                    # (N,K)
         self.mass = np.asarray(model.mass, np.float64)
         self.M = (self.hbasis * self.mass[:, None]).T @ self.hbasis  # (K,K)
+        self._h_max = float(np.linalg.norm(self.hbasis, axis=1).max())
         self.scale_len = float(np.linalg.norm(X.max(0) - X.min(0))) or 1.0
         # cubature subset, volumes rescaled so the total volume is kept
         rng = np.random.default_rng(cfg.seed)
@@ -136,8 +147,11 @@ class ReducedSolver:
         self.cvol = vol[idx] * (vol.sum() / vol[idx].sum())
         self.G = gradient_basis(X[idx], model.w[idx], model.grad_w[idx])  # (C,K,3)
         self.Gv = self.G * self.cvol[:, None, None]
-        self._Y = None
+        self._Y = None  # scratch of the Hessian assembly
         self.Gt = np.ascontiguousarray(self.G.transpose(0, 2, 1).reshape(-1, self.K))  # [(n,d), q]
+        self.G2 = np.ascontiguousarray(self.Gt.T)          # [q, (n,d)]: F = I + Z G2 in one GEMM
+        self._F3 = np.empty((3, len(idx), 3))              # scratch: F[a,n,b], vol P[a,n,b]
+        self._Pv = np.empty((3, len(idx), 3))
         E = np.asarray(model.E, np.float64)
         if E.ndim == 1:
             E = np.stack([E, np.zeros_like(E), np.zeros_like(E), np.zeros_like(E)], 1)
@@ -158,6 +172,9 @@ class ReducedSolver:
             self.M_fix = Hf.T @ Hf
         self.floor = floor
         self._H_lag = None  # lagged elastic Hessian (3K,3K) for hessian_reuse
+        self._H_version = 0  # bumped at every assembly: key of the cached Newton factor
+        self._factor_key = None
+        self._last = None  # (Z, V, V_in) of the last step, for the predictor
         self._kron_key = None  # (h, c_fix) of the cached _kron_blocks
         self.hessian_assemblies = 0
         self.stats: list[StepStats] = []
@@ -167,12 +184,15 @@ class ReducedSolver:
     def set_stiffness_scale(self, s: float):
         self.stiffness_scale = float(s)
         self._H_lag = None
+        self._factor_key = None
         E = self.E * self.stiffness_scale
         self.mu, self.lam, self.alpha = lame(E[:, 0], E[:, 1:4], self.model.nu)
         if self.cfg.stable:
             # stable Neo-Hookean linearises to Lame (lam - mu, mu): shift so that small strains
             # follow linear elasticity with the given (E, nu) (Smith et al. 2018, sec. 3.4)
             self.lam = self.lam + self.mu
+        # (C,6) rows (vol, mu, lam, alpha_1..3) for the fused energy/gradient kernel
+        self._mat = np.ascontiguousarray(np.column_stack([self.cvol, self.mu, self.lam, self.alpha]))
 
     # ------------------------------------------------------------------ energy pieces
     def positions(self, Z: np.ndarray) -> np.ndarray:
@@ -184,30 +204,54 @@ class ReducedSolver:
         return np.eye(3)[None] + np.matmul(Z, self.G)
 
     def elastic(self, Z: np.ndarray, order: int = 2, project: int | None = None):
-        """Elastic energy s sum_c vol_c W(F_c) (J), gradient (3,K) and Hessian (3K,3K)."""
+        """Elastic energy s sum_c vol_c W(F_c) (J), gradient (3,K) and Hessian (3K,3K).
+
+        order 0/1: F of all cubature points in one GEMM, energy and stress in one Taichi launch
+        (:func:`stress_eval`), the gradient in one GEMM; order 2 adds the per-point 9x9
+        Hessians and the reduced assembly (two Taichi kernels + one GEMM)."""
         project = self.cfg.project if project is None else project
+        if order < 2:
+            n = self.G.shape[0]
+            F3 = self._F3                                   # [a, n, b] = F_n[a, b]
+            np.matmul(np.ascontiguousarray(Z, np.float64), self.G2, out=F3.reshape(3, 3 * n))
+            for a in range(3):
+                F3[a, :, a] += 1.0
+            out = np.empty(1)
+            stress_eval(F3, self._mat, self.axes, float(bool(self.cfg.stable)), self._Pv, out)
+            g = self._Pv.reshape(3, 3 * n) @ self.Gt if order == 1 else None
+            return float(out[0]), g, None
         F = self.deformation_gradients(Z)
-        mode = 0 if order < 2 else (1 if project in (0, 3) else 2)
+        mode = 1 if project in (0, 3) else 2
         psi, P, H = eval_points(F, self.mu, self.lam, self.alpha, self.axes, self.cfg.stable, mode)
         e = float(self.cvol @ psi)
-        if order == 0:
-            return e, None, None
         Pv = (P * self.cvol[:, None, None]).transpose(1, 0, 2).reshape(3, -1)   # [a,(n,b)]
         g = Pv @ self.Gt
-        if order < 2:
-            return e, g, None
+        return e, g, self._assemble_reduced(H, project)
+
+    def _assemble_reduced(self, H, project):
+        """sum_n vol_n dF_n/dZ^T H_n dF_n/dZ (3K,3K) for the per-point 9x9 Hessians H (C,9,9)."""
+        G, Gv, Gt = self.G, self.Gv, self.Gt
+        if self._Y is None:
+            self._Y = np.empty((6, self.K, G.shape[0], 3))
+        Y = self._Y
         if project == 3:  # exact per-point eigenvalue clamp of the 9x9 Hessian
             lam_, V = np.linalg.eigh(H)
             H = (V * np.maximum(lam_, 0.0)[:, None, :]) @ np.transpose(V, (0, 2, 1))
         # Hs[(a,p),(c,q)] = sum_n vol_n sum_{b,d} G[n,p,b] H[n,(a,b),(c,d)] G[n,q,d]: the Taichi
-        # kernel forms Y[(a,p,c),(n,d)] = sum_b Gv[n,p,b] H[n,a,b,c,d], then one GEMM with G
-        n, K = self.G.shape[0], self.K
-        if self._Y is None:
-            self._Y = np.empty((3, K, 3, n, 3))
-        hessian_left(np.ascontiguousarray(H), self.Gv, self._Y)
-        Hs = (self._Y.reshape(9 * K, 3 * n) @ self.Gt).reshape(3 * K, 3 * K)   # [(a,p),(c,q)]
+        # kernel forms Y[t,p,(n,d)] = sum_b Gv[n,p,b] H[n,a,b,c,d] for the 6 blocks a <= c, then
+        # one GEMM with G; the 3 blocks c < a are transposes (H_n is symmetric)
+        n, K = G.shape[0], self.K
+        hessian_left_upper(np.ascontiguousarray(H), Gv, Y)
+        B = (Y.reshape(6 * K, 3 * n) @ Gt).reshape(6, K, K)
+        Hs = np.empty((3, K, 3, K))
+        for t, (a, c) in enumerate(HESSIAN_BLOCKS):
+            if a == c:
+                Hs[a, :, a, :] = 0.5 * (B[t] + B[t].T)
+            else:
+                Hs[a, :, c, :] = B[t]
+                Hs[c, :, a, :] = B[t].T
         self.hessian_assemblies += 1
-        return e, g, 0.5 * (Hs + Hs.T)
+        return Hs.reshape(3 * K, 3 * K)
 
     def _floor_terms(self, Z, x_start, lam_n, order):
         """Floor penalty + lagged friction: energy, grad (3,K), Hessian (3K,3K) or zeros."""
@@ -286,6 +330,7 @@ class ReducedSolver:
             e_el, g_el, H_el = self.elastic(Z, order)
             if order >= 2:
                 self._H_lag = H_el
+                self._H_version += 1
         e = e_k + e_el - float(np.sum(ctx["Fext"] * Z))
         g = H = None
         if order >= 1:
@@ -331,17 +376,53 @@ class ReducedSolver:
         ctx = {"Zn": Zn, "Zpred": Zn + self.h * Vn, "Fext": Fext}
         gamma = self.cfg.damping
         ctx["Kd"] = None
+        ctx["kd_version"] = None
         if gamma > 0:
-            if self.cfg.hessian_reuse and self._H_lag is not None:
-                Hn = self._H_lag  # lagged: the Hessian of the last refresh
-            else:
-                _, _, Hn = self.elastic(Zn, 2)
-                self._H_lag = Hn
-            ctx["Kd"] = (gamma / self.h) * Hn
+            if not (self.cfg.hessian_reuse and self._H_lag is not None):
+                self._assemble_hessian(Zn)
+            # lagged: the elastic Hessian of the last refresh (at Z_n without reuse)
+            ctx["Kd"] = (gamma / self.h) * self._H_lag
+            ctx["kd_version"] = self._H_version
         if self.floor is not None:
             ctx["x_start"] = self.positions(Zn)
             ctx["lam_n"] = self.normal_force(Zn)
         return ctx
+
+    def _assemble_hessian(self, Z):
+        """Assemble the PSD elastic Hessian at Z as the (lagged) Newton matrix."""
+        self._H_lag = self.elastic(Z, 2)[2]
+        self._H_version += 1
+
+    def _newton_matrix(self, ctx):
+        """M/h^2 + H_lag + fixed penalty + damping (3K,3K): everything but the floor."""
+        A = self._kron_blocks()[0] + self._H_lag
+        if self.fixed.any():
+            A = A + self._kron_blocks()[1]
+        if ctx["Kd"] is not None:
+            A = A + ctx["Kd"]
+        return A
+
+    def _solve(self, gr, ctx, Z):
+        """Newton direction -A^-1 gr in the free directions. Without a floor A is constant while
+        the lagged Hessian and the damping matrix are, so its Cholesky factor is cached."""
+        from scipy.linalg import LinAlgError, cho_factor, cho_solve
+
+        Q = None if self.n_removed == 0 else self._kron_blocks()[2]
+        key = (self._H_version, ctx["kd_version"], self.h)
+        if self.floor is None and self._factor_key == key:
+            return -cho_solve(self._factor, gr, check_finite=False)
+        A = self._newton_matrix(ctx)
+        if self.floor is not None:
+            A = A + self._floor_terms(Z, ctx["x_start"], ctx["lam_n"], 2)[2]
+        Ar = A if Q is None else Q.T @ A @ Q
+        Ar = Ar + 1e-12 * np.trace(Ar) / len(Ar) * np.eye(len(Ar))
+        try:
+            fac = cho_factor(Ar, lower=True, check_finite=True)
+        except (LinAlgError, ValueError) as exc:
+            raise Diverged(f"singular or non-finite Newton system: {exc}") from exc
+        if self.floor is None:
+            self._factor, self._factor_key = fac, key
+        return -cho_solve(fac, gr, check_finite=False)
 
     def _project(self, Z):
         return (Z @ self.basis) @ self.basis.T
@@ -360,10 +441,12 @@ class ReducedSolver:
         def reduced(v):  # gradient in the free (non-fixed) directions
             return v.ravel() if Q is None else Q.T @ v.ravel()
 
-        Z = self._project(ctx["Zpred"])
+        Z = self._project(self._initial_guess(Zn, Vn, ctx["Zpred"]))
         reuse = bool(cfg.hessian_reuse)
-        fresh = not reuse or self._H_lag is None  # H assembled at the current Z
-        e, g, H = self.step_energy(Z, ctx, H_el=self._H_lag if reuse else None)
+        fresh = not reuse or self._H_lag is None  # Newton matrix assembled at the current Z
+        if fresh:
+            self._assemble_hessian(Z)
+        e, g, _ = self.step_energy(Z, ctx, order=1)
         e0 = e
         gnorm = float(np.linalg.norm(reduced(g)))
         tol = cfg.tol * self.scale_len
@@ -374,11 +457,7 @@ class ReducedSolver:
         it = 0
         for it in range(1, cfg.max_iter + 1):
             gr = reduced(g)
-            Hr = H if Q is None else Q.T @ H @ Q
-            try:
-                d = -np.linalg.solve(Hr + 1e-12 * np.trace(Hr) / len(Hr) * np.eye(len(Hr)), gr)
-            except np.linalg.LinAlgError as exc:
-                raise Diverged(f"singular Newton system: {exc}") from exc
+            d = self._solve(gr, ctx, Z)
             dZ = (d if Q is None else Q @ d).reshape(3, -1)
             slope = float(gr @ d)
             if not np.isfinite(slope):
@@ -387,17 +466,14 @@ class ReducedSolver:
                 dZ = -(gr if Q is None else Q @ gr).reshape(3, -1)
                 slope = -float(gr @ gr)
             step_rms = np.sqrt(max(float(np.sum((dZ @ self.M) * dZ)), 0.0) / mtot)
+            if step_rms < tol:  # the Newton update at Z is below tol: Z is the answer
+                converged = True
+                break
             alpha = 1.0
-            trial = None
             while True:
                 Zt = Z + alpha * dZ
-                if reuse and alpha == 1.0 and self._H_lag is not None:
-                    # full step usually accepted: its gradient (lagged H) costs ~ the energy alone
-                    trial = self.step_energy(Zt, ctx, H_el=self._H_lag)
-                    et = trial[0]
-                else:
-                    trial = None
-                    et, _, _ = self.step_energy(Zt, ctx, order=0)
+                trial = self.step_energy(Zt, ctx, order=1)  # fused kernel: the gradient is ~free
+                et = trial[0]
                 if np.isfinite(et) and et <= e + 1e-4 * alpha * slope + 1e-14 * abs(e):
                     break
                 alpha *= 0.5
@@ -406,40 +482,47 @@ class ReducedSolver:
                     break
             if alpha < 1e-10:
                 if not fresh:  # the lagged direction failed: retry with the Hessian at Z
-                    e, g, H = self.step_energy(Z, ctx)
+                    self._assemble_hessian(Z)
                     fresh = True
                     continue
                 converged = step_rms < 1e3 * tol  # no decrease possible: at the minimum up to round-off
                 break
             Z = Zt
-            e, g, H = trial if trial is not None else self.step_energy(Z, ctx, H_el=self._H_lag if reuse else None)
-            fresh = not reuse
-            if reuse:
-                gn = float(np.linalg.norm(reduced(g)))
-                if gn > cfg.refresh_ratio * gnorm:  # slow progress: reassemble the Hessian here
-                    e, g, H = self.step_energy(Z, ctx)
-                    fresh = True
-                gnorm = gn
+            e, g, _ = trial
+            fresh = False
+            gn = float(np.linalg.norm(reduced(g)))
+            if not reuse or gn > cfg.refresh_ratio * gnorm:  # slow progress: reassemble here
+                self._assemble_hessian(Z)
+                fresh = True
+            gnorm = gn
             if trace is not None:
                 trace.append(e)
             if not np.isfinite(e):
                 raise Diverged("non-finite step energy")
-            if alpha * step_rms < tol:
-                converged = True
-                break
         if not np.isfinite(Z).all():
             raise Diverged("non-finite DOFs")
-        x = self.positions(Z)
-        ext = np.abs(x - self.X).max()
-        if ext > cfg.max_extent * self.scale_len:
-            raise Diverged(f"state left {cfg.max_extent:g} x the body size (|dx| = {ext:.3g} m)")
+        # |x_i - X_i| = |Z h_i| <= |Z|_F max_i |h_i|: the exact check only when the bound fails
+        if np.linalg.norm(Z) * self._h_max > cfg.max_extent * self.scale_len:
+            ext = np.abs(self.positions(Z) - self.X).max()
+            if ext > cfg.max_extent * self.scale_len:
+                raise Diverged(f"state left {cfg.max_extent:g} x the body size (|dx| = {ext:.3g} m)")
         self.stats.append(StepStats(it, converged, e0 - e, halvings))
         if trace is not None:
             if self.energy_trace is None:
                 self.energy_trace = []
             self.energy_trace.append(trace)
         V = (Z - Zn) / self.h
+        self._last = (Z, V, Vn)
         return Z, V
+
+    def _initial_guess(self, Zn, Vn, Zpred):
+        """Newton start: Z_n + h V_n, plus h (V_n - V_{n-1}) (constant-acceleration predictor)
+        when this step continues the previous one. Only the start changes, not the minimiser."""
+        last = self._last
+        if (self.cfg.predictor and last is not None and last[0].shape == Zn.shape
+                and np.array_equal(last[0], Zn) and np.array_equal(last[1], Vn)):
+            return Zpred + self.h * (Vn - last[2])
+        return Zpred
 
     # ------------------------------------------------------------------ rollouts
     def rollout(self, n_frames: int, gravity, forces=None, Z0=None, V0=None, include_start=True,

@@ -111,3 +111,24 @@ def test_rigid_rotation_costs_no_energy_and_rest_is_stress_free():
     assert np.abs(P).max() < 1e-9 * mu.max()
     _, P0, _ = eval_points(np.tile(np.eye(3), (n, 1, 1)), mu, lam, alpha, axes, False, 0)
     np.testing.assert_allclose(P0, mu[:, None, None] * np.eye(3)[None], rtol=1e-12, atol=1e-12 * mu.max())
+
+
+@pytest.mark.parametrize("stable", [True, False])
+def test_stress_eval_gemm_layout_matches_point_eval(stable):
+    """The solver's order-1 kernel (F in [a, n, b] layout, volume-weighted stress out) equals
+    the per-point kernel on random inputs; outputs are NaN-poisoned first so an unwritten
+    element fails."""
+    from gdgen.sim.kernels import stress_eval
+
+    F, mu, lam, alpha, axes = _random_inputs(n=57, seed=3)
+    vol = np.random.default_rng(4).uniform(1e-6, 1e-4, len(F))
+    psi, P, _ = eval_points(F, mu, lam, alpha, axes, stable, 0)
+    mat = np.ascontiguousarray(np.column_stack([vol, mu, lam, alpha]))
+    F3 = np.ascontiguousarray(F.transpose(1, 0, 2))
+    Pv = np.full((3, len(F), 3), np.nan)
+    out = np.full(1, np.nan)
+    stress_eval(F3, mat, np.ascontiguousarray(axes), float(stable), Pv, out)
+    # same formulas, different summation order: agreement to a few ulps of the largest term
+    np.testing.assert_allclose(out[0], vol @ psi, rtol=1e-12, atol=1e-12 * float(np.abs(vol * psi).sum()))
+    np.testing.assert_allclose(Pv.transpose(1, 0, 2), vol[:, None, None] * P, rtol=1e-13,
+                               atol=1e-13 * float(np.abs(vol[:, None, None] * P).max()))

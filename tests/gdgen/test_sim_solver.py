@@ -139,6 +139,47 @@ def test_hessian_reuse_solves_the_same_backward_euler_steps():
     assert n1 < n0  # how many fewer depends on the motion: scripts/benchmark_sim.py measures it
 
 
+def test_order_one_gradient_path_matches_the_hessian_path():
+    """elastic(order=1) (GEMM + stress kernel) and elastic(order=2) (per-point Hessian kernel)
+    compute the same energy and gradient."""
+    model = _bar(E=(3e4, 1e4, 2e4, 6e4))
+    s = ReducedSolver(model, 1 / 30)
+    Z = 0.05 * np.random.default_rng(5).standard_normal((3, s.K))
+    e1, g1, _ = s.elastic(Z, 1)
+    e2, g2, _ = s.elastic(Z, 2)
+    assert abs(e1 - e2) <= 1e-12 * abs(e2)
+    np.testing.assert_allclose(g1, g2, rtol=1e-11, atol=1e-12 * np.abs(g2).max())
+
+
+def test_predictor_moves_the_newton_start_not_the_solution():
+    """The constant-acceleration predictor only changes where Newton starts: a step continued
+    with it equals the same step started from Z_n + h V_n to the Newton tolerance (both stop
+    once the mass-weighted RMS update is < tol L, so they differ by <= ~2 tol L RMS; allow 3),
+    and it needs no more iterations over a sagging rollout."""
+    model = _bar(E=(3e4, 1e4, 1e4, 6e4))
+    X = model.rest_points
+    fixed = X[:, 0] < X[:, 0].min() + 1e-9
+    its = {}
+    for pred in (False, True):
+        s = ReducedSolver(model, 1 / 30, fixed=fixed, config=SolverConfig(predictor=pred))
+        s.rollout(10, G)
+        its[pred] = sum(st.iterations for st in s.stats)
+    s = ReducedSolver(model, 1 / 30, fixed=fixed)
+    Fext = s.external_load(G)
+    Z = np.zeros((3, s.K))
+    V = np.zeros_like(Z)
+    for _ in range(5):
+        Z, V = s.step(Z, V, Fext)
+    Z_pred, _ = s.step(Z, V, Fext)          # continues the previous step: predictor used
+    s._last = None
+    Z_plain, _ = s.step(Z, V, Fext)         # same state, no history: starts at Z_n + h V_n
+    D = Z_pred - Z_plain
+    rms = np.sqrt(np.sum((D @ s.M) * D) / s.mass.sum())
+    assert rms < 3 * s.cfg.tol * s.scale_len
+    assert np.sqrt(np.sum((V @ s.M) * V) / s.mass.sum()) * s.h > 100 * s.cfg.tol * s.scale_len  # it moves
+    assert its[True] <= its[False]
+
+
 @pytest.mark.parametrize("E", [1e2, 1e5, 1e9])
 def test_no_nan_across_stiffness_range_at_dt_one_thirtieth(E):
     model = _bar(E=(E, 0.5 * E, 0.5 * E, 0.5 * E))
