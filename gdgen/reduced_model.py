@@ -28,7 +28,9 @@ class ReducedModel:
     rest_points (N,3) m; w (N,J+1) eigenmode weights incl. the constant column 0;
     grad_w (N,J+1,3) 1/m, d w / d x (column 0 is zero); volume (N,) m^3; mass (N,) kg;
     E (N,4) Pa = [E_iso, E_aniso_1..3] (zeros for isotropic-only models); nu Poisson ratio;
-    axes (3,3) rows a_k of the anisotropy directions (world axes by default).
+    axes (3,3) rows a_k of the anisotropy directions (world axes by default);
+    joint_anchors: None or {"points" (k,3) m, "w" (k,J+1)}: points pinned in simulation like fixed
+    points (joint anchors inferred from an observation, :mod:`gdgen.fit.anchors`).
     """
 
     rest_points: np.ndarray
@@ -40,6 +42,7 @@ class ReducedModel:
     nu: float = 0.3
     axes: np.ndarray = field(default_factory=lambda: np.eye(3))
     info: dict = field(default_factory=dict)
+    joint_anchors: dict | None = None
 
     @property
     def n_handles(self) -> int:

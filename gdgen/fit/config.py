@@ -65,6 +65,15 @@ class FitConfig:
     # two_cube_articulated 0.0191 either way [0.0197]. See docs/results/README.md.
     dirichlet_gate: bool = False
     dirichlet_ramp: float = 0.0  # gate ramp length in median sample spacings (0: a hard cut)
+    # joint anchors from the observation (gdgen.fit.anchors; an addition to the paper): non-fixed
+    # points that move less than anchor_still x the bbox diagonal over a tracked observed window,
+    # if within that distance of a line or of one point, are a joint to the fixed body (hinge / ball joint). When one is
+    # found the modes get the hard Dirichlet gate for this fit and the joint's anchor points are
+    # pinned in simulation; otherwise the fit is unchanged. Measured (default preset, seed 0,
+    # observed-window Chamfer, scripts/compare.py): cabinet 0.0037 (= static) -> 0.0004, rope
+    # 0.0193 -> 0.0048; robot_arm (its still link is not a joint), duck, torus: unchanged.
+    joint_anchors: bool = True
+    anchor_still: float = 0.02
     # which energy terms also train theta_w and T: "all" (the paper: every term trains
     # everything), "positive" (W(T_pos) only; 1/W(T_neg) trains theta_E only) or "none" (energy
     # terms train theta_E only; theta_w, T keep training on recon + ortho). Default "none": at the
@@ -128,6 +137,9 @@ class FitConfig:
             bad("closed_form_power", "a number in (0, 4]")
         if not (isinstance(self.nu, (int, float)) and 0.0 <= self.nu < 0.5):
             bad("nu", "a Poisson ratio in [0, 0.5)")
+        if not (isinstance(self.anchor_still, (int, float)) and math.isfinite(self.anchor_still)
+                and 0 < self.anchor_still < 1):
+            bad("anchor_still", "a fraction of the bbox diagonal in (0, 1)")
 
     @staticmethod
     def preset(name: str = "default", **overrides) -> "FitConfig":

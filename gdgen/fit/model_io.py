@@ -65,6 +65,8 @@ def save_model(path, result, scene=None) -> None:
         "fingerprint": result.fingerprint or (scene.fingerprint() if scene is not None else ""),
         "scene_name": result.scene_name or (scene.name if scene is not None else ""),
         "scene_source": result.scene_source or (getattr(scene, "source", "") if scene is not None else ""),
+        "joint_anchors": None if result.joint_anchors is None else {
+            k: torch.as_tensor(np.asarray(result.joint_anchors[k], np.float64)) for k in ("points", "w")},
     }
     tmp, commit = atomic_path(path)
     try:
@@ -123,4 +125,5 @@ def load_model(path, scene=None):
         kinematic_fit=d["kinematic_fit"], rest_points=d["rest_points"].numpy(),
         volume=d["volume"].numpy(), mass=d["mass"].numpy(), fingerprint=d["fingerprint"],
         scene_name=d["scene_name"], scene_source=d["scene_source"],
+        joint_anchors=None if d.get("joint_anchors") is None else {k: v.numpy() for k, v in d["joint_anchors"].items()},
     )

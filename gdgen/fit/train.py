@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -71,6 +71,7 @@ class FitResult:
     fingerprint: str = ""
     scene_name: str = ""
     scene_source: str = ""
+    joint_anchors: dict | None = None  # joint anchors {"points" (k,3), "w" (k,J+1)} (gdgen.fit.anchors)
 
     @property
     def n_handles(self) -> int:
@@ -110,7 +111,8 @@ class FitResult:
         return ReducedModel(rest_points=np.array(self.rest_points, float), w=w, grad_w=gw,
                             volume=np.array(self.volume, float), mass=np.array(self.mass, float),
                             E=np.array(self.E, float), nu=float(self.nu), axes=np.array(self.axes, float),
-                            info=info)
+                            info=info, joint_anchors=None if self.joint_anchors is None else
+                            {"points": np.array(self.joint_anchors["points"], float), "w": np.array(self.joint_anchors["w"], float)})
 
 
 # ---------------------------------------------------------------------------------- helpers
@@ -223,6 +225,18 @@ def _fixed_sampler(scene, xw, gen, n: int):
     return sample
 
 
+def _detect_joint(scene, cfg: FitConfig):
+    """(joint or None, reason): :func:`gdgen.fit.anchors.detect_joint` on the tracked observation."""
+    if not cfg.joint_anchors:
+        return None, "off"
+    obs = scene.observed
+    if obs is None or not obs.tracked:
+        return None, "observation is not tracked"
+    from gdgen.fit.anchors import detect_joint
+
+    return detect_joint(scene.rest_points, obs.points, scene.fixed, scene.bbox_diag, cfg.anchor_still)
+
+
 def _apply_dirichlet(field_net, scene, cfg: FitConfig) -> None:
     """Gate the learned modes to 0 on the scene's fixed points (``cfg.dirichlet_gate``)."""
     fixed = np.asarray(scene.fixed, bool)
@@ -278,9 +292,12 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
     t_start = time.perf_counter()
     dtype, gen, rest, N, centre, scale, J, H, xw, xn, vol, axes = _setup(scene, cfg, seed)
 
+    joint, joint_why = _detect_joint(scene, cfg)
     with _f32_init():
         field_net = EigenmodeField(J, cfg.mlp_layers, cfg.mlp_width, centre, scale / cfg.input_gain)
-    _apply_dirichlet(field_net, scene, cfg)
+    # a joint to the fixed body: gate the modes there (the anchors, not the modes, hold the part)
+    _apply_dirichlet(field_net, scene, cfg if joint is None or cfg.dirichlet_gate else replace(
+        cfg, dirichlet_gate=True, dirichlet_ramp=0.0))
     field_net = field_net.to(dtype)
     field_net.data_init(xw, cfg.init_w_std)
     traj = _Trajectories(segments, centre, scale, N, dtype)
@@ -292,6 +309,8 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
     t_par = torch.zeros(n_fr, H, 3, dtype=dtype, requires_grad=True)
 
     skipped = []
+    if joint is None and cfg.joint_anchors:
+        skipped.append(f"no joint anchors ({joint_why})")
     if not traj.tracked_ids:
         skipped.append("no tracked-point L2 (observations are untracked: Chamfer recon)")
     if not traj.untracked_ids:
@@ -515,6 +534,11 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
         scene_name=scene.name, scene_source=getattr(scene, "source", ""),
     )
     result.kinematic_fit = kinematic_fit(result, scene, segments)
+    if joint is not None:
+        from gdgen.fit.anchors import anchor_weights
+
+        w_rest, _ = result.eigenmodes(rest)
+        result.joint_anchors = {"points": joint["points"], "w": anchor_weights(joint, rest, w_rest)}
     fit_time = time.perf_counter() - t_start
     result.info = {
         "fit_time_s": fit_time, "n_points": N, "J": J, "n_trajectories": len(segments),
@@ -522,7 +546,7 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
         "final_losses": {k: (float(np.nanmean(v[-20:])) if len(v) and not np.all(np.isnan(v[-20:])) else None)
                          for k, v in losses.items()},
         "E_median_Pa": np.median(E, 0).tolist(), "kinematic_fit": dict(result.kinematic_fit),
-        "skipped": skipped,
+        "skipped": skipped, "joint": joint_why if joint is not None else None,
     }
     return result
 

@@ -21,7 +21,10 @@ over a cubature subset of the sample points with volumes rescaled to the total v
 K_n is the PSD elastic Hessian at Z_n (lagged, so rigid motions are undamped: they are in
 its null space; with ``hessian_reuse`` the most recently assembled elastic Hessian). Fixed points: the directions of span{h_i : i fixed} with singular values
 above ``fix_rtol`` of the largest are eliminated exactly (hard constraint on the reduced
-space, "fixed DOFs removed"), the small remainder is penalised. Floor: penalty per sample
+space, "fixed DOFs removed"), the small remainder is penalised. The model's joint anchors
+(``ReducedModel.joint_anchors``: points with their own w, inferred from an observation by
+:mod:`gdgen.fit.anchors`) are pinned the same way, as points of mean sample mass: anchors on a
+hinge line leave the moving part only its rotation about that line. Floor: penalty per sample
 point (stiffness relative to mass, so the static penetration is g h^2 / c_floor) with
 Huber-smoothed Coulomb friction mu lambda_n f(|u_T|) using the normal force lambda_n from
 the start of the step (lagged, as in IPC).
@@ -163,8 +166,18 @@ class ReducedSolver:
         self.basis = np.eye(self.K)                                # (K,r) free directions
         self.M_fix = np.zeros((self.K, self.K))
         self.n_removed = 0
+        rows = []  # sqrt(m) h_i of every pinned point: fixed sample points, then joint anchors
         if self.fixed.any():
-            Hf = self.hbasis[self.fixed] * np.sqrt(self.mass[self.fixed])[:, None]
+            rows.append(self.hbasis[self.fixed] * np.sqrt(self.mass[self.fixed])[:, None])
+        anchors = getattr(model, "joint_anchors", None)
+        self.n_anchors = 0 if anchors is None else len(anchors["points"])
+        if self.n_anchors:
+            # an anchor pins like a sample point of mean mass at that place, with the moving part's w
+            rows.append(point_basis(np.asarray(anchors["points"], float), np.asarray(anchors["w"], float))
+                        * np.sqrt(float(self.mass.mean())))
+        self.has_pins = bool(rows)
+        if rows:
+            Hf = np.concatenate(rows, 0)
             _, sv, Vt = np.linalg.svd(Hf, full_matrices=True)
             r = int(np.sum(sv > cfg.fix_rtol * sv.max()))
             self.basis = np.ascontiguousarray(Vt[r:].T)
@@ -337,7 +350,7 @@ class ReducedSolver:
             g = dZ @ Mk + g_el - ctx["Fext"]
         if order >= 2:
             H = self._kron_blocks()[0] + H_el
-        if self.fixed.any():
+        if self.has_pins:
             Mf = self.cfg.c_fix / h**2 * self.M_fix
             e += 0.5 * float(np.sum((Z @ Mf) * Z))
             if order >= 1:
@@ -396,7 +409,7 @@ class ReducedSolver:
     def _newton_matrix(self, ctx):
         """M/h^2 + H_lag + fixed penalty + damping (3K,3K): everything but the floor."""
         A = self._kron_blocks()[0] + self._H_lag
-        if self.fixed.any():
+        if self.has_pins:
             A = A + self._kron_blocks()[1]
         if ctx["Kd"] is not None:
             A = A + ctx["Kd"]

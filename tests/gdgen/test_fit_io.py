@@ -46,6 +46,21 @@ def test_save_load_bit_for_bit(fitted, tmp_path):
     assert back.config == res.config and back.kinematic_fit == res.kinematic_fit
 
 
+def test_joint_anchors_survive_save_load(fitted, tmp_path):
+    from dataclasses import replace
+
+    sc, res = fitted
+    J1 = res.field.n_handles + 1
+    anchors = {"points": np.array([[0.0, 0.0, -0.05], [0.0, 0.0, 0.05]]), "w": np.full((2, J1), 0.5)}
+    res2 = replace(res, joint_anchors=anchors)
+    path = tmp_path / "a.pt"
+    save_model(path, res2, sc)
+    m = load_model(path, sc).reduced_model()
+    for k in ("points", "w"):
+        assert np.array_equal(m.joint_anchors[k], anchors[k]), k
+    assert res.reduced_model().joint_anchors is None
+
+
 def test_load_refuses_other_scene(fitted, tmp_path):
     sc, res = fitted
     path = tmp_path / "m.pt"

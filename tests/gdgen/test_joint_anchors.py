@@ -1,0 +1,88 @@
+"""Joint anchors from a tracked observation (gdgen.fit.anchors) and their use in the reduced
+solver: a door pinned on its hinge line swings as a rigid body about it; unpinned it falls."""
+import numpy as np
+import pytest
+
+from gdgen.fit.anchors import observed_anchors
+from gdgen.sim.reduced_solver import ReducedSolver, SolverConfig
+from gdgen.sim.synthetic import lattice_box, model_from_weights
+
+pytestmark = pytest.mark.filterwarnings("ignore::SyntaxWarning")
+
+G = np.array([0.0, 0.0, -9.81])
+
+
+def _rot(axis, th):
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
+
+
+def _block_and_door(n_door=(8, 8, 2)):
+    """Fixed block (y < 0) and a door plate (y in [0, 0.2]) hinged along the x axis."""
+    body, vb = lattice_box([0.2, 0.08, 0.02], [8, 3, 2], centre=(0.0, -0.045, 0.0))
+    door, vd = lattice_box([0.2, 0.2, 0.02], list(n_door), centre=(0.0, 0.1, 0.0))
+    X = np.concatenate([body, door])
+    is_door = np.r_[np.zeros(len(body), bool), np.ones(len(door), bool)]
+    return X, is_door, vd
+
+
+def test_observed_anchors_find_the_hinge_line():
+    X0, is_door, _ = _block_and_door(n_door=(10, 12, 2))
+    # hinge along x through the door's first row of points; the whole scene then tilted
+    R = _rot([0.3, -0.5, 1.0], 0.7)
+    X = X0 @ R.T
+    axis = R @ np.array([1.0, 0.0, 0.0])
+    p0 = R @ np.array([0.0, 0.2 / 24, 0.0])
+    frames = np.stack([np.where(is_door[:, None], (X - p0) @ _rot(axis, th).T + p0, X)
+                       for th in np.linspace(0, 1.2, 12)])
+    w = np.stack([np.ones(len(X)), is_door.astype(float)], 1)
+    diag = float(np.linalg.norm(X0.max(0) - X0.min(0)))
+    anchors, why = observed_anchors(X, frames, w, ~is_door, diag, still=0.03)
+    assert anchors is not None and anchors["kind"] == "line", why
+    P = anchors["points"]
+    d = P - p0
+    dist = np.linalg.norm(d - np.outer(d @ axis, axis), axis=1)
+    assert dist.max() < 0.02 / 2 + 1e-9             # on the hinge line to within half the plate thickness
+    u = (P[-1] - P[0]) / np.linalg.norm(P[-1] - P[0])
+    assert abs(u @ axis) > 0.999
+    assert np.linalg.norm(P[-1] - P[0]) > 0.15       # spans the door's edge (0.2 m, end points 0.18 m apart)
+    np.testing.assert_allclose(anchors["w"], np.tile([1.0, 1.0], (len(P), 1)))  # the door's weights
+    # nothing moves -> no anchors; a still region spread over a plane is not a joint
+    assert observed_anchors(X, np.stack([X, X]), w, ~is_door, diag)[0] is None
+    shift = np.where(is_door[:, None] & (X[:, 1] > 0.1)[:, None], X + [0.0, 0.0, 0.05], X)
+    none, why = observed_anchors(X, np.stack([X, shift]), w, ~is_door, diag)
+    assert none is None and "not a joint" in why
+
+
+@pytest.mark.parametrize("anchored", [True, False])
+def test_anchored_door_swings_rigidly_about_its_hinge_unanchored_falls(anchored):
+    """Door hinged along x, released horizontal under gravity -z (a physical pendulum from
+    90 deg). Anchored: the hinge line is a hard constraint (its points stay to round-off), the
+    door stays rigid (its far edge keeps its distance to the axis within 2 %) and swings down.
+    Unanchored (its weights are 0 on the fixed block, as with the Dirichlet gate): free fall,
+    the backward-Euler drop sum_k k h^2 g = g h^2 n (n+1)/2 to the Newton tolerance."""
+    X, is_door, vd = _block_and_door()
+    w = np.stack([np.ones(len(X)), is_door.astype(float)], 1)
+    model = model_from_weights(X, w, np.zeros((len(X), 2, 3)), vd, density=500.0, E=(1e6, 0, 0, 0))
+    hinge = np.array([[-0.1, 0.0, 0.0], [0.0, 0.0, 0.0], [0.1, 0.0, 0.0]])
+    if anchored:
+        model.joint_anchors = {"points": hinge, "w": np.ones((3, 2))}
+    dt, n = 1 / 30, 8
+    s = ReducedSolver(model, dt, fixed=~is_door, config=SolverConfig())
+    Zs, _ = s.rollout(n + 1, G)
+    x = s.frames_to_points(Zs)
+    xa = s.frames_to_points(Zs, points=hinge, w=np.ones((3, 2)))
+    far = is_door & (X[:, 1] > X[is_door, 1].max() - 1e-9)
+    if anchored:
+        assert s.n_anchors == 3
+        assert np.abs(xa - hinge[None]).max() < 1e-6
+        r0 = np.linalg.norm(X[far][:, 1:], axis=1)
+        r = np.linalg.norm(x[-1][far][:, 1:], axis=1)
+        assert np.abs(r / r0 - 1).max() < 0.02
+        assert (X[far, 2] - x[-1][far, 2]).min() > 0.05   # swung down by > ~15 deg
+        assert np.abs(x[-1][~is_door] - X[~is_door]).max() < 1e-9
+    else:
+        drop = X[is_door, 2].mean() - x[-1][is_door, 2].mean()
+        be = 9.81 * dt**2 * n * (n + 1) / 2
+        assert abs(drop - be) < 1e-3 * be
