@@ -86,3 +86,33 @@ def test_anchored_door_swings_rigidly_about_its_hinge_unanchored_falls(anchored)
         drop = X[is_door, 2].mean() - x[-1][is_door, 2].mean()
         be = 9.81 * dt**2 * n * (n + 1) / 2
         assert abs(drop - be) < 1e-3 * be
+
+
+def test_fitted_two_cube_hinge_turns_under_lateral_gravity_and_holds_under_vertical():
+    """The appendix two-cube experiment from a fit (quick preset): observed rotating about the
+    vertical axis through the corner, the fitted system turns under lateral gravity and barely
+    moves under vertical gravity (the hinge carries the weight). Measured at the quick preset,
+    20 frames: 5.1 / 4.4 deg lateral, 0.16 deg vertical; asserted with a 2x margin each way."""
+    from dataclasses import replace
+
+    from gdgen.comparison import load_scene
+    from gdgen.methods import get_method
+    from scenes.scene import Segment
+
+    scene = load_scene("two_cube_articulated")
+    m = get_method("gdgen")
+    fitted = m.fit(scene, {"preset": "quick"}, 0)
+    assert "joint" not in " ".join(fitted.info["skipped"])  # a joint was found
+    top = (~scene.fixed) & (scene.rest_points[:, 2] > 0)
+    angle = {}
+    for axis, g in {"x": (9.81, 0, 0), "z": (0, 0, -9.81)}.items():
+        seg = Segment(time=np.arange(20) * scene.dt, gravity=np.asarray(g, float),
+                      points=np.repeat(scene.rest_points[None], 20, 0))
+        x = m.rollout(fitted, replace(scene, novel=seg), "novel")
+        a, b = scene.rest_points[top], x[-1][top]
+        ca, cb = a - a.mean(0), b - b.mean(0)
+        U, _, Vt = np.linalg.svd(ca.T @ cb)
+        R = Vt.T @ np.diag([1, 1, np.sign(np.linalg.det(Vt.T @ U.T))]) @ U.T
+        angle[axis] = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+    assert angle["x"] > 2.5
+    assert angle["z"] < 0.35

@@ -18,6 +18,13 @@ def _bar(E=(1e5, 0, 0, 0), J=4, n=(8, 3, 3), seed=0):
     return smooth_model(X, v, J, seed=seed, E=E)
 
 
+def _cantilever(E=(3e4, 1e4, 1e4, 6e4)):
+    """A soft anisotropic bar fixed at its -x end (sags visibly at dt = 1/30 s): (model, fixed)."""
+    model = _bar(E=E)
+    X = model.rest_points
+    return model, X[:, 0] < X[:, 0].min() + 1e-9
+
+
 @pytest.mark.parametrize("aniso", [False, True])
 def test_step_energy_gradient_and_hessian_match_finite_differences(aniso):
     model = _bar(E=(2e4, 1e4, 3e4, 5e4) if aniso else (2e4, 0, 0, 0))
@@ -123,9 +130,8 @@ def test_hessian_reuse_solves_the_same_backward_euler_steps():
     once the mass-weighted RMS update is < tol * L = 1e-5 L; over 12 steps and a ~2x safety
     on the last (unmeasured) update the trajectories may differ by ~12 * 2 * 1e-5 L in RMS;
     per point (max) allow 10x that. It must also assemble fewer Hessians."""
-    model = _bar(E=(3e4, 1e4, 1e4, 6e4))
+    model, fixed = _cantilever()
     X = model.rest_points
-    fixed = X[:, 0] < X[:, 0].min() + 1e-9
     out = {}
     for reuse in (False, True):
         s = ReducedSolver(model, 1 / 30, fixed=fixed, config=SolverConfig(hessian_reuse=reuse))
@@ -156,9 +162,7 @@ def test_predictor_moves_the_newton_start_not_the_solution():
     with it equals the same step started from Z_n + h V_n to the Newton tolerance (both stop
     once the mass-weighted RMS update is < tol L, so they differ by <= ~2 tol L RMS; allow 3),
     and it needs no more iterations over a sagging rollout."""
-    model = _bar(E=(3e4, 1e4, 1e4, 6e4))
-    X = model.rest_points
-    fixed = X[:, 0] < X[:, 0].min() + 1e-9
+    model, fixed = _cantilever()
     its = {}
     for pred in (False, True):
         s = ReducedSolver(model, 1 / 30, fixed=fixed, config=SolverConfig(predictor=pred))
