@@ -63,6 +63,8 @@ def run(args) -> int:
         ov["steps_notraj"] = args.steps
     if args.isotropic:
         ov["isotropic"] = True
+    if args.no_joints:
+        ov["joint_anchors"] = False
     if args.no_trajectory or scene.observed is None:
         ov["mode"] = "no_trajectory"
     cfg = FitConfig.preset(args.preset, **ov)
@@ -74,6 +76,9 @@ def run(args) -> int:
     kf = ", ".join(f"{k} {v:.4g}" for k, v in res.kinematic_fit.items()) or "n/a (no trajectory)"
     print(f"fitted {scene.name}: {res.info['fit_time_s']:.1f} s, kinematic fit {kf}; "
           f"E median {[f'{e:.3g}' for e in res.info.get('E_median_Pa', [res.E[:, 0].mean()])]} Pa")
+    if res.info.get("joint"):
+        print(f"joint to the fixed body: {res.info['joint']}; its {len(res.joint_anchors['points'])} anchor "
+              f"points are pinned in simulation (--no-joints: off)")
     print(f"wrote {out} and {png}")
     return 0
 
@@ -88,4 +93,8 @@ def register(subparsers) -> None:
     p.add_argument("--preset", default="default", choices=["default", "quick"])
     p.add_argument("--isotropic", action="store_true", help="isotropic material (no directional stiffness)")
     p.add_argument("--no-trajectory", action="store_true", help="geometry-only eigenmodes (Simplicits-like)")
+    p.add_argument("--no-joints", action="store_true",
+                   help="do not infer joint anchors from the observation (FitConfig.joint_anchors=False: the "
+                        "paper's method; by default still non-fixed points on a line or at a point become a hinge "
+                        "or ball joint pinned in simulation)")
     p.set_defaults(func=run)
