@@ -1,23 +1,15 @@
 """A toy method for testing the comparison runner: ballistic free fall of the rest points."""
-import numpy as np
-
 from gdgen.methods import Fitted, NotApplicable
+from tests.reliability.toy_methods import FreeFall as _Ballistic
 
 
-class FreeFall:
-    name = "freefall"
-
-    def fit(self, scene, config=None, seed=0):
-        return Fitted(self.name, payload=None, info={"skipped": ["nothing fitted (toy)"]})
+class FreeFall(_Ballistic):
+    """The reliability suite's exact ballistic fall, without a novel rollout (a "-" cell)."""
 
     def rollout(self, fitted, scene, segment):
-        seg = scene.segment(segment)
         if segment == "novel":
             raise NotApplicable("toy: no forces")
-        t = seg.time - seg.time[0] if segment != "future" else seg.time
-        x = scene.rest_points[None] + 0.5 * np.asarray(seg.gravity)[None, None] * t[:, None, None] ** 2
-        x[:, scene.fixed] = scene.rest_points[scene.fixed]
-        return x
+        return super().rollout(fitted, scene, segment)
 
 
 class ScaledFall(FreeFall):
