@@ -35,6 +35,10 @@ class ReducedMethodConfig:
     stiffness_scale: float = 1.0
     damping: float = 0.0
     progress: bool = False
+    # GDGen: when the fit found a joint (FitConfig.joint_anchors), fit once more without joint
+    # anchors and keep the model whose calibrated observed-window loss is lower (a clamped
+    # elastic rod's still points near the clamp can look like a hinge; see gdgen.fit.anchors)
+    joint_selection: bool = True
 
     @classmethod
     def from_dict(cls, config: dict | None) -> "ReducedMethodConfig":
@@ -197,6 +201,28 @@ class GDGenMethod(ReducedOrderMethod):
     """GDGen: eigenmodes + anisotropic E fitted to the observed window, reduced Newton simulation."""
 
     name = "gdgen"
+
+    def fit(self, scene, config: dict | None = None, seed: int = 0) -> Fitted:
+        """Fit (eigenmodes, material, calibration); with a joint found and ``joint_selection``,
+        also the fit without joint anchors, keeping the lower calibrated observed-window loss."""
+        t0 = time.perf_counter()
+        fitted = super().fit(scene, config, seed)
+        cfg = ReducedMethodConfig.from_dict(config)
+        if not (cfg.joint_selection and cfg.calibrate and fitted.payload["model"].joint_anchors is not None):
+            return fitted
+        plain_cfg = dict(config or {})
+        plain_cfg["fit"] = dict(plain_cfg.get("fit", {}), joint_anchors=False)
+        plain = super().fit(scene, plain_cfg, seed)
+        la, lp = float(fitted.info["calibration_loss"]), float(plain.info["calibration_loss"])
+        keep = fitted if not lp < la else plain
+        keep.info["joint_selection"] = {"joint": fitted.payload["fit"].info.get("joint"),
+                                        "loss_with_anchors": la, "loss_without": lp,
+                                        "kept": "anchors" if keep is fitted else "no anchors"}
+        if keep is plain:
+            keep.info["skipped"] = list(keep.info.get("skipped", [])) + [
+                f"no joint anchors (the fit without them calibrates better: {lp:.4g} < {la:.4g})"]
+        keep.info["total_fit_time_s"] = time.perf_counter() - t0
+        return keep
 
     def eigenmodes(self, scene, cfg: ReducedMethodConfig, seed: int):
         from gdgen.fit import fit_gdgen

@@ -116,3 +116,22 @@ def test_fitted_two_cube_hinge_turns_under_lateral_gravity_and_holds_under_verti
         angle[axis] = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
     assert angle["x"] > 2.5
     assert angle["z"] < 0.35
+
+
+def test_joint_selection_keeps_the_better_calibrated_model_on_a_clamped_rod():
+    """A stiff rod clamped at one end (simulated by the reduced solver itself): its still points
+    by the clamp lie on a line, so a "hinge" is detected although nothing is jointed. GDGen then
+    also fits without joint anchors and keeps the model with the lower calibrated observed loss."""
+    from gdgen.methods import get_method
+    from gdgen.sim.synthetic import smooth_model, synthetic_scene
+
+    X, v = lattice_box([0.3, 0.012, 0.012], [30, 2, 2])
+    model = smooth_model(X, v, 6, E=(2e7, 0, 0, 0))
+    fixed = X[:, 0] < X[:, 0].min() + 1e-9
+    scene = synthetic_scene(model, fixed, name="clamped_rod", n_obs=20, n_future=5, n_novel=5)
+    fitted = get_method("gdgen").fit(scene, {"preset": "quick"}, 0)
+    sel = fitted.info["joint_selection"]
+    assert sel["joint"].startswith("line joint")
+    kept_anchors = fitted.payload["model"].joint_anchors is not None
+    assert kept_anchors == (sel["kept"] == "anchors")
+    assert fitted.info["calibration_loss"] == min(sel["loss_with_anchors"], sel["loss_without"])
