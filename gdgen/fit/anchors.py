@@ -13,10 +13,15 @@ more than ``still`` x the bbox diagonal from rest; if they are compact (rms exte
 their principal axis < ``still`` x diagonal) the anchor is their centroid (a ball joint), if
 they lie within that distance of their principal line (rms) the anchors are 3 points on it
 spanning them (a hinge); otherwise none (a still region that is neither is not a joint, e.g.
-a link at rest, and pinning it would freeze it under new forces). Each anchor carries the eigenmode weights w of the still points nearest
-to it (inverse-distance mean of 3), so it pins the moving part's handles, not the fixed
-body's. The simulator removes the anchors' DOF directions like those of fixed points
-(:class:`gdgen.sim.reduced_solver.ReducedSolver`).
+a link at rest, and pinning it would freeze it under new forces). Each anchor carries the
+eigenmode weights w of the still points nearest to it (inverse-distance mean of 3), so it pins
+the moving part's handles, not the fixed body's. The simulator removes the anchors' DOF
+directions like those of fixed points (:class:`gdgen.sim.reduced_solver.ReducedSolver`).
+
+Still points beside a clamp can pass the test too (a stiff rod clamped at one end: its first
+layers barely move and lie on a line), which is why :class:`gdgen.method.GDGenMethod` keeps a
+joint only when the anchored model calibrates better on the observed window than the model
+fitted without anchors (``ReducedMethodConfig.joint_selection``).
 """
 from __future__ import annotations
 

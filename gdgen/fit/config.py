@@ -72,6 +72,8 @@ class FitConfig:
     # pinned in simulation; otherwise the fit is unchanged. Measured (default preset, seed 0,
     # observed-window Chamfer, scripts/compare.py): cabinet 0.0037 (= static) -> 0.0004, rope
     # 0.0193 -> 0.0048; robot_arm (its still link is not a joint), duck, torus: unchanged.
+    # The GDGen method keeps a found joint only if it calibrates better than the fit without it
+    # (gdgen.method.ReducedMethodConfig.joint_selection).
     joint_anchors: bool = True
     anchor_still: float = 0.02
     # which energy terms also train theta_w and T: "all" (the paper: every term trains
