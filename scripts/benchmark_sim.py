@@ -65,12 +65,15 @@ def main(argv=None) -> int:
                    help="SolverConfig.refresh_ratio: reassemble the lagged Hessian when an iteration cuts the "
                         "gradient norm by less than this factor")
     p.add_argument("--no-predictor", action="store_true", help="SolverConfig.predictor=False: start Newton at Z + h V")
+    p.add_argument("--lbfgs", type=int, default=None, help="SolverConfig.lbfgs: L-BFGS pairs on the lagged Newton matrix")
     args = p.parse_args(argv)
     kw = {}
     if args.refresh_ratio is not None:
         kw["refresh_ratio"] = args.refresh_ratio
     if args.no_predictor:
         kw["predictor"] = False
+    if args.lbfgs is not None:
+        kw["lbfgs"] = args.lbfgs
     from gdgen.ti_runtime import ensure_init
 
     ensure_init()

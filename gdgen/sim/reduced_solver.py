@@ -84,6 +84,8 @@ class SolverConfig:
     refresh_ratio: float = 0.5
     # Newton start from a constant-acceleration extrapolation of the previous step (else Z_n + h V_n)
     predictor: bool = True
+    # L-BFGS secant pairs on top of the lagged Newton matrix (0: plain modified Newton)
+    lbfgs: int = 0
     seed: int = 0
 
 
@@ -437,6 +439,23 @@ class ReducedSolver:
             self._factor, self._factor_key = fac, key
         return -cho_solve(fac, gr, check_finite=False)
 
+    def _lbfgs_direction(self, gr, ctx, Z, hist):
+        """-H^-1 gr by the L-BFGS two-loop recursion with the lagged Newton matrix as H_0
+        (Liu et al. 2017, quasi-Newton for hyperelastic simulation): the secant pairs (s, y) of
+        this step's accepted iterates correct the lagged matrix towards the current Hessian."""
+        q = gr.copy()
+        coef = []
+        for s_i, y_i in reversed(hist):
+            rho = 1.0 / float(y_i @ s_i)
+            a = rho * float(s_i @ q)
+            q -= a * y_i
+            coef.append((rho, a))
+        r = -self._solve(q, ctx, Z)
+        for (s_i, y_i), (rho, a) in zip(hist, reversed(coef)):
+            b = rho * float(y_i @ r)
+            r += (a - b) * s_i
+        return -r
+
     def _project(self, Z):
         return (Z @ self.basis) @ self.basis.T
 
@@ -468,9 +487,13 @@ class ReducedSolver:
         converged = False
         halvings = 0
         it = 0
+        hist: list[tuple[np.ndarray, np.ndarray]] = []  # L-BFGS pairs (s, y) on the lagged matrix
+        hist_version = self._H_version
         for it in range(1, cfg.max_iter + 1):
             gr = reduced(g)
-            d = self._solve(gr, ctx, Z)
+            if hist_version != self._H_version:  # a new Newton matrix: old secant pairs describe the old one
+                hist, hist_version = [], self._H_version
+            d = self._solve(gr, ctx, Z) if not hist else self._lbfgs_direction(gr, ctx, Z, hist)
             dZ = (d if Q is None else Q @ d).reshape(3, -1)
             slope = float(gr @ d)
             if not np.isfinite(slope):
@@ -500,6 +523,11 @@ class ReducedSolver:
                     continue
                 converged = step_rms < 1e3 * tol  # no decrease possible: at the minimum up to round-off
                 break
+            if cfg.lbfgs > 0:
+                s_k = alpha * d
+                y_k = reduced(trial[1]) - gr
+                if float(s_k @ y_k) > 1e-12 * float(np.linalg.norm(s_k) * np.linalg.norm(y_k)):
+                    hist = (hist + [(s_k, y_k)])[-cfg.lbfgs:]
             Z = Zt
             e, g, _ = trial
             fresh = False

@@ -145,6 +145,34 @@ def test_hessian_reuse_solves_the_same_backward_euler_steps():
     assert n1 < n0  # how many fewer depends on the motion: scripts/benchmark_sim.py measures it
 
 
+def test_lbfgs_on_the_lagged_matrix_solves_the_same_steps_with_decreasing_energy():
+    """SolverConfig.lbfgs: secant corrections of the lagged Newton matrix change only the
+    direction; the rollout matches the fresh-Hessian one to the Newton tolerance (same bound as
+    the reuse test), every accepted iterate lowers the step energy, and fewer Hessians are
+    assembled than with the plain lagged matrix."""
+    model, fixed = _cantilever()
+    X = model.rest_points
+    G13 = {}
+    for name, cfg in (("fresh", SolverConfig(hessian_reuse=False)), ("lagged", SolverConfig()),
+                      ("lbfgs", SolverConfig(lbfgs=8, refresh_ratio=0.8))):
+        s = ReducedSolver(model, 1 / 30, fixed=fixed, config=cfg)
+        Fext = s.external_load(G)
+        Z = np.zeros((3, s.K))
+        V = np.zeros_like(Z)
+        Zs = [Z]
+        for _ in range(12):
+            Z, V = s.step(Z, V, Fext, record_energy=True)
+            Zs.append(Z)
+        assert all(st.converged for st in s.stats)
+        for tr in s.energy_trace:
+            assert all(b <= a + 1e-12 * abs(a) for a, b in zip(tr, tr[1:]))
+        G13[name] = (s.frames_to_points(np.array(Zs)), s.hessian_assemblies, s.scale_len)
+    x0, _, L = G13["fresh"]
+    x2, n2, _ = G13["lbfgs"]
+    assert np.abs(x2 - x0).max() < 10 * 12 * 2 * 1e-5 * L
+    assert n2 < G13["lagged"][1]
+
+
 def test_order_one_gradient_path_matches_the_hessian_path():
     """elastic(order=1) (GEMM + stress kernel) and elastic(order=2) (per-point Hessian kernel)
     compute the same energy and gradient."""
