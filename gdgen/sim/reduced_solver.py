@@ -49,10 +49,10 @@ Hessian assembly ~5 ms (per-point 9x9 Hessians + PSD projection, then six K x K 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
-
+from scipy.linalg import LinAlgError, cho_factor, cho_solve
 from threadpoolctl import threadpool_limits
 
 from gdgen.methods import Diverged
@@ -206,7 +206,7 @@ class ReducedSolver:
             # stable Neo-Hookean linearises to Lame (lam - mu, mu): shift so that small strains
             # follow linear elasticity with the given (E, nu) (Smith et al. 2018, sec. 3.4)
             self.lam = self.lam + self.mu
-        # (C,6) rows (vol, mu, lam, alpha_1..3) for the fused energy/gradient kernel
+        # (C,6) rows (vol, mu, lam, alpha_1..3) for the stress kernel of the order-1 path
         self._mat = np.ascontiguousarray(np.column_stack([self.cvol, self.mu, self.lam, self.alpha]))
 
     # ------------------------------------------------------------------ energy pieces
@@ -332,41 +332,29 @@ class ReducedSolver:
         return f.T @ self.hbasis
 
     # ------------------------------------------------------------------ the step
-    def step_energy(self, Z, ctx, order=2, H_el=None):
-        """Total incremental potential at Z for the step context ``ctx`` (see :meth:`step`);
-        ``H_el`` (order 2): use this elastic Hessian instead of assembling it at Z."""
+    def step_energy(self, Z, ctx, order=2):
+        """Total incremental potential at Z for the step context ``ctx`` (see :meth:`step`):
+        energy (J), gradient (3,K) for order >= 1, exact-at-Z PSD Hessian (3K,3K) for order 2."""
         h = self.h
         Mk = self.M / h**2
         dZ = Z - ctx["Zpred"]
-        e_k = 0.5 * float(np.sum((dZ @ Mk) * dZ))
-        if order >= 2 and H_el is not None:
-            e_el, g_el, _ = self.elastic(Z, 1)
-        else:
-            e_el, g_el, H_el = self.elastic(Z, order)
-            if order >= 2:
-                self._H_lag = H_el
-                self._H_version += 1
-        e = e_k + e_el - float(np.sum(ctx["Fext"] * Z))
-        g = H = None
+        e_el, g_el, H_el = self.elastic(Z, order)
+        e = 0.5 * float(np.sum((dZ @ Mk) * dZ)) + e_el - float(np.sum(ctx["Fext"] * Z))
+        g = None
         if order >= 1:
             g = dZ @ Mk + g_el - ctx["Fext"]
-        if order >= 2:
-            H = self._kron_blocks()[0] + H_el
         if self.has_pins:
             Mf = self.cfg.c_fix / h**2 * self.M_fix
             e += 0.5 * float(np.sum((Z @ Mf) * Z))
             if order >= 1:
                 g = g + Z @ Mf
-            if order >= 2:
-                H = H + self._kron_blocks()[1]
         if ctx.get("Kd") is not None:
             D = (Z - ctx["Zn"]).ravel()
             Kd = ctx["Kd"]
             e += 0.5 * float(D @ Kd @ D)
             if order >= 1:
                 g = g + (Kd @ D).reshape(3, -1)
-            if order >= 2:
-                H = H + Kd
+        H = self._newton_matrix(ctx, H_el) if order >= 2 else None
         if self.floor is not None:
             e_f, g_f, H_f = self._floor_terms(Z, ctx["x_start"], ctx["lam_n"], order)
             e += e_f
@@ -408,9 +396,10 @@ class ReducedSolver:
         self._H_lag = self.elastic(Z, 2)[2]
         self._H_version += 1
 
-    def _newton_matrix(self, ctx):
-        """M/h^2 + H_lag + fixed penalty + damping (3K,3K): everything but the floor."""
-        A = self._kron_blocks()[0] + self._H_lag
+    def _newton_matrix(self, ctx, H_el=None):
+        """M/h^2 + H_el (default: the lagged H_lag) + fixed penalty + damping (3K,3K): the
+        Hessian of every term of the step energy but the floor."""
+        A = self._kron_blocks()[0] + (self._H_lag if H_el is None else H_el)
         if self.has_pins:
             A = A + self._kron_blocks()[1]
         if ctx["Kd"] is not None:
@@ -420,8 +409,6 @@ class ReducedSolver:
     def _solve(self, gr, ctx, Z):
         """Newton direction -A^-1 gr in the free directions. Without a floor A is constant while
         the lagged Hessian and the damping matrix are, so its Cholesky factor is cached."""
-        from scipy.linalg import LinAlgError, cho_factor, cho_solve
-
         Q = None if self.n_removed == 0 else self._kron_blocks()[2]
         key = (self._H_version, ctx["kd_version"], self.h)
         if self.floor is None and self._factor_key == key:
@@ -508,7 +495,7 @@ class ReducedSolver:
             alpha = 1.0
             while True:
                 Zt = Z + alpha * dZ
-                trial = self.step_energy(Zt, ctx, order=1)  # fused kernel: the gradient is ~free
+                trial = self.step_energy(Zt, ctx, order=1)  # the gradient costs ~1 GEMM more than the energy
                 et = trial[0]
                 if np.isfinite(et) and et <= e + 1e-4 * alpha * slope + 1e-14 * abs(e):
                     break
