@@ -36,3 +36,67 @@ def ensure_init(arch: str | None = None):
 
 def current_arch() -> str | None:
     return _ARCH
+
+
+class PreparedLaunch:
+    """A Taichi kernel bound once to fixed argument buffers, relaunched without re-binding.
+
+    ``kernel(*args)`` costs ~13 us of Python-side argument processing per NumPy array on this
+    machine (dtype/shape checks, template lookup, a fresh launch context), more than the work of
+    the small per-step kernels of the reduced solver (a 6-array stress launch: ~95 us overhead
+    for ~40 us of compute). On the CPU backend a kernel reads and writes NumPy memory in place,
+    so a launch context that holds the buffers' addresses can be reused: ``launch()`` then costs
+    ~13 us. The caller writes new inputs *into* the bound arrays (``np.matmul(..., out=)``,
+    ``arr[...] = ...``) and reads outputs from them; rebinding (new arrays) needs a new
+    PreparedLaunch. Arrays must be C-contiguous of the annotated dtype and ndim; scalars are
+    fixed at bind time.
+
+    Uses Taichi's kernel-launch internals (taichi 1.7.x, pinned); on another arch, another
+    Taichi, a kernel with a return value or any failure to bind, ``launch()`` falls back to the
+    ordinary call ``kernel(*args)`` with the same buffers (``self.fast`` says which path)."""
+
+    def __init__(self, kernel, *args):
+        self.kernel = kernel
+        self.args = args  # keeps the buffers alive: the launch context holds raw addresses
+        self.fast = False
+        if current_arch() == "cpu":
+            try:
+                self._bind()
+                self.fast = True
+            except Exception:  # any internal-API mismatch: ordinary launches (same results)
+                self.fast = False
+
+    def _bind(self):
+        import numpy as np
+        from taichi.lang import impl
+        from taichi.types import ndarray_type, primitive_types
+
+        k = self.kernel._primal
+        if k.return_type is not None or len(k.arguments) != len(self.args):
+            raise TypeError("kernels with a return value are not prepared")
+        key = k.ensure_compiled(*self.args)
+        t_kernel = k.compiled_kernels[key]
+        ctx = t_kernel.make_launch_context()
+        for i, (a, arg) in enumerate(zip(self.args, k.arguments)):
+            ann = arg.annotation
+            if isinstance(ann, ndarray_type.NdarrayType):
+                if not (isinstance(a, np.ndarray) and a.flags.c_contiguous and a.ndim == ann.ndim
+                        and a.dtype == np.float64 and ann.dtype == primitive_types.f64):
+                    raise TypeError(f"argument {i}: a C-contiguous float64 array of ndim {ann.ndim} is needed")
+                ctx.set_arg_external_array_with_shape((i,), int(a.ctypes.data), a.nbytes, a.shape, 0)
+            elif id(ann) in primitive_types.real_type_ids:
+                ctx.set_arg_float((i,), float(a))
+            elif id(ann) in primitive_types.integer_type_ids:
+                ctx.set_arg_int((i,), int(a))
+            else:
+                raise TypeError(f"argument {i}: unsupported annotation {ann}")
+        prog = impl.get_runtime().prog
+        self._compiled = prog.compile_kernel(prog.config(), prog.get_device_caps(), t_kernel)
+        self._prog = prog
+        self._ctx = ctx
+
+    def launch(self):
+        if self.fast:
+            self._prog.launch_kernel(self._compiled, self._ctx)
+        else:
+            self.kernel(*self.args)

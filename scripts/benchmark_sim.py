@@ -19,37 +19,47 @@ import time
 import numpy as np
 
 
-def run(J: int, n_cub: int, steps: int, project: int, n_points: int, reuse: bool = True, **solver_kw) -> dict:
+def run(J: int, n_cub: int, steps: int, project: int, n_points: int, reuse: bool = True, repeat: int = 3,
+        **solver_kw) -> dict:
+    """Time ``steps`` steps ``repeat`` times, each on a fresh solver after one untimed warm-up
+    step; steps/s is the median over the repeats (the 2-vCPU machine swings by ~1.3x between
+    runs of the same code), with the slowest and fastest repeat beside it."""
+    from threadpoolctl import threadpool_limits
+
     from gdgen.sim.reduced_solver import ReducedSolver, SolverConfig
     from gdgen.sim.synthetic import lattice_box, smooth_model
 
+    if J < 1:
+        raise ValueError("J >= 1")
     nx = max(4, round((n_points / 4) ** (1 / 3) * 4 ** (1 / 3) * 1.6))
     n_yz = max(2, round(np.sqrt(n_points / nx)))
     X, v = lattice_box([0.4, 0.1, 0.1], [nx, n_yz, n_yz])
-    model = smooth_model(X, v, max(J, 1), E=(1e5, 2e4, 2e4, 5e4)) if J > 0 else None
-    if J == 0:
-        raise ValueError("J >= 1")
+    model = smooth_model(X, v, J, E=(1e5, 2e4, 2e4, 5e4))
     fixed = X[:, 0] < X[:, 0].min() + 1e-9
-    s = ReducedSolver(model, 1 / 30, fixed=fixed, config=SolverConfig(n_cubature=n_cub, project=project, damping=0.01,
-                                                                       hessian_reuse=reuse, **solver_kw))
-    Fext = s.external_load([0.0, 0.0, -9.81])
-    Z = np.zeros((3, s.K))
-    V = np.zeros_like(Z)
-    Z, V = s.step(Z, V, Fext)  # warm-up (kernel compile / caches)
-    s.stats.clear()
-    s.hessian_assemblies = 0
-    from threadpoolctl import threadpool_limits
-
-    t0 = time.perf_counter()
-    with threadpool_limits(1, user_api="blas"):
-        for _ in range(steps):
-            Z, V = s._step(Z, V, Fext)
-    dt = time.perf_counter() - t0
-    its = np.array([st.iterations for st in s.stats])
-    return {"J": J, "cubature": len(s.cub), "points": len(X), "K": s.K, "steps_per_s": steps / dt,
-            "newton_per_step": float(its.mean()), "ms_per_newton_iter": 1e3 * dt / its.sum(),
-            "hessians_per_step": s.hessian_assemblies / steps,
-            "converged": float(np.mean([st.converged for st in s.stats]))}
+    rates, its, hess, conv = [], [], [], []
+    for _ in range(max(1, repeat)):
+        s = ReducedSolver(model, 1 / 30, fixed=fixed, config=SolverConfig(
+            n_cubature=n_cub, project=project, damping=0.01, hessian_reuse=reuse, **solver_kw))
+        Fext = s.external_load([0.0, 0.0, -9.81])
+        Z = np.zeros((3, s.K))
+        V = np.zeros_like(Z)
+        Z, V = s.step(Z, V, Fext)  # warm-up (kernel compile / caches)
+        s.stats.clear()
+        s.hessian_assemblies = 0
+        with threadpool_limits(1, user_api="blas"):
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                Z, V = s._step(Z, V, Fext)
+            elapsed = time.perf_counter() - t0
+        rates.append(steps / elapsed)
+        its.append(np.mean([st.iterations for st in s.stats]))
+        hess.append(s.hessian_assemblies / steps)
+        conv.append(np.mean([st.converged for st in s.stats]))
+    med = float(np.median(rates))
+    return {"J": J, "cubature": len(s.cub), "points": len(X), "K": s.K, "steps_per_s": med,
+            "steps_per_s_min": float(min(rates)), "steps_per_s_max": float(max(rates)),
+            "newton_per_step": float(np.mean(its)), "ms_per_newton_iter": 1e3 / (med * float(np.mean(its))),
+            "hessians_per_step": float(np.mean(hess)), "converged": float(np.mean(conv))}
 
 
 def main(argv=None) -> int:
@@ -57,6 +67,7 @@ def main(argv=None) -> int:
     p.add_argument("--J", type=int, nargs="*", default=[1, 2, 4, 8, 16, 32])
     p.add_argument("--cubature", type=int, nargs="*", default=[100, 500, 1000, 2000, 4000])
     p.add_argument("--steps", type=int, default=20)
+    p.add_argument("--repeat", type=int, default=3, help="timed runs per row (median reported)")
     p.add_argument("--project", type=int, default=2, help="2 analytic eigensystem clamp (default), 3 numpy 9x9 eigh clamp")
     p.add_argument("--points", type=int, default=4000, help="sample points of the bar")
     p.add_argument("--no-reuse", action="store_true",
@@ -79,12 +90,14 @@ def main(argv=None) -> int:
     ensure_init()
     print(f"# reduced solver benchmark, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}, project={args.project}, "
           f"hessian_reuse={not args.no_reuse}, {kw or 'default refresh/predictor'}")
-    print(f"{'J':>3} {'cub':>5} {'K':>4} {'steps/s':>9} {'newton/step':>11} {'ms/iter':>8} {'H/step':>6} {'conv':>5}")
+    print(f"{'J':>3} {'cub':>5} {'K':>4} {'steps/s':>9} {'(min-max)':>13} {'newton/step':>11} {'ms/iter':>8} "
+          f"{'H/step':>6} {'conv':>5}")
     for J in args.J:
         for c in args.cubature:
             steps = args.steps if (J + 1) * c <= 9 * 1000 else max(3, args.steps // 4)
-            r = run(J, c, steps, args.project, max(args.points, c), not args.no_reuse, **kw)
-            print(f"{r['J']:>3} {r['cubature']:>5} {r['K']:>4} {r['steps_per_s']:>9.1f} {r['newton_per_step']:>11.2f} "
+            r = run(J, c, steps, args.project, max(args.points, c), not args.no_reuse, args.repeat, **kw)
+            rng = f"{r['steps_per_s_min']:.0f}-{r['steps_per_s_max']:.0f}"
+            print(f"{r['J']:>3} {r['cubature']:>5} {r['K']:>4} {r['steps_per_s']:>9.1f} {rng:>13} {r['newton_per_step']:>11.2f} "
                   f"{r['ms_per_newton_iter']:>8.2f} {r['hessians_per_step']:>6.2f} {r['converged']:>5.2f}", flush=True)
     return 0
 

@@ -37,10 +37,14 @@ Hessian (used by the FD tests); the solver's ``project = 3`` clamps the full 9x9
 
 import numpy as np
 
-from gdgen.ti_runtime import ensure_init
+from gdgen.ti_runtime import current_arch, ensure_init
 
 
 ti = ensure_init()
+# The reduced solver's per-step kernels loop over ~1000 points doing ~40 us of work: on the CPU
+# backend the thread-pool hand-off costs more than it saves (measured on the 2-vCPU machine:
+# steps/s +10-20 % serial), so they run on the launching thread. On a GPU arch they stay parallel.
+_SERIAL_SMALL = current_arch() == "cpu"
 
 _nd1 = ti.types.ndarray(dtype=ti.f64, ndim=1)
 _nd2 = ti.types.ndarray(dtype=ti.f64, ndim=2)
@@ -86,6 +90,200 @@ def _energy_stress(Fm, m, l, al0, al1, al2, axes: ti.template(), stable):
     return e, Pm, g, dpsi
 
 
+@ti.func
+def _unit_perp(u):
+    """A unit vector orthogonal to the unit vector u."""
+    e = ti.Vector([1.0, 0.0, 0.0], ti.f64)
+    if ti.abs(u[0]) > 0.6:
+        e = ti.Vector([0.0, 1.0, 0.0], ti.f64)
+    w = u.cross(e)
+    return w / w.norm()
+
+
+@ti.func
+def _eigvec_of(D, lam):
+    """Unit eigenvector of symmetric D for its eigenvalue lam (assumed simple): the largest cross
+    product of two rows of D - lam I. Returns a zero vector when all rows vanish (D = lam I)."""
+    M = D - lam * ti.Matrix.identity(ti.f64, 3)
+    r0 = ti.Vector([M[0, 0], M[0, 1], M[0, 2]], ti.f64)
+    r1 = ti.Vector([M[1, 0], M[1, 1], M[1, 2]], ti.f64)
+    r2 = ti.Vector([M[2, 0], M[2, 1], M[2, 2]], ti.f64)
+    c01, c02, c12 = r0.cross(r1), r0.cross(r2), r1.cross(r2)
+    n01, n02, n12 = c01.norm_sqr(), c02.norm_sqr(), c12.norm_sqr()
+    v = c01
+    nv = n01
+    if n02 > nv:
+        v, nv = c02, n02
+    if n12 > nv:
+        v, nv = c12, n12
+    out = ti.Vector([0.0, 0.0, 0.0], ti.f64)
+    if nv > 0.0:
+        out = v / ti.sqrt(nv)
+    return out
+
+
+@ti.func
+def _sym_eig_shifted(A):
+    """Eigenvalues (ascending) and orthonormal, right-handed eigenvectors (columns) of a
+    symmetric 3x3 A. ti.sym_eig (Kopp's analytic method) has three flaws, measured on random
+    matrices: it forms p = tr(A)^2 - 3 c1, which cancels catastrophically when eigenvalues nearly
+    coincide (I + 1e-3 E: eigenvalues off by 2e-3); it is not scale-invariant (1e-6 E: off by as
+    much as they are large); and its eigenvectors are wrong for an exactly repeated eigenvalue
+    (x x^T: residual ~|A|). So its eigenvalues are taken of the traceless part scaled to unit
+    size, (A - tr(A)/3 I) / max|.|, where they are accurate to ~1e-15, and the eigenvectors are
+    built robustly (Eberly, "A robust eigensolver for 3x3 symmetric matrices"): the eigenvector
+    of the more isolated extreme eigenvalue from the largest cross product of rows of D - lam I,
+    the middle one from the 2x2 problem in its orthogonal complement, the third by a cross
+    product."""
+    m = A.trace() / 3.0
+    D = A - m * ti.Matrix.identity(ti.f64, 3)
+    s = 0.0
+    for i, j in ti.static(ti.ndrange(3, 3)):
+        s = ti.max(s, ti.abs(D[i, j]))
+    ev = ti.Vector([m, m, m], ti.f64)
+    Q = ti.Matrix.identity(ti.f64, 3)
+    if s > 0.0:
+        D = D / s
+        e, _q = ti.sym_eig(D, ti.f64)           # ascending eigenvalues of the normalised matrix
+        # the extreme eigenvalue farther from the middle one is simple: its vector first
+        k_ext = 2
+        lam_ext = e[2]
+        if e[1] - e[0] > e[2] - e[1]:
+            k_ext = 0
+            lam_ext = e[0]
+        x = _eigvec_of(D, lam_ext)
+        if x.norm_sqr() == 0.0:
+            x = ti.Vector([1.0, 0.0, 0.0], ti.f64)
+        u = _unit_perp(x)
+        w = x.cross(u)
+        # 2x2 restriction of D to span(u, w); eigenvector of the middle eigenvalue e[1]
+        a11 = u.dot(D @ u) - e[1]
+        a12 = u.dot(D @ w)
+        a22 = w.dot(D @ w) - e[1]
+        y = u
+        if ti.abs(a11) >= ti.abs(a22):
+            nn = ti.sqrt(a11 * a11 + a12 * a12)
+            if nn > 0.0:
+                y = (-a12 * u + a11 * w) / nn
+        else:
+            nn = ti.sqrt(a22 * a22 + a12 * a12)
+            if nn > 0.0:
+                y = (a22 * u - a12 * w) / nn
+        ev = s * e + m
+        if k_ext == 2:
+            Q = ti.Matrix.cols([y.cross(x), y, x])
+        else:
+            Q = ti.Matrix.cols([x, y, x.cross(y)])
+    return ev, Q
+
+
+@ti.func
+def _svd_rv(Fm):
+    """Rotation-variant SVD F = U diag(S) V^T (U, V in SO(3), S[0] carries det F's sign) from
+    the symmetric eigensystem of C = F^T F: ti.sym_eig (Kopp's hybrid analytic method, QL
+    fallback near degenerate eigenvalues; on the shifted matrix, see ``_sym_eig_shifted``) is ~10x cheaper than ti.svd's Jacobi iterations in
+    f64 and much cheaper to compile. u2 = F v2 / s2, u1 = F v1 orthogonalised against u2 and
+    normalised, u0 = u1 x u2, then s_k = (F v_k) . u_k (s0 signed). A (near) rank-deficient F
+    takes any unit u2 / u1 orthogonal to the others, which is still an SVD to round-off."""
+    ev, Vc = _sym_eig_shifted(Fm.transpose() @ Fm)           # ascending
+    # orthonormal, right-handed V (the analytic eigenvectors lose orthogonality to ~1e-8 when
+    # eigenvalues nearly coincide, e.g. F near a rotation; any basis of such an eigenspace is fine)
+    v2 = ti.Vector([Vc[0, 2], Vc[1, 2], Vc[2, 2]], ti.f64)
+    v2 = v2 / v2.norm()
+    v1 = ti.Vector([Vc[0, 1], Vc[1, 1], Vc[2, 1]], ti.f64)
+    v1 = v1 - v1.dot(v2) * v2
+    v1 = v1 / v1.norm()
+    v0 = v1.cross(v2)
+    V = ti.Matrix.cols([v0, v1, v2])
+    f0 = Fm @ v0
+    f1 = Fm @ v1
+    f2 = Fm @ v2
+    n2 = f2.norm()
+    u2 = ti.Vector([0.0, 0.0, 1.0], ti.f64)
+    if n2 > 0.0:
+        u2 = f2 / n2
+    u1 = f1 - f1.dot(u2) * u2
+    n1 = u1.norm()
+    if n1 > 1e-12 * n2:
+        u1 = u1 / n1
+    else:
+        u1 = _unit_perp(u2)
+    u0 = u1.cross(u2)
+    U = ti.Matrix.cols([u0, u1, u2])
+    S = ti.Vector([f0.dot(u0), f1.dot(u1), f2.dot(u2)], ti.f64)
+    return U, S, V
+
+
+@ti.func
+def _add_rank1(Hm: ti.template(), c, bv):
+    """Hm += c bv bv^T (9x9, 9-vector); runtime loops keep the compiled code small."""
+    for r in range(9):
+        for q in range(9):
+            Hm[r, q] += c * bv[r] * bv[q]
+
+
+@ti.func
+def _vec9(B):
+    return ti.Vector([B[0, 0], B[0, 1], B[0, 2], B[1, 0], B[1, 1], B[1, 2], B[2, 0], B[2, 1], B[2, 2]], ti.f64)
+
+
+@ti.func
+def _hessian(Fm, m, l, al0, al1, al2, axes: ti.template(), stable, mode):
+    """d^2 W / dF^2 (9x9, vec index 3a + b) of one point: exact (mode 1) or PSD-projected
+    (mode 2; see the module docstring)."""
+    J = Fm.determinant()
+    gv = _vec9(_cof(Fm))
+    dpsi = l * (J - 1.0) - stable * m
+    Hm = ti.Matrix.zero(ti.f64, 9, 9)
+    for r in range(9):
+        Hm[r, r] = m
+    _add_rank1(Hm, l, gv)                                   # lam cof cof^T
+    for a, cc in ti.static(ti.ndrange(3, 3)):               # psi' eps_aci eps_bdj F_ij (36 entries)
+        for i, si in ti.static(_EPS2[(a, cc)]):
+            for b, d in ti.static(ti.ndrange(3, 3)):
+                for j, sj in ti.static(_EPS2[(b, d)]):
+                    Hm[3 * a + b, 3 * cc + d] += dpsi * (si * sj) * Fm[i, j]
+    if mode == 2:
+        # analytic eigensystem of mu I + psi'' g g^T + psi' H_J (Smith et al. 2019): with
+        # F = U S V^T, 6 twist/flip modes U (e_i e_j^T -+ e_j e_i^T) V^T / sqrt 2 with
+        # eigenvalues mu +- psi' s_k, and 3 scaling modes U diag(q) V^T, q the eigenvectors
+        # of mu I + psi'' gh gh^T + psi' [[0,s2,s1],[s2,0,s0],[s1,s0,0]], gh = (s1 s2, s0 s2, s0 s1).
+        # H_proj = H_exact - sum over the negative modes of lambda_m b_m b_m^T (usually few)
+        U, S, V = _svd_rv(Fm)
+        s0, s1, s2 = S[0], S[1], S[2]
+        gh = ti.Vector([s1 * s2, s0 * s2, s0 * s1], ti.f64)
+        Ms = m * ti.Matrix.identity(ti.f64, 3) + l * gh.outer_product(gh) + dpsi * ti.Matrix(
+            [[0.0, s2, s1], [s2, 0.0, s0], [s1, s0, 0.0]], ti.f64)
+        ev, Q = _sym_eig_shifted(Ms)
+        for q in range(3):
+            if ev[q] < 0.0:
+                Dq = ti.Matrix([[Q[0, q], 0.0, 0.0], [0.0, Q[1, q], 0.0], [0.0, 0.0, Q[2, q]]], ti.f64)
+                _add_rank1(Hm, -ev[q], _vec9(U @ Dq @ V.transpose()))
+        for i, j, k in ti.static([(1, 2, 0), (0, 2, 1), (0, 1, 2)]):
+            for sgn in ti.static([1.0, -1.0]):
+                # A = (e_i e_j^T + sgn e_j e_i^T)/sqrt2: sgn=-1 twist (mu + psi' s_k), +1 flip (mu - psi' s_k)
+                lam_t = m - sgn * dpsi * S[k]
+                if lam_t < 0.0:
+                    Bt = (U[:, i].outer_product(V[:, j]) + sgn * U[:, j].outer_product(V[:, i])) * (0.5 ** 0.5)
+                    _add_rank1(Hm, -lam_t, _vec9(Bt))
+    al = ti.Vector([al0, al1, al2], ti.f64)
+    for k in ti.static(range(3)):
+        # 4 alpha (F a a^T)(F a a^T)^T + 2 alpha (I4 - 1) I3 x a a^T (the latter dropped when
+        # negative for the PSD mode)
+        ak = ti.Vector([axes[k, 0], axes[k, 1], axes[k, 2]], ti.f64)
+        Fa = Fm @ ak
+        I4 = Fa.dot(Fa)
+        c2 = 2.0 * al[k] * (I4 - 1.0)
+        if mode == 2 and c2 < 0.0:
+            c2 = 0.0
+        _add_rank1(Hm, 4.0 * al[k], _vec9(Fa.outer_product(ak)))
+        for a in range(3):
+            for b in range(3):
+                for d in range(3):
+                    Hm[3 * a + b, 3 * a + d] += c2 * ak[b] * ak[d]
+    return Hm
+
+
 @ti.kernel
 def point_eval(F: _nd3, mu: _nd1, lam: _nd1, alpha: _nd2, axes: _nd2, stable: ti.f64, mode: ti.i32,
                psi: _nd1, P: _nd3, H: _nd3):
@@ -96,69 +294,14 @@ def point_eval(F: _nd3, mu: _nd1, lam: _nd1, alpha: _nd2, axes: _nd2, stable: ti
         Fm = ti.Matrix.zero(ti.f64, 3, 3)
         for a, b in ti.static(ti.ndrange(3, 3)):
             Fm[a, b] = F[n, a, b]
-        m = mu[n]
-        l = lam[n]
-        e, Pm, g, dpsi = _energy_stress(Fm, m, l, alpha[n, 0], alpha[n, 1], alpha[n, 2], axes, stable)
+        e, Pm, _g, _d = _energy_stress(Fm, mu[n], lam[n], alpha[n, 0], alpha[n, 1], alpha[n, 2], axes, stable)
         psi[n] = e
         for a, b in ti.static(ti.ndrange(3, 3)):
             P[n, a, b] = Pm[a, b]
         if mode >= 1:
-            for a in ti.static(range(3)):
-                for b in ti.static(range(3)):
-                    for cc in ti.static(range(3)):
-                        for d in ti.static(range(3)):
-                            h = l * g[a, b] * g[cc, d]
-                            if ti.static(a == cc and b == d):
-                                h += m
-                            for i, si in ti.static(_EPS2[(a, cc)]):
-                                for j, sj in ti.static(_EPS2[(b, d)]):
-                                    h += dpsi * (si * sj) * Fm[i, j]
-                            H[n, 3 * a + b, 3 * cc + d] = h
-        if mode == 2:
-            # analytic eigensystem of mu I + psi'' g g^T + psi' H_J (Smith et al. 2019): with
-            # F = U S V^T, 6 twist/flip modes U (e_i e_j^T -+ e_j e_i^T) V^T / sqrt 2 with
-            # eigenvalues mu +- psi' s_k, and 3 scaling modes U diag(q) V^T, q the eigenvectors
-            # of mu I + psi'' gh gh^T + psi' [[0,s2,s1],[s2,0,s0],[s1,s0,0]], gh = (s1 s2, s0 s2, s0 s1)
-            U, S, V = ti.svd(Fm, ti.f64)
-            s0, s1, s2 = S[0, 0], S[1, 1], S[2, 2]
-            gh = ti.Vector([s1 * s2, s0 * s2, s0 * s1], ti.f64)
-            Ms = m * ti.Matrix.identity(ti.f64, 3) + l * gh.outer_product(gh) + dpsi * ti.Matrix(
-                [[0.0, s2, s1], [s2, 0.0, s0], [s1, s0, 0.0]], ti.f64)
-            ev, Q = ti.sym_eig(Ms, ti.f64)
-            # H_proj = H_exact - sum over negative modes of lambda_m b_m b_m^T (usually few)
-            for q in ti.static(range(3)):
-                lam_q = ev[q]
-                if lam_q < 0.0:
-                    Bq = U @ ti.Matrix([[Q[0, q], 0.0, 0.0], [0.0, Q[1, q], 0.0], [0.0, 0.0, Q[2, q]]], ti.f64) @ V.transpose()
-                    for r in ti.static(range(9)):
-                        for c_ in ti.static(range(9)):
-                            H[n, r, c_] -= lam_q * Bq[r // 3, r % 3] * Bq[c_ // 3, c_ % 3]
-            for i, j, k, sk in ti.static([(1, 2, 0, 0), (0, 2, 1, 1), (0, 1, 2, 2)]):
-                sig = S[sk, sk]
-                for sgn in ti.static([1.0, -1.0]):
-                    # A = (e_i e_j^T + sgn e_j e_i^T)/sqrt2: sgn=-1 twist (mu + psi' s_k), +1 flip (mu - psi' s_k)
-                    lam_t = m - sgn * dpsi * sig
-                    if lam_t < 0.0:
-                        Bt = (U[:, i].outer_product(V[:, j]) + sgn * U[:, j].outer_product(V[:, i])) * (0.5 ** 0.5)
-                        for r in ti.static(range(9)):
-                            for c_ in ti.static(range(9)):
-                                H[n, r, c_] -= lam_t * Bt[r // 3, r % 3] * Bt[c_ // 3, c_ % 3]
-        if mode > 0:
-            for k in ti.static(range(3)):
-                ak = ti.Vector([axes[k, 0], axes[k, 1], axes[k, 2]], ti.f64)
-                Fa = Fm @ ak
-                I4 = Fa.dot(Fa)
-                c2 = 2.0 * alpha[n, k] * (I4 - 1.0)
-                if mode == 2 and c2 < 0.0:
-                    c2 = 0.0
-                for a in ti.static(range(3)):
-                    for b in ti.static(range(3)):
-                        for cc in ti.static(range(3)):
-                            for d in ti.static(range(3)):
-                                h = 4.0 * alpha[n, k] * Fa[a] * ak[b] * Fa[cc] * ak[d]
-                                if ti.static(a == cc):
-                                    h += c2 * ak[b] * ak[d]
-                                H[n, 3 * a + b, 3 * cc + d] += h
+            Hm = _hessian(Fm, mu[n], lam[n], alpha[n, 0], alpha[n, 1], alpha[n, 2], axes, stable, mode)
+            for r, c_ in ti.ndrange(9, 9):
+                H[n, r, c_] = Hm[r, c_]
 
 
 def lame(E_iso: np.ndarray, E_aniso: np.ndarray, nu: float):
@@ -202,6 +345,7 @@ def stress_eval(F: _nd3, mat: _nd2, axes: _nd2, stable: ti.f64, Pv: _nd3, out: _
     Pv[a,c,b] = vol_c P_c[a,b] (N m), so that the reduced gradient is one GEMM
     Pv.reshape(3, 3C) @ G.reshape(3C, K)."""
     out[0] = 0.0
+    ti.loop_config(serialize=_SERIAL_SMALL)
     for n in range(F.shape[1]):
         Fm = ti.Matrix.zero(ti.f64, 3, 3)
         for a, b in ti.static(ti.ndrange(3, 3)):
@@ -220,14 +364,25 @@ HESSIAN_BLOCKS = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
 
 
 @ti.kernel
-def hessian_left_upper(H: _nd3, Gv: _nd3, Y: _nd4):
-    """First half of the reduced Hessian assembly for the blocks a <= c (``HESSIAN_BLOCKS``),
-    in GEMM-ready layout: Y[t,p,n,d] = sum_b Gv[n,p,b] H[n,3a+b,3c+d] with (a,c) = block t;
-    H (N,9,9), Gv (N,K,3) (volume-weighted dF/dZ), Y (6,K,N,3). Block (a,c) of the reduced
-    Hessian is then Y[t].reshape(K, 3N) @ G.reshape(3N, K); the others follow by symmetry."""
-    for p, n in ti.ndrange(Gv.shape[1], H.shape[0]):
-        for t in ti.static(range(6)):
-            a, c = ti.static(HESSIAN_BLOCKS[t])
-            for d in ti.static(range(3)):
-                Y[t, p, n, d] = (Gv[n, p, 0] * H[n, 3 * a, 3 * c + d] + Gv[n, p, 1] * H[n, 3 * a + 1, 3 * c + d]
-                                 + Gv[n, p, 2] * H[n, 3 * a + 2, 3 * c + d])
+def hessian_rows(F: _nd3, mat: _nd2, axes: _nd2, stable: ti.f64, mode: ti.i32, Gv: _nd3, Yt: _nd4):
+    """Per-point Hessians contracted with dF/dZ, in the layout of one GEMM for the 6 blocks
+    a <= c (``HESSIAN_BLOCKS``) of the reduced elastic Hessian:
+
+        Yt[n, d, t, p] = sum_b Gv[n, b, p] H_n[3a + b, 3c + d],   (a, c) = HESSIAN_BLOCKS[t]
+
+    F (3,C,3) in the solver's GEMM layout F[a,n,b] = F_n[a,b]; mat (C,6) rows (vol, mu, lam,
+    alpha_1..3); mode 1 exact, 2 PSD-projected H_n (computed in registers, never stored);
+    Gv (C,3,K) volume-weighted dF/dZ, Gv[n,b,p] = vol_n G_n[p,b] (p contiguous: the inner loop); Yt (C,3,6,K), each point's rows contiguous. Block t of the
+    reduced Hessian is (G2 @ Yt.reshape(3C, 6K))[:, tK:(t+1)K].T with G2[q,(n,d)] = G_n[q,d]."""
+    for n in range(Gv.shape[0]):
+        Fm = ti.Matrix.zero(ti.f64, 3, 3)
+        for a, b in ti.static(ti.ndrange(3, 3)):
+            Fm[a, b] = F[a, n, b]
+        Hm = _hessian(Fm, mat[n, 1], mat[n, 2], mat[n, 3], mat[n, 4], mat[n, 5], axes, stable, mode)
+        for p in range(Gv.shape[2]):
+            g0, g1, g2 = Gv[n, 0, p], Gv[n, 1, p], Gv[n, 2, p]
+            for t in ti.static(range(6)):
+                a, c = ti.static(HESSIAN_BLOCKS[t])
+                for d in ti.static(range(3)):
+                    Yt[n, d, t, p] = (g0 * Hm[3 * a, 3 * c + d] + g1 * Hm[3 * a + 1, 3 * c + d]
+                                      + g2 * Hm[3 * a + 2, 3 * c + d])

@@ -52,12 +52,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import LinAlgError, cho_factor, cho_solve
+from scipy.linalg import LinAlgError, cho_factor
+from scipy.linalg.lapack import dpotrs
 from threadpoolctl import threadpool_limits
 
 from gdgen.methods import Diverged
 from gdgen.reduced_model import ReducedModel
-from gdgen.sim.kernels import HESSIAN_BLOCKS, eval_points, hessian_left_upper, lame, stress_eval
+from gdgen.sim.kernels import HESSIAN_BLOCKS, eval_points, hessian_rows, lame, stress_eval
+from gdgen.ti_runtime import PreparedLaunch
 
 
 @dataclass
@@ -122,6 +124,16 @@ def gradient_basis(points: np.ndarray, w: np.ndarray, grad_w: np.ndarray) -> np.
     return np.ascontiguousarray(G.reshape(n, 4 * J1, 3))
 
 
+def _chol_solve(fac, b: np.ndarray) -> np.ndarray:
+    """A^-1 b from ``cho_factor(A, lower=True)``: LAPACK potrs directly (scipy's cho_solve
+    wrapper costs ~15 us of checks per call, more than the 100 x 100 solve itself)."""
+    c, lower = fac
+    x, info = dpotrs(c, b, lower=int(lower))
+    if info != 0:
+        raise Diverged(f"Cholesky solve failed (LAPACK info {info})")
+    return x
+
+
 class ReducedSolver:
     """Backward-Euler Newton integrator of a :class:`ReducedModel` (see module docstring).
 
@@ -151,10 +163,10 @@ class ReducedSolver:
         vol = np.asarray(model.volume, np.float64)
         self.cvol = vol[idx] * (vol.sum() / vol[idx].sum())
         self.G = gradient_basis(X[idx], model.w[idx], model.grad_w[idx])  # (C,K,3)
-        self.Gv = self.G * self.cvol[:, None, None]
+        self.Gv = np.ascontiguousarray((self.G * self.cvol[:, None, None]).transpose(0, 2, 1))  # (C,3,K)
         self._Y = None  # scratch of the Hessian assembly
-        self.Gt = np.ascontiguousarray(self.G.transpose(0, 2, 1).reshape(-1, self.K))  # [(n,d), q]
-        self.G2 = np.ascontiguousarray(self.Gt.T)          # [q, (n,d)]: F = I + Z G2 in one GEMM
+        # [q, (n,d)]: F = I + Z G2 in one GEMM; G2.T (a view) is dF/dZ in [(n,d), q] for the gradient
+        self.G2 = np.ascontiguousarray(self.G.transpose(1, 0, 2).reshape(self.K, -1))
         self._F3 = np.empty((3, len(idx), 3))              # scratch: F[a,n,b], vol P[a,n,b]
         self._Pv = np.empty((3, len(idx), 3))
         E = np.asarray(model.E, np.float64)
@@ -191,6 +203,7 @@ class ReducedSolver:
         self._factor_key = None
         self._last = None  # (Z, V, V_in) of the last step, for the predictor
         self._kron_key = None  # (h, c_fix) of the cached _kron_blocks
+        self._quad_key = None  # (h, c_fix, damping, H version) of the cached quadratic-term matrix
         self.hessian_assemblies = 0
         self.stats: list[StepStats] = []
         self.energy_trace: list[list[float]] | None = None
@@ -208,6 +221,11 @@ class ReducedSolver:
             self.lam = self.lam + self.mu
         # (C,6) rows (vol, mu, lam, alpha_1..3) for the stress kernel of the order-1 path
         self._mat = np.ascontiguousarray(np.column_stack([self.cvol, self.mu, self.lam, self.alpha]))
+        self._eout = np.empty(1)
+        # bound once to the scratch buffers: each evaluation only writes F into _F3 and relaunches
+        self._stress_launch = PreparedLaunch(stress_eval, self._F3, self._mat, self.axes,
+                                             float(bool(self.cfg.stable)), self._Pv, self._eout)
+        self._hessian_launch: dict[int, PreparedLaunch] = {}  # per Hessian mode, bound to _mat
 
     # ------------------------------------------------------------------ energy pieces
     def positions(self, Z: np.ndarray) -> np.ndarray:
@@ -221,50 +239,65 @@ class ReducedSolver:
     def elastic(self, Z: np.ndarray, order: int = 2, project: int | None = None):
         """Elastic energy s sum_c vol_c W(F_c) (J), gradient (3,K) and Hessian (3K,3K).
 
-        order 0/1: F of all cubature points in one GEMM, energy and stress in one Taichi launch
-        (:func:`stress_eval`), the gradient in one GEMM; order 2 adds the per-point 9x9
-        Hessians and the reduced assembly (two Taichi kernels + one GEMM)."""
-        project = self.cfg.project if project is None else project
-        if order < 2:
-            n = self.G.shape[0]
-            F3 = self._F3                                   # [a, n, b] = F_n[a, b]
-            np.matmul(np.ascontiguousarray(Z, np.float64), self.G2, out=F3.reshape(3, 3 * n))
-            for a in range(3):
-                F3[a, :, a] += 1.0
-            out = np.empty(1)
-            stress_eval(F3, self._mat, self.axes, float(bool(self.cfg.stable)), self._Pv, out)
-            g = self._Pv.reshape(3, 3 * n) @ self.Gt if order == 1 else None
-            return float(out[0]), g, None
-        F = self.deformation_gradients(Z)
-        mode = 1 if project in (0, 3) else 2
-        psi, P, H = eval_points(F, self.mu, self.lam, self.alpha, self.axes, self.cfg.stable, mode)
-        e = float(self.cvol @ psi)
-        Pv = (P * self.cvol[:, None, None]).transpose(1, 0, 2).reshape(3, -1)   # [a,(n,b)]
-        g = Pv @ self.Gt
-        return e, g, self._assemble_reduced(H, project)
+        F of all cubature points in one GEMM, energy and stress in one Taichi launch
+        (:func:`stress_eval`), the gradient in one GEMM; order 2 adds :meth:`elastic_hessian`."""
+        n = self.G.shape[0]
+        self._fill_F(Z)
+        self._stress_launch.launch()                    # F3 -> (sum vol W, vol P) in _eout, _Pv
+        # G2.T (a view, not a transposed copy): the second GEMM reads the matrix the first just streamed
+        g = self._Pv.reshape(3, 3 * n) @ self.G2.T if order >= 1 else None
+        H = self._hessian_at_F(project) if order >= 2 else None
+        return float(self._eout[0]), g, H
 
-    def _assemble_reduced(self, H, project):
-        """sum_n vol_n dF_n/dZ^T H_n dF_n/dZ (3K,3K) for the per-point 9x9 Hessians H (C,9,9)."""
-        G, Gv, Gt = self.G, self.Gv, self.Gt
+    def elastic_hessian(self, Z: np.ndarray, project: int | None = None) -> np.ndarray:
+        """PSD (``project`` 2 or 3) or exact (0) elastic Hessian (3K,3K) at Z, J per unit Z^2."""
+        self._fill_F(Z)
+        return self._hessian_at_F(project)
+
+    def _fill_F(self, Z):
+        """F of every cubature point into the scratch _F3[a, n, b] = F_n[a, b] (one GEMM)."""
+        F3 = self._F3
+        np.matmul(np.ascontiguousarray(Z, np.float64), self.G2, out=F3.reshape(3, -1))
+        for a in range(3):
+            F3[a, :, a] += 1.0
+
+    def _hessian_at_F(self, project=None):
+        """sum_n vol_n dF_n/dZ^T H_n dF_n/dZ (3K,3K) at the F in _F3.
+
+        Hs[(a,p),(c,q)] = sum_n vol_n sum_{b,d} G[n,p,b] H_n[(a,b),(c,d)] G[n,q,d]: one Taichi
+        launch forms the per-point Hessians (in registers) contracted with Gv for the 6 blocks
+        a <= c (:func:`hessian_rows`), one GEMM with G2 sums over points; the 3 blocks c < a are
+        transposes (H_n is symmetric). ``project = 3`` takes the per-point 9x9 Hessians from
+        :func:`eval_points`, clamps their eigenvalues in NumPy and contracts them in NumPy (a
+        slow reference of the analytic projection)."""
+        project = self.cfg.project if project is None else project
+        Gv = self.Gv                                        # (C,3,K) volume-weighted dF/dZ
+        n, K = Gv.shape[0], self.K
         if self._Y is None:
-            self._Y = np.empty((6, self.K, G.shape[0], 3))
-        Y = self._Y
-        if project == 3:  # exact per-point eigenvalue clamp of the 9x9 Hessian
+            self._Y = np.empty((n, 3, 6, K))
+        Yt = self._Y
+        if project == 3:
+            F = np.ascontiguousarray(self._F3.transpose(1, 0, 2))
+            _, _, H = eval_points(F, self.mu, self.lam, self.alpha, self.axes, self.cfg.stable, 1)
             lam_, V = np.linalg.eigh(H)
-            H = (V * np.maximum(lam_, 0.0)[:, None, :]) @ np.transpose(V, (0, 2, 1))
-        # Hs[(a,p),(c,q)] = sum_n vol_n sum_{b,d} G[n,p,b] H[n,(a,b),(c,d)] G[n,q,d]: the Taichi
-        # kernel forms Y[t,p,(n,d)] = sum_b Gv[n,p,b] H[n,a,b,c,d] for the 6 blocks a <= c, then
-        # one GEMM with G; the 3 blocks c < a are transposes (H_n is symmetric)
-        n, K = G.shape[0], self.K
-        hessian_left_upper(np.ascontiguousarray(H), Gv, Y)
-        B = (Y.reshape(6 * K, 3 * n) @ Gt).reshape(6, K, K)
+            H5 = ((V * np.maximum(lam_, 0.0)[:, None, :]) @ np.transpose(V, (0, 2, 1))).reshape(n, 3, 3, 3, 3)
+            for t, (a, c) in enumerate(HESSIAN_BLOCKS):
+                Yt[:, :, t, :] = np.einsum("nbp,nbd->ndp", Gv, H5[:, a, :, c, :])
+        else:
+            mode = 2 if project == 2 else 1
+            if mode not in self._hessian_launch:
+                self._hessian_launch[mode] = PreparedLaunch(hessian_rows, self._F3, self._mat, self.axes,
+                                                            float(bool(self.cfg.stable)), mode, Gv, Yt)
+            self._hessian_launch[mode].launch()
+        Bt = self.G2 @ Yt.reshape(3 * n, 6 * K)             # [q, (t, p)] = block_t[p, q]
         Hs = np.empty((3, K, 3, K))
         for t, (a, c) in enumerate(HESSIAN_BLOCKS):
+            B = Bt[:, t * K:(t + 1) * K]
             if a == c:
-                Hs[a, :, a, :] = 0.5 * (B[t] + B[t].T)
+                Hs[a, :, a, :] = 0.5 * (B + B.T)
             else:
-                Hs[a, :, c, :] = B[t]
-                Hs[c, :, a, :] = B[t].T
+                Hs[a, :, c, :] = B.T
+                Hs[c, :, a, :] = B
         self.hessian_assemblies += 1
         return Hs.reshape(3 * K, 3 * K)
 
@@ -334,27 +367,20 @@ class ReducedSolver:
     # ------------------------------------------------------------------ the step
     def step_energy(self, Z, ctx, order=2):
         """Total incremental potential at Z for the step context ``ctx`` (see :meth:`step`):
-        energy (J), gradient (3,K) for order >= 1, exact-at-Z PSD Hessian (3K,3K) for order 2."""
-        h = self.h
-        Mk = self.M / h**2
-        dZ = Z - ctx["Zpred"]
+        energy (J), gradient (3,K) for order >= 1, exact-at-Z PSD Hessian (3K,3K) for order 2.
+
+        Every term but the elastic and floor ones is quadratic in Z with a Hessian A that is
+        constant over the step (kinetic M/h^2, fixed-point penalty, lagged damping matrix), so it
+        is evaluated as 1/2 w^T A w + r^T w + c in w = Z - Zpred (centred at the predictor, where
+        w is the step's small correction): one (3K,3K) mat-vec instead of a product per term."""
+        w = (Z - ctx["Zpred"]).ravel()
+        Aw = ctx["A"] @ w
         e_el, g_el, H_el = self.elastic(Z, order)
-        e = 0.5 * float(np.sum((dZ @ Mk) * dZ)) + e_el - float(np.sum(ctx["Fext"] * Z))
+        e = 0.5 * float(w @ Aw) + float(ctx["r"] @ w) + ctx["c"] + e_el
         g = None
         if order >= 1:
-            g = dZ @ Mk + g_el - ctx["Fext"]
-        if self.has_pins:
-            Mf = self.cfg.c_fix / h**2 * self.M_fix
-            e += 0.5 * float(np.sum((Z @ Mf) * Z))
-            if order >= 1:
-                g = g + Z @ Mf
-        if ctx.get("Kd") is not None:
-            D = (Z - ctx["Zn"]).ravel()
-            Kd = ctx["Kd"]
-            e += 0.5 * float(D @ Kd @ D)
-            if order >= 1:
-                g = g + (Kd @ D).reshape(3, -1)
-        H = self._newton_matrix(ctx, H_el) if order >= 2 else None
+            g = (Aw + ctx["r"]).reshape(3, -1) + g_el
+        H = ctx["A"] + H_el if order >= 2 else None
         if self.floor is not None:
             e_f, g_f, H_f = self._floor_terms(Z, ctx["x_start"], ctx["lam_n"], order)
             e += e_f
@@ -376,16 +402,41 @@ class ReducedSolver:
         return self._kron
 
     def make_context(self, Zn, Vn, Fext):
-        ctx = {"Zn": Zn, "Zpred": Zn + self.h * Vn, "Fext": Fext}
+        """The step's constants: predictor Zpred = Z_n + h V_n, load, and the quadratic part of
+        the incremental potential, 1/2 w^T A w + r^T w + c in w = Z - Zpred, with
+        A = I3 x M/h^2 + I3 x c_fix M_fix/h^2 + K_d (K_d = gamma/h x the lagged elastic Hessian),
+        r = A_fix Zpred + K_d (Zpred - Z_n) - F_ext and c its value at w = 0."""
+        Zpred = Zn + self.h * Vn
+        ctx = {"Zn": Zn, "Zpred": Zpred, "Fext": Fext, "Kd": None, "kd_version": None}
         gamma = self.cfg.damping
-        ctx["Kd"] = None
-        ctx["kd_version"] = None
         if gamma > 0:
             if not (self.cfg.hessian_reuse and self._H_lag is not None):
                 self._assemble_hessian(Zn)
             # lagged: the elastic Hessian of the last refresh (at Z_n without reuse)
-            ctx["Kd"] = (gamma / self.h) * self._H_lag
             ctx["kd_version"] = self._H_version
+        key = (self.h, self.cfg.c_fix, gamma, ctx["kd_version"])
+        if self._quad_key != key:  # A only changes with a new lagged Hessian (damping) or h
+            kin, fix, _ = self._kron_blocks()
+            A = kin + fix if self.has_pins else kin.copy()
+            Kd = (gamma / self.h) * self._H_lag if gamma > 0 else None
+            if Kd is not None:
+                A += Kd
+            self._quad, self._quad_key = (A, Kd), key
+        A, Kd = self._quad
+        ctx["Kd"] = Kd
+        zp = Zpred.ravel()
+        r = -np.asarray(Fext, np.float64).ravel()
+        c = float(r @ zp)
+        if self.has_pins:
+            fz = self._kron_blocks()[1] @ zp
+            r = r + fz
+            c += 0.5 * float(zp @ fz)
+        if Kd is not None:
+            dz = zp - Zn.ravel()
+            kz = Kd @ dz
+            r = r + kz
+            c += 0.5 * float(dz @ kz)
+        ctx["A"], ctx["r"], ctx["c"] = A, r, c
         if self.floor is not None:
             ctx["x_start"] = self.positions(Zn)
             ctx["lam_n"] = self.normal_force(Zn)
@@ -393,18 +444,13 @@ class ReducedSolver:
 
     def _assemble_hessian(self, Z):
         """Assemble the PSD elastic Hessian at Z as the (lagged) Newton matrix."""
-        self._H_lag = self.elastic(Z, 2)[2]
+        self._H_lag = self.elastic_hessian(Z)
         self._H_version += 1
 
     def _newton_matrix(self, ctx, H_el=None):
-        """M/h^2 + H_el (default: the lagged H_lag) + fixed penalty + damping (3K,3K): the
-        Hessian of every term of the step energy but the floor."""
-        A = self._kron_blocks()[0] + (self._H_lag if H_el is None else H_el)
-        if self.has_pins:
-            A = A + self._kron_blocks()[1]
-        if ctx["Kd"] is not None:
-            A = A + ctx["Kd"]
-        return A
+        """ctx["A"] (kinetic + fixed penalty + damping) + H_el (default: the lagged H_lag)
+        (3K,3K): the Hessian of every term of the step energy but the floor."""
+        return ctx["A"] + (self._H_lag if H_el is None else H_el)
 
     def _solve(self, gr, ctx, Z):
         """Newton direction -A^-1 gr in the free directions. Without a floor A is constant while
@@ -412,7 +458,7 @@ class ReducedSolver:
         Q = None if self.n_removed == 0 else self._kron_blocks()[2]
         key = (self._H_version, ctx["kd_version"], self.h)
         if self.floor is None and self._factor_key == key:
-            return -cho_solve(self._factor, gr, check_finite=False)
+            return -_chol_solve(self._factor, gr)
         A = self._newton_matrix(ctx)
         if self.floor is not None:
             A = A + self._floor_terms(Z, ctx["x_start"], ctx["lam_n"], 2)[2]
@@ -424,7 +470,7 @@ class ReducedSolver:
             raise Diverged(f"singular or non-finite Newton system: {exc}") from exc
         if self.floor is None:
             self._factor, self._factor_key = fac, key
-        return -cho_solve(fac, gr, check_finite=False)
+        return -_chol_solve(fac, gr)
 
     def _lbfgs_direction(self, gr, ctx, Z, hist):
         """-H^-1 gr by the L-BFGS two-loop recursion with the lagged Newton matrix as H_0

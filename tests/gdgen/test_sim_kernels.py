@@ -132,3 +132,112 @@ def test_stress_eval_gemm_layout_matches_point_eval(stable):
     np.testing.assert_allclose(out[0], vol @ psi, rtol=1e-12, atol=1e-12 * float(np.abs(vol * psi).sum()))
     np.testing.assert_allclose(Pv.transpose(1, 0, 2), vol[:, None, None] * P, rtol=1e-13,
                                atol=1e-13 * float(np.abs(vol[:, None, None] * P).max()))
+
+
+# ---------------------------------------------------------------- per-point eigen / SVD helpers
+from gdgen.sim import kernels as _k  # noqa: E402
+from gdgen.ti_runtime import ensure_init  # noqa: E402
+
+_ti = ensure_init()
+_nd2 = _ti.types.ndarray(dtype=_ti.f64, ndim=2)
+_nd3 = _ti.types.ndarray(dtype=_ti.f64, ndim=3)
+
+
+@_ti.kernel
+def _sym_eig_points(A: _nd3, ev: _nd2, Q: _nd3):
+    for n in range(A.shape[0]):
+        Am = _ti.Matrix.zero(_ti.f64, 3, 3)
+        for a, b in _ti.static(_ti.ndrange(3, 3)):
+            Am[a, b] = A[n, a, b]
+        e, q = _k._sym_eig_shifted(Am)
+        for a, b in _ti.static(_ti.ndrange(3, 3)):
+            Q[n, a, b] = q[a, b]
+        for a in _ti.static(range(3)):
+            ev[n, a] = e[a]
+
+
+@_ti.kernel
+def _svd_points(F: _nd3, U: _nd3, S: _nd2, V: _nd3):
+    for n in range(F.shape[0]):
+        Fm = _ti.Matrix.zero(_ti.f64, 3, 3)
+        for a, b in _ti.static(_ti.ndrange(3, 3)):
+            Fm[a, b] = F[n, a, b]
+        u, s, v = _k._svd_rv(Fm)
+        for a, b in _ti.static(_ti.ndrange(3, 3)):
+            U[n, a, b] = u[a, b]
+            V[n, a, b] = v[a, b]
+        for a in _ti.static(range(3)):
+            S[n, a] = s[a]
+
+
+def _near_rotations(n, eps, seed):
+    rng = np.random.default_rng(seed)
+    R = np.stack([_rot(rng) for _ in range(n)])
+    return R @ (np.eye(3) + eps * rng.standard_normal((n, 3, 3)))
+
+
+@pytest.mark.parametrize("scale,offset", [(1e-6, 0.0), (1e-6, 1.0), (1e-3, 1.0), (1.0, 0.0), (1e4, 5e4),
+                                          ("rank1", 0.0), ("rank1", 2.0)])
+def test_shifted_sym_eig_is_accurate_for_tiny_and_nearly_degenerate_matrices(scale, offset):
+    """ti.sym_eig alone loses the eigenvalues of 1e-6 E and of I + 1e-3 E (errors ~ the gaps) and
+    the eigenvectors of x x^T (a repeated eigenvalue); the robust form must give the eigen-pairs
+    to ~1e-15 of the matrix size."""
+    rng = np.random.default_rng(7)
+    E = rng.standard_normal((120, 3, 3))
+    if scale == "rank1":  # eigenvalues (offset, offset, offset + |x|^2)
+        x = rng.standard_normal((120, 3))
+        A = offset * np.eye(3) + np.einsum("na,nb->nab", x, x)
+    else:
+        A = offset * np.eye(3) + scale * (E + E.transpose(0, 2, 1))
+    ev = np.full((len(A), 3), np.nan)
+    Q = np.full((len(A), 3, 3), np.nan)
+    _sym_eig_points(A, ev, Q)
+    size = np.abs(A).max()
+    # backward-stable 3x3 eigen-solvers: errors of a few hundred ulps of |A|
+    np.testing.assert_allclose(ev, np.linalg.eigvalsh(A), rtol=0, atol=1e-13 * size)
+    np.testing.assert_allclose(A @ Q, Q * ev[:, None, :], rtol=0, atol=1e-13 * size)
+    np.testing.assert_allclose(np.transpose(Q, (0, 2, 1)) @ Q, np.tile(np.eye(3), (len(A), 1, 1)), atol=1e-12)
+
+
+@pytest.mark.parametrize("kind", ["near_rotation", "general", "inverted", "rank_deficient"])
+def test_rotation_variant_svd_reconstructs_F(kind):
+    """F = U diag(S) V^T with U, V in SO(3) (S[0] carries det F's sign), to round-off, in the
+    regimes that break a naive eigen-based SVD: F within 1e-6 of a rotation (all singular values
+    nearly equal), inverted elements, and F of rank 1 (a collapsed cubature point)."""
+    rng = np.random.default_rng(8)
+    n = 150
+    if kind == "near_rotation":
+        F = _near_rotations(n, 1e-6, 9)
+    elif kind == "general":
+        F = np.eye(3) + 0.6 * rng.standard_normal((n, 3, 3))
+    elif kind == "inverted":
+        F = _near_rotations(n, 0.2, 10) @ np.diag([-1.0, 1.0, 1.0])
+    else:
+        F = np.einsum("na,nb->nab", rng.standard_normal((n, 3)), rng.standard_normal((n, 3)))
+    U = np.full((n, 3, 3), np.nan)
+    V = np.full((n, 3, 3), np.nan)
+    S = np.full((n, 3), np.nan)
+    _svd_points(F, U, S, V)
+    eye = np.tile(np.eye(3), (n, 1, 1))
+    scale = np.abs(F).max(axis=(1, 2))[:, None, None]
+    assert np.abs(np.einsum("nab,nb,ncb->nac", U, S, V) - F).max() <= 1e-13 * scale.max()
+    np.testing.assert_allclose(np.transpose(U, (0, 2, 1)) @ U, eye, atol=1e-13)
+    np.testing.assert_allclose(np.transpose(V, (0, 2, 1)) @ V, eye, atol=1e-13)
+    np.testing.assert_allclose(np.linalg.det(U), 1.0, atol=1e-13)
+    np.testing.assert_allclose(np.linalg.det(V), 1.0, atol=1e-13)
+    np.testing.assert_allclose(np.sort(np.abs(S), 1), np.sort(np.linalg.svd(F, compute_uv=False), 1),
+                               atol=1e-13 * scale.max())
+    np.testing.assert_array_equal(np.sign(np.prod(S, 1)) * (np.abs(np.linalg.det(F)) > 1e-12 * scale[:, 0, 0] ** 3),
+                                  np.sign(np.linalg.det(F)) * (np.abs(np.linalg.det(F)) > 1e-12 * scale[:, 0, 0] ** 3))
+
+
+@pytest.mark.parametrize("eps", [0.0, 1e-9, 1e-6, 1e-3])
+def test_projected_hessian_is_psd_near_rotations(eps):
+    """F near a rotation (a rigidly turning part: the door of the cabinet) is where the twist
+    eigenvalues mu (1 - s_k) + lam (J - 1) s_k cross zero; the projection must still be PSD to
+    round-off (an eigen-SVD that loses the nearly equal singular values left -2e-7 |H| here)."""
+    F = _near_rotations(200, eps, 11)
+    _, mu, lam, alpha, axes = _random_inputs(n=len(F), seed=12)
+    _, _, H = eval_points(F, mu, lam + mu, alpha, axes, True, 2)
+    ev = np.linalg.eigvalsh(H)
+    assert ev.min() >= -1e-12 * np.abs(ev).max()
