@@ -39,13 +39,18 @@ iterations and steps while each iteration cuts the gradient norm by ``refresh_ra
 reassembled when one does not (and then used for the damping term K_n too); the kinetic, fixed
 and floor terms are exact every iteration. Without a floor the Newton matrix is then constant
 between refreshes and its Cholesky factor is reused. Every accepted iterate still decreases the
-energy (Armijo); only the direction uses the lagged matrix. Newton starts from a
+energy (Armijo); only the direction uses the lagged matrix. By default (``lbfgs = 8``) the
+direction is L-BFGS with the lagged Newton matrix as the initial inverse Hessian (Liu et al.
+2017): the secant pairs of the step's accepted iterates correct the lagged matrix, so it is
+refreshed only on stagnation (``refresh_ratio = 0.9``). Newton starts from a
 constant-acceleration prediction Z_n + h V_n + h (V_n - V_{n-1}) when a step continues the
 previous one (``predictor``); the minimiser does not depend on the start.
 
-Cost per Newton iteration (J = 8, 1000 cubature points): F of all points in one GEMM, energy and
-stress in one Taichi launch, the gradient in one GEMM (~0.3 ms, mostly the Taichi launch); one
-Hessian assembly ~5 ms (per-point 9x9 Hessians + PSD projection, then six K x K blocks by GEMM).
+Cost (J = 8, 1000 cubature points, this project's 2-vCPU machine): one energy + gradient
+evaluation ~0.1 ms (F of all points in one GEMM, energy and stress in one prepared Taichi
+launch, the gradient in one GEMM); one Hessian assembly ~3 ms (per-point projected 9x9
+Hessians contracted with dF/dZ in one Taichi launch, then one GEMM for the six K x K blocks);
+~1000 steps/s with the defaults (``scripts/benchmark_sim.py``).
 """
 from __future__ import annotations
 
@@ -79,15 +84,19 @@ class SolverConfig:
     c_floor: float = 1e2            # floor penalty relative to mass / h^2
     friction_eps: float = 1e-3      # m/s, Huber velocity of the smoothed Coulomb friction
     max_extent: float = 1e3         # x bbox diag: a state further away is a divergence
-    # modified Newton: reuse the last assembled elastic Hessian (the costly part: ~35 MFlop at
-    # J = 8, 1000 cubature points) while the gradient norm falls by at least ``refresh_ratio``
+    # modified Newton: reuse the last assembled elastic Hessian (the costly part: ~25 MFlop, ~3 ms
+    # at J = 8, 1000 cubature points) while the gradient norm falls by at least ``refresh_ratio``
     # per iteration; reassemble it otherwise. False: a fresh Hessian every iteration.
     hessian_reuse: bool = True
-    refresh_ratio: float = 0.5
+    # 0.9 with L-BFGS (refresh only on stagnation: the secant pairs track the Hessian's drift);
+    # 0.5 suits plain modified Newton (lbfgs = 0)
+    refresh_ratio: float = 0.9
     # Newton start from a constant-acceleration extrapolation of the previous step (else Z_n + h V_n)
     predictor: bool = True
-    # L-BFGS secant pairs on top of the lagged Newton matrix (0: plain modified Newton)
-    lbfgs: int = 0
+    # L-BFGS secant pairs on top of the lagged Newton matrix (0: plain modified Newton). Default 8:
+    # ~1.7x the steps/s of plain modified Newton at J = 8, 1000 cubature points (0.08 vs 0.35
+    # Hessian assemblies per step, same iterations; docs/results/benchmark_sim.md)
+    lbfgs: int = 8
     seed: int = 0
 
 

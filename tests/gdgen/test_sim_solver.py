@@ -146,15 +146,16 @@ def test_hessian_reuse_solves_the_same_backward_euler_steps():
 
 
 def test_lbfgs_on_the_lagged_matrix_solves_the_same_steps_with_decreasing_energy():
-    """SolverConfig.lbfgs: secant corrections of the lagged Newton matrix change only the
+    """SolverConfig.lbfgs (on by default): secant corrections of the lagged Newton matrix change only the
     direction; the rollout matches the fresh-Hessian one to the Newton tolerance (same bound as
     the reuse test), every accepted iterate lowers the step energy, and fewer Hessians are
     assembled than with the plain lagged matrix."""
     model, fixed = _cantilever()
     X = model.rest_points
     G13 = {}
-    for name, cfg in (("fresh", SolverConfig(hessian_reuse=False)), ("lagged", SolverConfig()),
-                      ("lbfgs", SolverConfig(lbfgs=8, refresh_ratio=0.8))):
+    for name, cfg in (("fresh", SolverConfig(hessian_reuse=False, lbfgs=0)),
+                      ("lagged", SolverConfig(lbfgs=0, refresh_ratio=0.5)),
+                      ("lbfgs", SolverConfig())):  # the default: lbfgs = 8, refresh_ratio = 0.9
         s = ReducedSolver(model, 1 / 30, fixed=fixed, config=cfg)
         Fext = s.external_load(G)
         Z = np.zeros((3, s.K))
