@@ -374,6 +374,7 @@ def hessian_rows(F: _nd3, mat: _nd2, axes: _nd2, stable: ti.f64, mode: ti.i32, G
     alpha_1..3); mode 1 exact, 2 PSD-projected H_n (computed in registers, never stored);
     Gv (C,3,K) volume-weighted dF/dZ, Gv[n,b,p] = vol_n G_n[p,b] (p contiguous: the inner loop); Yt (C,3,6,K), each point's rows contiguous. Block t of the
     reduced Hessian is (G2 @ Yt.reshape(3C, 6K))[:, tK:(t+1)K].T with G2[q,(n,d)] = G_n[q,d]."""
+    ti.loop_config(serialize=_SERIAL_SMALL)
     for n in range(Gv.shape[0]):
         Fm = ti.Matrix.zero(ti.f64, 3, 3)
         for a, b in ti.static(ti.ndrange(3, 3)):

@@ -39,10 +39,12 @@ iterations and steps while each iteration cuts the gradient norm by ``refresh_ra
 reassembled when one does not (and then used for the damping term K_n too); the kinetic, fixed
 and floor terms are exact every iteration. Without a floor the Newton matrix is then constant
 between refreshes and its Cholesky factor is reused. Every accepted iterate still decreases the
-energy (Armijo); only the direction uses the lagged matrix. By default (``lbfgs = 8``) the
+energy (Armijo); only the direction uses the lagged matrix. By default (``lbfgs = 16``) the
 direction is L-BFGS with the lagged Newton matrix as the initial inverse Hessian (Liu et al.
-2017): the secant pairs of the step's accepted iterates correct the lagged matrix, so it is
-refreshed only on stagnation (``refresh_ratio = 0.9``). Newton starts from a
+2017): the secant pairs of accepted iterates correct the lagged matrix, so it is refreshed only
+on stagnation (``refresh_ratio = 0.9``). Without a floor the pairs are carried from step to step
+(each step's potential differs from the last only by linear terms while the lagged matrix is
+kept). Newton starts from a
 constant-acceleration prediction Z_n + h V_n + h (V_n - V_{n-1}) when a step continues the
 previous one (``predictor``); the minimiser does not depend on the start.
 
@@ -63,6 +65,7 @@ from threadpoolctl import threadpool_limits
 
 from gdgen.methods import Diverged
 from gdgen.reduced_model import ReducedModel
+from gdgen.sim.lbfgs import SecantHistory
 from gdgen.sim.kernels import HESSIAN_BLOCKS, eval_points, hessian_rows, lame, stress_eval
 from gdgen.ti_runtime import PreparedLaunch
 
@@ -93,10 +96,11 @@ class SolverConfig:
     refresh_ratio: float = 0.9
     # Newton start from a constant-acceleration extrapolation of the previous step (else Z_n + h V_n)
     predictor: bool = True
-    # L-BFGS secant pairs on top of the lagged Newton matrix (0: plain modified Newton). Default 8:
-    # ~1.7x the steps/s of plain modified Newton at J = 8, 1000 cubature points (0.08 vs 0.35
-    # Hessian assemblies per step, same iterations; docs/results/benchmark_sim.md)
-    lbfgs: int = 8
+    # L-BFGS secant pairs on top of the lagged Newton matrix (0: plain modified Newton), carried
+    # across steps (no floor). Default 16: at J = 8, 1000 cubature points 2.8 iterations and 0.03
+    # Hessian assemblies per step against 3.5 and 0.35 for plain modified Newton
+    # (docs/results/benchmark_sim.md)
+    lbfgs: int = 16
     seed: int = 0
 
 
@@ -213,6 +217,7 @@ class ReducedSolver:
         self._last = None  # (Z, V, V_in) of the last step, for the predictor
         self._kron_key = None  # (h, c_fix) of the cached _kron_blocks
         self._quad_key = None  # (h, c_fix, damping, H version) of the cached quadratic-term matrix
+        self._lbfgs_carry = (None, None)  # SecantHistory of the last step, keyed as in _step
         self.hessian_assemblies = 0
         self.stats: list[StepStats] = []
         self.energy_trace: list[list[float]] | None = None
@@ -389,7 +394,7 @@ class ReducedSolver:
         g = None
         if order >= 1:
             g = (Aw + ctx["r"]).reshape(3, -1) + g_el
-        H = ctx["A"] + H_el if order >= 2 else None
+        H = self._newton_matrix(ctx, H_el) if order >= 2 else None
         if self.floor is not None:
             e_f, g_f, H_f = self._floor_terms(Z, ctx["x_start"], ctx["lam_n"], order)
             e += e_f
@@ -481,22 +486,11 @@ class ReducedSolver:
             self._factor, self._factor_key = fac, key
         return -_chol_solve(fac, gr)
 
-    def _lbfgs_direction(self, gr, ctx, Z, hist):
-        """-H^-1 gr by the L-BFGS two-loop recursion with the lagged Newton matrix as H_0
-        (Liu et al. 2017, quasi-Newton for hyperelastic simulation): the secant pairs (s, y) of
-        this step's accepted iterates correct the lagged matrix towards the current Hessian."""
-        q = gr.copy()
-        coef = []
-        for s_i, y_i in reversed(hist):
-            rho = 1.0 / float(y_i @ s_i)
-            a = rho * float(s_i @ q)
-            q -= a * y_i
-            coef.append((rho, a))
-        r = -self._solve(q, ctx, Z)
-        for (s_i, y_i), (rho, a) in zip(hist, reversed(coef)):
-            b = rho * float(y_i @ r)
-            r += (a - b) * s_i
-        return -r
+    def _lbfgs_direction(self, gr, ctx, Z, hist: SecantHistory):
+        """-H gr for the L-BFGS inverse H with the lagged Newton matrix as H_0 (Liu et al. 2017,
+        quasi-Newton for hyperelastic simulation): the secant pairs (s, y) of accepted iterates
+        correct the lagged matrix towards the current Hessian (:mod:`gdgen.sim.lbfgs`)."""
+        return -hist.apply(gr, lambda v: -self._solve(v, ctx, Z))
 
     def _project(self, Z):
         return (Z @ self.basis) @ self.basis.T
@@ -529,13 +523,23 @@ class ReducedSolver:
         converged = False
         halvings = 0
         it = 0
-        hist: list[tuple[np.ndarray, np.ndarray]] = []  # L-BFGS pairs (s, y) on the lagged matrix
+        # L-BFGS pairs (s, y) on the lagged matrix. Without a floor every step minimises the same
+        # function up to linear terms (kinetic M/h^2, pins and damping K_d are quadratics fixed
+        # while the lagged Hessian is; Psi is the same), so the pairs of earlier steps remain
+        # curvature samples of this step's energy and are carried over; with a floor (contact
+        # set, lagged friction) they are not.
+        n_free = 3 * self.K if Q is None else Q.shape[1]
+        hist = SecantHistory(max(cfg.lbfgs, 1), n_free)
+        # same Newton matrix, same damping matrix and the same quadratic terms as when they were taken
+        carry_key = (self._H_version, ctx["kd_version"], self._quad_key)
+        if self.floor is None and self._lbfgs_carry[1] == carry_key:
+            hist = self._lbfgs_carry[0]
         hist_version = self._H_version
         for it in range(1, cfg.max_iter + 1):
             gr = reduced(g)
             if hist_version != self._H_version:  # a new Newton matrix: old secant pairs describe the old one
-                hist, hist_version = [], self._H_version
-            d = self._solve(gr, ctx, Z) if not hist else self._lbfgs_direction(gr, ctx, Z, hist)
+                hist, hist_version = SecantHistory(max(cfg.lbfgs, 1), n_free), self._H_version
+            d = self._solve(gr, ctx, Z) if len(hist) == 0 else self._lbfgs_direction(gr, ctx, Z, hist)
             dZ = (d if Q is None else Q @ d).reshape(3, -1)
             slope = float(gr @ d)
             if not np.isfinite(slope):
@@ -569,7 +573,7 @@ class ReducedSolver:
                 s_k = alpha * d
                 y_k = reduced(trial[1]) - gr
                 if float(s_k @ y_k) > 1e-12 * float(np.linalg.norm(s_k) * np.linalg.norm(y_k)):
-                    hist = (hist + [(s_k, y_k)])[-cfg.lbfgs:]
+                    hist.add(s_k, y_k)
             Z = Zt
             e, g, _ = trial
             fresh = False
@@ -590,6 +594,7 @@ class ReducedSolver:
             if ext > cfg.max_extent * self.scale_len:
                 raise Diverged(f"state left {cfg.max_extent:g} x the body size (|dx| = {ext:.3g} m)")
         self.stats.append(StepStats(it, converged, e0 - e, halvings))
+        self._lbfgs_carry = (hist, (hist_version, ctx["kd_version"], self._quad_key))
         if trace is not None:
             if self.energy_trace is None:
                 self.energy_trace = []

@@ -155,7 +155,7 @@ def test_lbfgs_on_the_lagged_matrix_solves_the_same_steps_with_decreasing_energy
     G13 = {}
     for name, cfg in (("fresh", SolverConfig(hessian_reuse=False, lbfgs=0)),
                       ("lagged", SolverConfig(lbfgs=0, refresh_ratio=0.5)),
-                      ("lbfgs", SolverConfig())):  # the default: lbfgs = 8, refresh_ratio = 0.9
+                      ("lbfgs", SolverConfig())):  # the default: lbfgs = 16, refresh_ratio = 0.9
         s = ReducedSolver(model, 1 / 30, fixed=fixed, config=cfg)
         Fext = s.external_load(G)
         Z = np.zeros((3, s.K))
@@ -289,3 +289,42 @@ def test_compressed_start_is_bounded_or_reported(E):
     e = [s.mechanical_energy(Z, V, Fext) for Z, V in zip(Zs, Vs)]
     assert np.isfinite(s.frames_to_points(Zs)).all()
     assert max(e) - e0 <= 10 * scale
+
+
+@pytest.mark.parametrize("project", [0, 2])
+def test_hessian_rows_assembly_matches_a_slow_numpy_reference(project):
+    """The reduced elastic Hessian (one Taichi launch for the per-point Hessians contracted with
+    dF/dZ, one GEMM) equals sum_n vol_n G_n^T H_n G_n formed in NumPy from the per-point 9x9
+    Hessians (exact for project 0; eigenvalue-clamped per point for project 2, which the
+    analytic projection equals for an isotropic material). The kernel's output buffer is
+    NaN-poisoned first, so an unwritten element fails."""
+    from gdgen.sim.kernels import eval_points
+
+    model = _bar(E=(3e4, 0.0, 0.0, 0.0))
+    s = ReducedSolver(model, 1 / 30, config=SolverConfig(n_cubature=120))
+    Z = 0.15 * np.random.default_rng(9).standard_normal((3, s.K))
+    s._Y = np.full((len(s.cub), 3, 6, s.K), np.nan)
+    Hs = s.elastic_hessian(Z, project)
+    F = s.deformation_gradients(Z)
+    _, _, H = eval_points(F, s.mu, s.lam, s.alpha, s.axes, True, 1)
+    if project == 2:
+        lam_, V = np.linalg.eigh(H)
+        assert lam_.min() < -1e-6 * np.abs(lam_).max()  # the clamp matters at this deformation
+        H = (V * np.maximum(lam_, 0.0)[:, None, :]) @ np.transpose(V, (0, 2, 1))
+    H5 = H.reshape(-1, 3, 3, 3, 3)  # [n, a, b, c, d]
+    ref = np.einsum("n,npb,nabcd,nqd->apcq", s.cvol, s.G, H5, s.G).reshape(3 * s.K, 3 * s.K)
+    np.testing.assert_allclose(Hs, ref, rtol=0, atol=1e-10 * np.abs(ref).max())
+
+
+def test_stiffness_scale_rebinds_the_prepared_kernels():
+    """Energy, gradient and Hessian are linear in the moduli: after set_stiffness_scale(s) the
+    prepared Taichi launches must see the new material rows (a stale binding would keep s = 1)."""
+    model = _bar(E=(3e4, 1e4, 2e4, 6e4))
+    s = ReducedSolver(model, 1 / 30)
+    Z = 0.05 * np.random.default_rng(3).standard_normal((3, s.K))
+    e1, g1, H1 = s.elastic(Z, 2)
+    s.set_stiffness_scale(2.5)
+    e2, g2, H2 = s.elastic(Z, 2)
+    assert abs(e2 - 2.5 * e1) <= 1e-12 * abs(e2)
+    np.testing.assert_allclose(g2, 2.5 * g1, rtol=1e-12, atol=1e-12 * np.abs(g2).max())
+    np.testing.assert_allclose(H2, 2.5 * H1, rtol=1e-10, atol=1e-12 * np.abs(H2).max())

@@ -1,0 +1,90 @@
+"""Limited-memory BFGS inverse-Hessian products with a given initial inverse H0 (a factored
+Newton matrix), in matrix form.
+
+The textbook two-loop recursion (Nocedal & Wright, Alg. 7.4) costs 4m dot/axpy calls per
+product; from Python on 100-vectors that is ~1.5 us each, more than the whole product's
+arithmetic (16 pairs: ~0.14 ms per Newton iteration of the reduced solver). The same recursion
+is written here with the pair matrices S, Y (m, n) and the inverses of two m x m
+unit-triangular matrices kept up to date as pairs are added (bordering, ~15 us): one product is
+then 6 small matrix-vector products and one H0 application (~8 us + H0 at m = 16, against
+~70 us for the two loops), and equals the two-loop result to rounding
+(:func:`two_loop_reference`, tested).
+
+Derivation: the first loop's alpha_i = rho_i s_i^T q_i with q_i = q - sum_{j > i} alpha_j y_j, so
+alpha solves (I + diag(rho) U) alpha = rho * (S q), U the strictly upper triangle of S Y^T
+(U_ij = s_i^T y_j, j > i); the second loop's r_i = r0 + sum_{j < i} (alpha_j - beta_j) s_j with
+beta_i = rho_i y_i^T r_i, so gamma = alpha - beta solves (I + diag(rho) L) gamma = alpha -
+rho * (Y r0), L the strictly lower triangle of Y S^T (L_ij = y_i^T s_j, j < i), and the result is
+r0 + S^T gamma (pairs ordered oldest first).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+class SecantHistory:
+    """At most ``m`` secant pairs (s, y) of vectors of length n, oldest first."""
+
+    def __init__(self, m: int, n: int):
+        self.m = int(m)
+        self.S = np.empty((0, n))
+        self.Y = np.empty((0, n))
+        self.rho = np.empty(0)        # 1 / (s_i . y_i)
+        # inverses of the unit-triangular I + diag(rho) U (upper) and I + diag(rho) L (lower)
+        self._Tu_inv = np.empty((0, 0))
+        self._Tl_inv = np.empty((0, 0))
+
+    def __len__(self) -> int:
+        return len(self.rho)
+
+    def add(self, s: np.ndarray, y: np.ndarray) -> None:
+        """Append a pair (the caller checks the curvature condition s . y > 0); the oldest pair
+        is dropped beyond m. The triangular inverses are bordered, not recomputed: appending
+        row/column k to a unit-triangular T appends -T^-1 u (upper) or -c T^-1 (lower) to its
+        inverse, and dropping the first pair keeps the trailing block of both inverses."""
+        k = len(self.rho)
+        rho_new = 1.0 / float(s @ y)
+        u = self.rho * (self.S @ y)          # (I + diag(rho) U)[i, new] = rho_i s_i . y_new
+        c = rho_new * (self.Y @ s)           # (I + diag(rho) L)[new, j] = rho_new y_new . s_j
+        Tu = np.zeros((k + 1, k + 1))
+        Tu[:k, :k] = self._Tu_inv
+        Tu[:k, k] = -self._Tu_inv @ u
+        Tu[k, k] = 1.0
+        Tl = np.zeros((k + 1, k + 1))
+        Tl[:k, :k] = self._Tl_inv
+        Tl[k, :k] = -c @ self._Tl_inv
+        Tl[k, k] = 1.0
+        S = np.vstack([self.S, s[None]])
+        Y = np.vstack([self.Y, y[None]])
+        rho = np.append(self.rho, rho_new)
+        if k + 1 > self.m:
+            S, Y, rho, Tu, Tl = S[1:], Y[1:], rho[1:], Tu[1:, 1:], Tl[1:, 1:]
+        self.S, self.Y, self.rho = S, Y, rho
+        self._Tu_inv, self._Tl_inv = np.ascontiguousarray(Tu), np.ascontiguousarray(Tl)
+
+    def apply(self, q: np.ndarray, h0_apply) -> np.ndarray:
+        """H q for the L-BFGS inverse-Hessian approximation H built on ``h0_apply(v) = H0 v``."""
+        if len(self) == 0:
+            return h0_apply(q)
+        rho, S, Y = self.rho, self.S, self.Y
+        alpha = self._Tu_inv @ (rho * (S @ q))
+        r0 = h0_apply(q - Y.T @ alpha)
+        gamma = self._Tl_inv @ (alpha - rho * (Y @ r0))
+        return r0 + S.T @ gamma
+
+
+def two_loop_reference(q: np.ndarray, pairs: list[tuple[np.ndarray, np.ndarray]], h0_apply) -> np.ndarray:
+    """The textbook two-loop recursion (Nocedal & Wright, Alg. 7.4): slow reference of
+    :meth:`SecantHistory.apply`; pairs oldest first."""
+    q = q.copy()
+    coef = []
+    for s, y in reversed(pairs):
+        rho = 1.0 / float(y @ s)
+        a = rho * float(s @ q)
+        q -= a * y
+        coef.append((rho, a))
+    r = h0_apply(q)
+    for (s, y), (rho, a) in zip(pairs, reversed(coef)):
+        b = rho * float(y @ r)
+        r += (a - b) * s
+    return r

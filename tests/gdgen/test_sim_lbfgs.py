@@ -1,0 +1,43 @@
+"""gdgen.sim.lbfgs: the matrix-form L-BFGS product equals the two-loop recursion, and the
+L-BFGS inverse satisfies the secant equation of its newest pair."""
+import numpy as np
+import pytest
+
+from gdgen.sim.lbfgs import SecantHistory, two_loop_reference
+
+
+def _spd(n, rng):
+    A = rng.standard_normal((n, n))
+    return A @ A.T + n * np.eye(n)
+
+
+@pytest.mark.parametrize("m,n_pairs", [(1, 1), (4, 3), (8, 8), (8, 13), (16, 40)])
+def test_matrix_form_equals_two_loop_recursion(m, n_pairs):
+    rng = np.random.default_rng(m * 100 + n_pairs)
+    n = 30
+    A = _spd(n, rng)            # the "true" Hessian the pairs sample
+    H0 = np.linalg.inv(_spd(n, rng))  # some other SPD initial inverse
+    h0 = lambda v: H0 @ v  # noqa: E731
+    hist = SecantHistory(m, n)
+    pairs = []
+    for _ in range(n_pairs):
+        s = rng.standard_normal(n)
+        y = A @ s
+        hist.add(s, y)
+        pairs = (pairs + [(s, y)])[-m:]
+    assert len(hist) == min(m, n_pairs)
+    for _ in range(3):
+        q = rng.standard_normal(n)
+        ref = two_loop_reference(q, pairs, h0)
+        # both are O(m) sequences of well-conditioned products: agreement to ~1e-12 relative
+        np.testing.assert_allclose(hist.apply(q, h0), ref, rtol=1e-10, atol=1e-12 * np.abs(ref).max())
+    # BFGS: the updated inverse maps the newest y onto the newest s exactly
+    s, y = pairs[-1]
+    np.testing.assert_allclose(hist.apply(y, h0), s, rtol=1e-9, atol=1e-11 * np.abs(s).max())
+
+
+def test_empty_history_is_the_initial_inverse():
+    rng = np.random.default_rng(0)
+    H0 = np.linalg.inv(_spd(5, rng))
+    q = rng.standard_normal(5)
+    np.testing.assert_array_equal(SecantHistory(8, 5).apply(q, lambda v: H0 @ v), H0 @ q)
