@@ -24,11 +24,11 @@ Derivatives (index order F_ab, vec index 3a + b):
 
 PSD projection (``mode = 2``): the isotropic part mu/2 tr C + psi(J) is projected exactly
 through its analytic eigensystem (Smith et al. 2019, "Analytic eigensystems for isotropic
-distortion energies"): with F = U S V^T (``ti.svd``), six twist/flip modes
+distortion energies"): with F = U S V^T (``_svd_rv``), six twist/flip modes
 U (e_i e_j^T -+ e_j e_i^T) V^T / sqrt 2 with eigenvalues mu +- psi'(J) s_k, and three scaling
 modes U diag(q) V^T with q the eigenvectors of the 3x3 matrix
 mu I + psi'' gh gh^T + psi' [[0,s2,s1],[s2,0,s0],[s1,s0,0]], gh = (s1 s2, s0 s2, s0 s1)
-(``ti.sym_eig``); each eigenvalue is clamped at 0. This equals the per-point 9x9 eigenvalue
+(``_sym_eig3``); each eigenvalue is clamped at 0. This equals the per-point 9x9 eigenvalue
 clamp of the isotropic Hessian (tested). The anisotropic part is PSD-approximated: 4 alpha f f^T
 is kept, 2 alpha (I4 - 1) d_ac a_b a_d is dropped where I4 < 1. ``mode = 1`` returns the exact
 Hessian (used by the FD tests); the solver's ``project = 3`` clamps the full 9x9 in NumPy.
@@ -123,7 +123,7 @@ def _eigvec_of(D, lam):
 
 
 @ti.func
-def _sym_eig_shifted(A):
+def _sym_eig3(A):
     """Eigenvalues (ascending) and orthonormal, right-handed eigenvectors (columns) of a
     symmetric 3x3 A. ti.sym_eig (Kopp's analytic method) has three flaws, measured on random
     matrices: it forms p = tr(A)^2 - 3 c1, which cancels catastrophically when eigenvalues nearly
@@ -180,14 +180,14 @@ def _sym_eig_shifted(A):
 @ti.func
 def _svd_rv(Fm):
     """Rotation-variant SVD F = U diag(S) V^T (U, V in SO(3), S[0] carries det F's sign) from
-    the symmetric eigensystem of C = F^T F: ti.sym_eig (Kopp's hybrid analytic method, QL
-    fallback near degenerate eigenvalues; on the shifted matrix, see ``_sym_eig_shifted``) is ~10x cheaper than ti.svd's Jacobi iterations in
-    f64 and much cheaper to compile. u2 = F v2 / s2, u1 = F v1 orthogonalised against u2 and
+    the symmetric eigensystem of C = F^T F (``_sym_eig3``): ~10x cheaper than ti.svd's Jacobi
+    iterations in f64 and much cheaper to compile. u2 = F v2 / s2, u1 = F v1 orthogonalised against u2 and
     normalised, u0 = u1 x u2, then s_k = (F v_k) . u_k (s0 signed). A (near) rank-deficient F
     takes any unit u2 / u1 orthogonal to the others, which is still an SVD to round-off."""
-    ev, Vc = _sym_eig_shifted(Fm.transpose() @ Fm)           # ascending
-    # orthonormal, right-handed V (the analytic eigenvectors lose orthogonality to ~1e-8 when
-    # eigenvalues nearly coincide, e.g. F near a rotation; any basis of such an eigenspace is fine)
+    ev, Vc = _sym_eig3(Fm.transpose() @ Fm)           # ascending
+    # Gram-Schmidt to an orthonormal, right-handed V: written against ti.sym_eig's vectors, which
+    # lose orthogonality near coincident eigenvalues; _sym_eig3's are orthonormal to round-off, so
+    # this only re-rounds them (kept: the results tables were computed with it)
     v2 = ti.Vector([Vc[0, 2], Vc[1, 2], Vc[2, 2]], ti.f64)
     v2 = v2 / v2.norm()
     v1 = ti.Vector([Vc[0, 1], Vc[1, 1], Vc[2, 1]], ti.f64)
@@ -254,7 +254,7 @@ def _hessian(Fm, m, l, al0, al1, al2, axes: ti.template(), stable, mode):
         gh = ti.Vector([s1 * s2, s0 * s2, s0 * s1], ti.f64)
         Ms = m * ti.Matrix.identity(ti.f64, 3) + l * gh.outer_product(gh) + dpsi * ti.Matrix(
             [[0.0, s2, s1], [s2, 0.0, s0], [s1, s0, 0.0]], ti.f64)
-        ev, Q = _sym_eig_shifted(Ms)
+        ev, Q = _sym_eig3(Ms)
         for q in range(3):
             if ev[q] < 0.0:
                 Dq = ti.Matrix([[Q[0, q], 0.0, 0.0], [0.0, Q[1, q], 0.0], [0.0, 0.0, Q[2, q]]], ti.f64)
@@ -372,8 +372,9 @@ def hessian_rows(F: _nd3, mat: _nd2, axes: _nd2, stable: ti.f64, mode: ti.i32, G
 
     F (3,C,3) in the solver's GEMM layout F[a,n,b] = F_n[a,b]; mat (C,6) rows (vol, mu, lam,
     alpha_1..3); mode 1 exact, 2 PSD-projected H_n (computed in registers, never stored);
-    Gv (C,3,K) volume-weighted dF/dZ, Gv[n,b,p] = vol_n G_n[p,b] (p contiguous: the inner loop); Yt (C,3,6,K), each point's rows contiguous. Block t of the
-    reduced Hessian is (G2 @ Yt.reshape(3C, 6K))[:, tK:(t+1)K].T with G2[q,(n,d)] = G_n[q,d]."""
+    Gv (C,3,K) volume-weighted dF/dZ, Gv[n,b,p] = vol_n G_n[p,b] (p contiguous: the inner loop);
+    Yt (C,3,6,K), each point's rows contiguous. Block t of the reduced Hessian is
+    (G2 @ Yt.reshape(3C, 6K))[:, tK:(t+1)K].T with G2[q,(n,d)] = G_n[q,d]."""
     ti.loop_config(serialize=_SERIAL_SMALL)
     for n in range(Gv.shape[0]):
         Fm = ti.Matrix.zero(ti.f64, 3, 3)

@@ -421,7 +421,7 @@ class ReducedSolver:
         A = I3 x M/h^2 + I3 x c_fix M_fix/h^2 + K_d (K_d = gamma/h x the lagged elastic Hessian),
         r = A_fix Zpred + K_d (Zpred - Z_n) - F_ext and c its value at w = 0."""
         Zpred = Zn + self.h * Vn
-        ctx = {"Zn": Zn, "Zpred": Zpred, "Fext": Fext, "Kd": None, "kd_version": None}
+        ctx = {"Zpred": Zpred, "kd_version": None}
         gamma = self.cfg.damping
         if gamma > 0:
             if not (self.cfg.hessian_reuse and self._H_lag is not None):
@@ -437,7 +437,6 @@ class ReducedSolver:
                 A += Kd
             self._quad, self._quad_key = (A, Kd), key
         A, Kd = self._quad
-        ctx["Kd"] = Kd
         zp = Zpred.ravel()
         r = -np.asarray(Fext, np.float64).ravel()
         c = float(r @ zp)
@@ -470,7 +469,7 @@ class ReducedSolver:
         """Newton direction -A^-1 gr in the free directions. Without a floor A is constant while
         the lagged Hessian and the damping matrix are, so its Cholesky factor is cached."""
         Q = None if self.n_removed == 0 else self._kron_blocks()[2]
-        key = (self._H_version, ctx["kd_version"], self.h)
+        key = (self._H_version, self._quad_key)  # the lagged Hessian and the quadratic terms' matrix
         if self.floor is None and self._factor_key == key:
             return -_chol_solve(self._factor, gr)
         A = self._newton_matrix(ctx)
@@ -529,11 +528,10 @@ class ReducedSolver:
         # curvature samples of this step's energy and are carried over; with a floor (contact
         # set, lagged friction) they are not.
         n_free = 3 * self.K if Q is None else Q.shape[1]
-        hist = SecantHistory(max(cfg.lbfgs, 1), n_free)
-        # same Newton matrix, same damping matrix and the same quadratic terms as when they were taken
-        carry_key = (self._H_version, ctx["kd_version"], self._quad_key)
-        if self.floor is None and self._lbfgs_carry[1] == carry_key:
-            hist = self._lbfgs_carry[0]
+        # carried only under the same Newton matrix and quadratic terms (damping included) as when taken
+        hist, carry_key = self._lbfgs_carry
+        if self.floor is not None or carry_key != (self._H_version, self._quad_key):
+            hist = SecantHistory(max(cfg.lbfgs, 1), n_free)
         hist_version = self._H_version
         for it in range(1, cfg.max_iter + 1):
             gr = reduced(g)
@@ -594,7 +592,7 @@ class ReducedSolver:
             if ext > cfg.max_extent * self.scale_len:
                 raise Diverged(f"state left {cfg.max_extent:g} x the body size (|dx| = {ext:.3g} m)")
         self.stats.append(StepStats(it, converged, e0 - e, halvings))
-        self._lbfgs_carry = (hist, (hist_version, ctx["kd_version"], self._quad_key))
+        self._lbfgs_carry = (hist, (hist_version, self._quad_key))
         if trace is not None:
             if self.energy_trace is None:
                 self.energy_trace = []

@@ -94,7 +94,7 @@ def test_analytic_projection_equals_eigen_clamp_for_isotropic_part():
     w, V = np.linalg.eigh(H)
     Hc = (V * np.maximum(w, 0)[:, None, :]) @ np.transpose(V, (0, 2, 1))
     _, _, H2 = eval_points(F, mu, lam + mu, alpha, axes, True, 2)
-    # same matrix up to the f64 accuracy of ti.svd / ti.sym_eig (~1e-12 relative)
+    # same matrix up to the f64 accuracy of the per-point eigen-solves (~1e-12 relative)
     np.testing.assert_allclose(H2, Hc, atol=1e-9 * np.abs(Hc).max())
 
 
@@ -149,7 +149,7 @@ def _sym_eig_points(A: _nd3, ev: _nd2, Q: _nd3):
         Am = _ti.Matrix.zero(_ti.f64, 3, 3)
         for a, b in _ti.static(_ti.ndrange(3, 3)):
             Am[a, b] = A[n, a, b]
-        e, q = _k._sym_eig_shifted(Am)
+        e, q = _k._sym_eig3(Am)
         for a, b in _ti.static(_ti.ndrange(3, 3)):
             Q[n, a, b] = q[a, b]
         for a in _ti.static(range(3)):
@@ -178,7 +178,7 @@ def _near_rotations(n, eps, seed):
 
 @pytest.mark.parametrize("scale,offset", [(1e-6, 0.0), (1e-6, 1.0), (1e-3, 1.0), (1.0, 0.0), (1e4, 5e4),
                                           ("rank1", 0.0), ("rank1", 2.0)])
-def test_shifted_sym_eig_is_accurate_for_tiny_and_nearly_degenerate_matrices(scale, offset):
+def test_sym_eig3_is_accurate_for_tiny_and_nearly_degenerate_matrices(scale, offset):
     """ti.sym_eig alone loses the eigenvalues of 1e-6 E and of I + 1e-3 E (errors ~ the gaps) and
     the eigenvectors of x x^T (a repeated eigenvalue); the robust form must give the eigen-pairs
     to ~1e-15 of the matrix size."""
