@@ -23,54 +23,75 @@ import numpy as np
 
 
 class SecantHistory:
-    """At most ``m`` secant pairs (s, y) of vectors of length n, oldest first."""
+    """At most ``m`` secant pairs (s, y) of vectors of length n, oldest first.
+
+    Storage is preallocated (m, n) / (m, m) and shifted in place when the oldest pair is
+    dropped: :meth:`add` is ~10 NumPy calls on views, no array is allocated per pair."""
 
     def __init__(self, m: int, n: int):
-        self.m = int(m)
-        self.S = np.empty((0, n))
-        self.Y = np.empty((0, n))
-        self.rho = np.empty(0)        # 1 / (s_i . y_i)
+        self.m = m = int(m)
+        self._k = 0
+        self._S = np.zeros((m, n))
+        self._Y = np.zeros((m, n))
+        self._rho = np.zeros(m)        # 1 / (s_i . y_i)
         # inverses of the unit-triangular I + diag(rho) U (upper) and I + diag(rho) L (lower)
-        self._Tu_inv = np.empty((0, 0))
-        self._Tl_inv = np.empty((0, 0))
+        self._Tu = np.zeros((m, m))
+        self._Tl = np.zeros((m, m))
 
     def __len__(self) -> int:
-        return len(self.rho)
+        return self._k
+
+    # views of the k stored pairs (oldest first)
+    @property
+    def S(self) -> np.ndarray:
+        return self._S[:self._k]
+
+    @property
+    def Y(self) -> np.ndarray:
+        return self._Y[:self._k]
+
+    @property
+    def rho(self) -> np.ndarray:
+        return self._rho[:self._k]
 
     def add(self, s: np.ndarray, y: np.ndarray) -> None:
         """Append a pair (the caller checks the curvature condition s . y > 0); the oldest pair
         is dropped beyond m. The triangular inverses are bordered, not recomputed: appending
         row/column k to a unit-triangular T appends -T^-1 u (upper) or -c T^-1 (lower) to its
         inverse, and dropping the first pair keeps the trailing block of both inverses."""
-        k = len(self.rho)
+        k, m = self._k, self.m
+        S, Y, rho, Tu, Tl = self._S, self._Y, self._rho, self._Tu, self._Tl
+        if k == m:  # drop the oldest: shift everything one slot up (NumPy buffers overlapping copies)
+            S[:-1] = S[1:]
+            Y[:-1] = Y[1:]
+            rho[:-1] = rho[1:]
+            Tu[:-1, :-1] = Tu[1:, 1:]
+            Tl[:-1, :-1] = Tl[1:, 1:]
+            k = m - 1
         rho_new = 1.0 / float(s @ y)
-        u = self.rho * (self.S @ y)          # (I + diag(rho) U)[i, new] = rho_i s_i . y_new
-        c = rho_new * (self.Y @ s)           # (I + diag(rho) L)[new, j] = rho_new y_new . s_j
-        Tu = np.zeros((k + 1, k + 1))
-        Tu[:k, :k] = self._Tu_inv
-        Tu[:k, k] = -self._Tu_inv @ u
+        u = rho[:k] * (S[:k] @ y)            # (I + diag(rho) U)[i, new] = rho_i s_i . y_new
+        c = rho_new * (Y[:k] @ s)            # (I + diag(rho) L)[new, j] = rho_new y_new . s_j
+        Tu[:k, k] = -(Tu[:k, :k] @ u)
+        Tu[k, :k] = 0.0
         Tu[k, k] = 1.0
-        Tl = np.zeros((k + 1, k + 1))
-        Tl[:k, :k] = self._Tl_inv
-        Tl[k, :k] = -c @ self._Tl_inv
+        Tl[k, :k] = -(c @ Tl[:k, :k])
+        Tl[:k, k] = 0.0
         Tl[k, k] = 1.0
-        S = np.vstack([self.S, s[None]])
-        Y = np.vstack([self.Y, y[None]])
-        rho = np.append(self.rho, rho_new)
-        if k + 1 > self.m:
-            S, Y, rho, Tu, Tl = S[1:], Y[1:], rho[1:], Tu[1:, 1:], Tl[1:, 1:]
-        self.S, self.Y, self.rho = S, Y, rho
-        self._Tu_inv, self._Tl_inv = np.ascontiguousarray(Tu), np.ascontiguousarray(Tl)
+        S[k] = s
+        Y[k] = y
+        rho[k] = rho_new
+        self._k = k + 1
 
     def apply(self, q: np.ndarray, h0_apply) -> np.ndarray:
         """H q for the L-BFGS inverse-Hessian approximation H built on ``h0_apply(v) = H0 v``."""
-        if len(self) == 0:
+        k = self._k
+        if k == 0:
             return h0_apply(q)
-        rho, S, Y = self.rho, self.S, self.Y
-        alpha = self._Tu_inv @ (rho * (S @ q))
-        r0 = h0_apply(q - Y.T @ alpha)
-        gamma = self._Tl_inv @ (alpha - rho * (Y @ r0))
-        return r0 + S.T @ gamma
+        rho, S, Y = self._rho[:k], self._S[:k], self._Y[:k]
+        alpha = self._Tu[:k, :k] @ (rho * (S @ q))
+        r0 = h0_apply(q - alpha @ Y)
+        gamma = self._Tl[:k, :k] @ (alpha - rho * (Y @ r0))
+        return r0 + gamma @ S
 
 
 def two_loop_reference(q: np.ndarray, pairs: list[tuple[np.ndarray, np.ndarray]], h0_apply) -> np.ndarray:

@@ -137,6 +137,20 @@ def gradient_basis(points: np.ndarray, w: np.ndarray, grad_w: np.ndarray) -> np.
     return np.ascontiguousarray(G.reshape(n, 4 * J1, 3))
 
 
+def aligned_empty(shape, align: int = 64) -> np.ndarray:
+    """Uninitialised float64 C-contiguous array whose first element is ``align``-byte aligned.
+
+    NumPy only guarantees 16 bytes. The reduced solver's skinny GEMMs (3 x 39 @ 39 x 3000 for F,
+    3 x 3000 @ 3000 x 36 for the gradient) stream a ~0.9 MB matrix per call; measured on this
+    project's machine (OpenBLAS, AVX-512) they take 16 / 20 us with that matrix on a cache-line
+    boundary and 28 / 32 us off it, so an unlucky allocation cost ~20 % of a whole evaluation
+    (and made runs of the same code differ by that much)."""
+    n = int(np.prod(shape))
+    buf = np.empty(n + align // 8)
+    k = (-buf.ctypes.data % align) // 8
+    return buf[k:k + n].reshape(shape)
+
+
 def _chol_solve(fac, b: np.ndarray) -> np.ndarray:
     """A^-1 b from ``cho_factor(A, lower=True)``: LAPACK potrs directly (scipy's cho_solve
     wrapper costs ~15 us of checks per call, more than the 100 x 100 solve itself)."""
@@ -176,12 +190,21 @@ class ReducedSolver:
         vol = np.asarray(model.volume, np.float64)
         self.cvol = vol[idx] * (vol.sum() / vol[idx].sum())
         self.G = gradient_basis(X[idx], model.w[idx], model.grad_w[idx])  # (C,K,3)
-        self.Gv = np.ascontiguousarray((self.G * self.cvol[:, None, None]).transpose(0, 2, 1))  # (C,3,K)
+        self.Gv = aligned_empty((len(idx), 3, self.K))   # (C,3,K) volume-weighted dF/dZ
+        self.Gv[:] = (self.G * self.cvol[:, None, None]).transpose(0, 2, 1)
         self._Y = None  # scratch of the Hessian assembly
-        # [q, (n,d)]: F = I + Z G2 in one GEMM; G2.T (a view) is dF/dZ in [(n,d), q] for the gradient
-        self.G2 = np.ascontiguousarray(self.G.transpose(1, 0, 2).reshape(self.K, -1))
-        self._F3 = np.empty((3, len(idx), 3))              # scratch: F[a,n,b], vol P[a,n,b]
-        self._Pv = np.empty((3, len(idx), 3))
+        # [q, (n,d)]: F = I + Z G2; G2.T (a view) is dF/dZ in [(n,d), q] for the gradient. G2 is the
+        # top of G2I = [G2; E], E[b', (n,b)] = d_b'b, so that F = [Z | I3] G2I is one GEMM with the
+        # identity included (three strided += passes over F cost ~30 % of that GEMM)
+        nc_ = len(idx)
+        self._G2I = aligned_empty((self.K + 3, 3 * nc_))
+        self._G2I[:self.K] = self.G.transpose(1, 0, 2).reshape(self.K, -1)
+        self._G2I[self.K:] = np.tile(np.eye(3), (1, nc_))
+        self.G2 = self._G2I[:self.K]
+        self._Zaug = np.zeros((3, self.K + 3))
+        self._Zaug[:, self.K:] = np.eye(3)
+        self._F3 = aligned_empty((3, len(idx), 3))              # scratch: F[a,n,b], vol P[a,n,b]
+        self._Pv = aligned_empty((3, len(idx), 3))
         E = np.asarray(model.E, np.float64)
         if E.ndim == 1:
             E = np.stack([E, np.zeros_like(E), np.zeros_like(E), np.zeros_like(E)], 1)
@@ -210,6 +233,10 @@ class ReducedSolver:
             self.basis = np.ascontiguousarray(Vt[r:].T)
             self.n_removed = r
             self.M_fix = Hf.T @ Hf
+        # the Newton loop works in the free coordinates d (3, r): Z = d B^T, gradient g B, and the
+        # update's mass norm |d B^T|_M = |d|_{B^T M B}
+        self._basis_t = np.ascontiguousarray(self.basis.T)
+        self._M_free = self.M if self.n_removed == 0 else self.basis.T @ self.M @ self.basis
         self.floor = floor
         self._H_lag = None  # lagged elastic Hessian (3K,3K) for hessian_reuse
         self._H_version = 0  # bumped at every assembly: key of the cached Newton factor
@@ -270,10 +297,8 @@ class ReducedSolver:
 
     def _fill_F(self, Z):
         """F of every cubature point into the scratch _F3[a, n, b] = F_n[a, b] (one GEMM)."""
-        F3 = self._F3
-        np.matmul(np.ascontiguousarray(Z, np.float64), self.G2, out=F3.reshape(3, -1))
-        for a in range(3):
-            F3[a, :, a] += 1.0
+        self._Zaug[:, :self.K] = Z
+        np.matmul(self._Zaug, self._G2I, out=self._F3.reshape(3, -1))
 
     def _hessian_at_F(self, project=None):
         """sum_n vol_n dF_n/dZ^T H_n dF_n/dZ (3K,3K) at the F in _F3.
@@ -288,7 +313,7 @@ class ReducedSolver:
         Gv = self.Gv                                        # (C,3,K) volume-weighted dF/dZ
         n, K = Gv.shape[0], self.K
         if self._Y is None:
-            self._Y = np.empty((n, 3, 6, K))
+            self._Y = aligned_empty((n, 3, 6, K))
         Yt = self._Y
         if project == 3:
             F = np.ascontiguousarray(self._F3.transpose(1, 0, 2))
@@ -466,16 +491,20 @@ class ReducedSolver:
         return ctx["A"] + (self._H_lag if H_el is None else H_el)
 
     def _solve(self, gr, ctx, Z):
-        """Newton direction -A^-1 gr in the free directions. Without a floor A is constant while
-        the lagged Hessian and the damping matrix are, so its Cholesky factor is cached."""
-        Q = None if self.n_removed == 0 else self._kron_blocks()[2]
+        """Newton direction -A^-1 gr in the free directions (see :meth:`_newton_inverse`)."""
+        return -self._newton_inverse(gr, ctx, Z)
+
+    def _newton_inverse(self, v, ctx, Z):
+        """A^-1 v for the Newton matrix A (every Hessian term, the elastic one lagged) in the free
+        directions. Without a floor A is constant while the lagged Hessian and the quadratic
+        terms are, so its Cholesky factor is cached under their key."""
         key = (self._H_version, self._quad_key)  # the lagged Hessian and the quadratic terms' matrix
-        if self.floor is None and self._factor_key == key:
-            return -_chol_solve(self._factor, gr)
+        if self._factor_key == key and self.floor is None:
+            return _chol_solve(self._factor, v)
         A = self._newton_matrix(ctx)
         if self.floor is not None:
             A = A + self._floor_terms(Z, ctx["x_start"], ctx["lam_n"], 2)[2]
-        Ar = A if Q is None else Q.T @ A @ Q
+        Ar = A if self.n_removed == 0 else self._kron_blocks()[2].T @ A @ self._kron_blocks()[2]
         Ar = Ar + 1e-12 * np.trace(Ar) / len(Ar) * np.eye(len(Ar))
         try:
             fac = cho_factor(Ar, lower=True, check_finite=True)
@@ -483,13 +512,13 @@ class ReducedSolver:
             raise Diverged(f"singular or non-finite Newton system: {exc}") from exc
         if self.floor is None:
             self._factor, self._factor_key = fac, key
-        return -_chol_solve(fac, gr)
+        return _chol_solve(fac, v)
 
     def _lbfgs_direction(self, gr, ctx, Z, hist: SecantHistory):
         """-H gr for the L-BFGS inverse H with the lagged Newton matrix as H_0 (Liu et al. 2017,
         quasi-Newton for hyperelastic simulation): the secant pairs (s, y) of accepted iterates
         correct the lagged matrix towards the current Hessian (:mod:`gdgen.sim.lbfgs`)."""
-        return -hist.apply(gr, lambda v: -self._solve(v, ctx, Z))
+        return -hist.apply(gr, lambda v: self._newton_inverse(v, ctx, Z))
 
     def _project(self, Z):
         return (Z @ self.basis) @ self.basis.T
@@ -503,10 +532,13 @@ class ReducedSolver:
     def _step(self, Zn, Vn, Fext, record_energy=False):
         cfg = self.cfg
         ctx = self.make_context(Zn, Vn, Fext)
-        Q = None if self.n_removed == 0 else self._kron_blocks()[2]   # (3K, 3r)
+        # Newton works in the free coordinates: gradient g (3,K) -> g B (3r,), update d -> d B^T
+        B = None if self.n_removed == 0 else self.basis
+        Bt = self._basis_t
+        Mf = self._M_free
 
         def reduced(v):  # gradient in the free (non-fixed) directions
-            return v.ravel() if Q is None else Q.T @ v.ravel()
+            return v.ravel() if B is None else (v @ B).ravel()
 
         Z = self._project(self._initial_guess(Zn, Vn, ctx["Zpred"]))
         reuse = bool(cfg.hessian_reuse)
@@ -515,9 +547,9 @@ class ReducedSolver:
             self._assemble_hessian(Z)
         e, g, _ = self.step_energy(Z, ctx, order=1)
         e0 = e
-        gnorm = float(np.linalg.norm(reduced(g)))
-        tol = cfg.tol * self.scale_len
-        mtot = float(self.mass.sum())
+        gr = reduced(g)
+        gnorm = float(np.sqrt(gr @ gr))
+        tol2 = (cfg.tol * self.scale_len) ** 2 * float(self.mass.sum())  # |update|_M^2 below this: converged
         trace = [e] if record_energy else None
         converged = False
         halvings = 0
@@ -527,28 +559,28 @@ class ReducedSolver:
         # while the lagged Hessian is; Psi is the same), so the pairs of earlier steps remain
         # curvature samples of this step's energy and are carried over; with a floor (contact
         # set, lagged friction) they are not.
-        n_free = 3 * self.K if Q is None else Q.shape[1]
+        n_free = gr.size
         # carried only under the same Newton matrix and quadratic terms (damping included) as when taken
         hist, carry_key = self._lbfgs_carry
         if self.floor is not None or carry_key != (self._H_version, self._quad_key):
             hist = SecantHistory(max(cfg.lbfgs, 1), n_free)
         hist_version = self._H_version
         for it in range(1, cfg.max_iter + 1):
-            gr = reduced(g)
             if hist_version != self._H_version:  # a new Newton matrix: old secant pairs describe the old one
                 hist, hist_version = SecantHistory(max(cfg.lbfgs, 1), n_free), self._H_version
             d = self._solve(gr, ctx, Z) if len(hist) == 0 else self._lbfgs_direction(gr, ctx, Z, hist)
-            dZ = (d if Q is None else Q @ d).reshape(3, -1)
             slope = float(gr @ d)
             if not np.isfinite(slope):
                 raise Diverged("non-finite Newton direction")
             if slope >= 0:  # not a descent direction (cannot happen with PSD H); use -g
-                dZ = -(gr if Q is None else Q @ gr).reshape(3, -1)
+                d = -gr
                 slope = -float(gr @ gr)
-            step_rms = np.sqrt(max(float(np.sum((dZ @ self.M) * dZ)), 0.0) / mtot)
-            if step_rms < tol:  # the Newton update at Z is below tol: Z is the answer
+            d3 = d.reshape(3, -1)
+            step_m2 = float(np.sum((d3 @ Mf) * d3))  # |dZ|_M^2 (mass-weighted squared update)
+            if step_m2 < tol2:  # the RMS Newton update at Z is below tol: Z is the answer
                 converged = True
                 break
+            dZ = d3 if B is None else d3 @ Bt
             alpha = 1.0
             while True:
                 Zt = Z + alpha * dZ
@@ -565,17 +597,19 @@ class ReducedSolver:
                     self._assemble_hessian(Z)
                     fresh = True
                     continue
-                converged = step_rms < 1e3 * tol  # no decrease possible: at the minimum up to round-off
+                converged = step_m2 < 1e6 * tol2  # no decrease possible: at the minimum up to round-off
                 break
+            gr_t = reduced(trial[1])
             if cfg.lbfgs > 0:
                 s_k = alpha * d
-                y_k = reduced(trial[1]) - gr
-                if float(s_k @ y_k) > 1e-12 * float(np.linalg.norm(s_k) * np.linalg.norm(y_k)):
+                y_k = gr_t - gr
+                if float(s_k @ y_k) > 1e-12 * float(np.sqrt((s_k @ s_k) * (y_k @ y_k))):
                     hist.add(s_k, y_k)
             Z = Zt
             e, g, _ = trial
+            gr = gr_t
             fresh = False
-            gn = float(np.linalg.norm(reduced(g)))
+            gn = float(np.sqrt(gr @ gr))
             if not reuse or gn > cfg.refresh_ratio * gnorm:  # slow progress: reassemble here
                 self._assemble_hessian(Z)
                 fresh = True

@@ -41,3 +41,18 @@ def test_empty_history_is_the_initial_inverse():
     H0 = np.linalg.inv(_spd(5, rng))
     q = rng.standard_normal(5)
     np.testing.assert_array_equal(SecantHistory(8, 5).apply(q, lambda v: H0 @ v), H0 @ q)
+
+
+def test_history_stores_copies_and_keeps_the_newest_m_pairs_oldest_first():
+    rng = np.random.default_rng(3)
+    hist = SecantHistory(3, 4)
+    pairs = []
+    s = np.empty(4)
+    for k in range(5):
+        s[:] = rng.standard_normal(4)  # the caller reuses its buffer: the history must copy
+        y = s + 0.1 * rng.standard_normal(4)
+        hist.add(s, y)
+        pairs.append((s.copy(), y.copy()))
+    np.testing.assert_array_equal(hist.S, np.array([p[0] for p in pairs[-3:]]))
+    np.testing.assert_array_equal(hist.Y, np.array([p[1] for p in pairs[-3:]]))
+    np.testing.assert_allclose(hist.rho, [1.0 / (p[0] @ p[1]) for p in pairs[-3:]], rtol=1e-15)

@@ -63,6 +63,20 @@ def test_handle_layout_matches_reduced_model_positions_and_F():
     np.testing.assert_allclose(handle_unindex(Z), z)
     np.testing.assert_allclose(s.positions(Z), model.positions(z), atol=1e-14)
     np.testing.assert_allclose(s.deformation_gradients(Z), model.deformation_gradient(z)[s.cub], atol=1e-13)
+    # the evaluation's F: one GEMM [Z | I3] [G2; E] into the (3, C, 3) layout the kernels read
+    s._F3[:] = np.nan
+    s._fill_F(Z)
+    np.testing.assert_allclose(s._F3.transpose(1, 0, 2), s.deformation_gradients(Z), atol=1e-13)
+
+
+@pytest.mark.parametrize("shape", [(7,), (3, 1000, 3), (39, 3000), (1, 1)])
+def test_aligned_empty_is_cache_line_aligned_c_contiguous(shape):
+    from gdgen.sim.reduced_solver import aligned_empty
+
+    for _ in range(8):  # several allocations: NumPy's own start addresses vary (16-byte aligned)
+        a = aligned_empty(shape)
+        assert a.shape == shape and a.dtype == np.float64 and a.flags.c_contiguous
+        assert a.ctypes.data % 64 == 0
 
 
 def test_free_fall_single_constant_handle_matches_backward_euler_closed_form():
