@@ -337,6 +337,16 @@ def energy_density_numpy(F, mu, lam, alpha, axes=None, stable=True):
     return W + 0.5 * np.sum(alpha * (I4 - 1) ** 2, axis=1)
 
 
+@ti.func
+def _axes_matrix(axes: ti.template()):
+    """The (3,3) axes ndarray as a register matrix: read once per launch, not once per point
+    (the compiler cannot hoist ndarray loads past the output stores, which might alias)."""
+    Ax = ti.Matrix.zero(ti.f64, 3, 3)
+    for a, b in ti.static(ti.ndrange(3, 3)):
+        Ax[a, b] = axes[a, b]
+    return Ax
+
+
 @ti.kernel
 def stress_eval(F: _nd3, mat: _nd2, axes: _nd2, stable: ti.f64, Pv: _nd3, out: _nd1):
     """Per-cubature-point energy and stress in the GEMM layout of the reduced solver:
@@ -344,47 +354,46 @@ def stress_eval(F: _nd3, mat: _nd2, axes: _nd2, stable: ti.f64, Pv: _nd3, out: _
     axes (3,3) rows a_k; stable 0/1. Writes out[0] = sum_c vol_c W(F_c) (J) and
     Pv[a,c,b] = vol_c P_c[a,b] (N m), so that the reduced gradient is one GEMM
     Pv.reshape(3, 3C) @ G.reshape(3C, K)."""
+    Ax = _axes_matrix(axes)
     out[0] = 0.0
     ti.loop_config(serialize=_SERIAL_SMALL)
     for n in range(F.shape[1]):
         Fm = ti.Matrix.zero(ti.f64, 3, 3)
         for a, b in ti.static(ti.ndrange(3, 3)):
             Fm[a, b] = F[a, n, b]
-        e, Pm, _g, _d = _energy_stress(Fm, mat[n, 1], mat[n, 2], mat[n, 3], mat[n, 4], mat[n, 5], axes, stable)
+        e, Pm, _g, _d = _energy_stress(Fm, mat[n, 1], mat[n, 2], mat[n, 3], mat[n, 4], mat[n, 5], Ax, stable)
         v = mat[n, 0]
         out[0] += v * e
         for a, b in ti.static(ti.ndrange(3, 3)):
             Pv[a, n, b] = v * Pm[a, b]
 
 
-_nd4 = ti.types.ndarray(dtype=ti.f64, ndim=4)
-
 # the 6 blocks (a <= c) of the symmetric reduced Hessian
 HESSIAN_BLOCKS = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
 
 
 @ti.kernel
-def hessian_rows(F: _nd3, mat: _nd2, axes: _nd2, stable: ti.f64, mode: ti.i32, Gv: _nd3, Yt: _nd4):
-    """Per-point Hessians contracted with dF/dZ, in the layout of one GEMM for the 6 blocks
-    a <= c (``HESSIAN_BLOCKS``) of the reduced elastic Hessian:
+def hessian_blocks(F: _nd3, mat: _nd2, axes: _nd2, stable: ti.f64, mode: ti.i32, Hb: _nd3):
+    """The entries of each point's 9x9 Hessian that the 6 blocks a <= c (``HESSIAN_BLOCKS``) of
+    the reduced elastic Hessian need, laid out for one batched matmul with dF/dZ:
 
-        Yt[n, d, t, p] = sum_b Gv[n, b, p] H_n[3a + b, 3c + d],   (a, c) = HESSIAN_BLOCKS[t]
+        Hb[n, 6 d + t, b] = H_n[3a + b, 3c + d],   (a, c) = HESSIAN_BLOCKS[t]
 
+    so that (Hb @ Gv)[n, 6 d + t, p] = sum_b Gv[n, b, p] H_n[3a + b, 3c + d] (Gv (C,3,K) the
+    volume-weighted dF/dZ) and block t of the reduced Hessian is
+    (G2 @ (Hb @ Gv).reshape(3C, 6K))[:, tK:(t+1)K].T with G2[q,(n,d)] = G_n[q,d].
     F (3,C,3) in the solver's GEMM layout F[a,n,b] = F_n[a,b]; mat (C,6) rows (vol, mu, lam,
-    alpha_1..3); mode 1 exact, 2 PSD-projected H_n (computed in registers, never stored);
-    Gv (C,3,K) volume-weighted dF/dZ, Gv[n,b,p] = vol_n G_n[p,b] (p contiguous: the inner loop);
-    Yt (C,3,6,K), each point's rows contiguous. Block t of the reduced Hessian is
-    (G2 @ Yt.reshape(3C, 6K))[:, tK:(t+1)K].T with G2[q,(n,d)] = G_n[q,d]."""
+    alpha_1..3); mode 1 exact, 2 PSD-projected H_n (formed in registers). The contraction with
+    Gv is left to NumPy's batched matmul: Taichi's scalar loop over the K columns took ~1 ms of
+    the ~1.8 ms of a fused kernel at J = 8, 1000 points; the matmul takes ~0.3 ms."""
+    Ax = _axes_matrix(axes)
     ti.loop_config(serialize=_SERIAL_SMALL)
-    for n in range(Gv.shape[0]):
+    for n in range(F.shape[1]):
         Fm = ti.Matrix.zero(ti.f64, 3, 3)
         for a, b in ti.static(ti.ndrange(3, 3)):
             Fm[a, b] = F[a, n, b]
-        Hm = _hessian(Fm, mat[n, 1], mat[n, 2], mat[n, 3], mat[n, 4], mat[n, 5], axes, stable, mode)
-        for p in range(Gv.shape[2]):
-            g0, g1, g2 = Gv[n, 0, p], Gv[n, 1, p], Gv[n, 2, p]
-            for t in ti.static(range(6)):
-                a, c = ti.static(HESSIAN_BLOCKS[t])
-                for d in ti.static(range(3)):
-                    Yt[n, d, t, p] = (g0 * Hm[3 * a, 3 * c + d] + g1 * Hm[3 * a + 1, 3 * c + d]
-                                      + g2 * Hm[3 * a + 2, 3 * c + d])
+        Hm = _hessian(Fm, mat[n, 1], mat[n, 2], mat[n, 3], mat[n, 4], mat[n, 5], Ax, stable, mode)
+        for t in ti.static(range(6)):
+            a, c = ti.static(HESSIAN_BLOCKS[t])
+            for d, b in ti.static(ti.ndrange(3, 3)):
+                Hb[n, 6 * d + t, b] = Hm[3 * a + b, 3 * c + d]

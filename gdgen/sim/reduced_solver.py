@@ -60,13 +60,13 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import LinAlgError, cho_factor
-from scipy.linalg.lapack import dpotrs
+from scipy.linalg.lapack import dpotri, dpotrs
 from threadpoolctl import threadpool_limits
 
 from gdgen.methods import Diverged
 from gdgen.reduced_model import ReducedModel
 from gdgen.sim.lbfgs import SecantHistory
-from gdgen.sim.kernels import HESSIAN_BLOCKS, eval_points, hessian_rows, lame, stress_eval
+from gdgen.sim.kernels import HESSIAN_BLOCKS, eval_points, hessian_blocks, lame, stress_eval
 from gdgen.ti_runtime import PreparedLaunch
 
 
@@ -304,15 +304,16 @@ class ReducedSolver:
         """sum_n vol_n dF_n/dZ^T H_n dF_n/dZ (3K,3K) at the F in _F3.
 
         Hs[(a,p),(c,q)] = sum_n vol_n sum_{b,d} G[n,p,b] H_n[(a,b),(c,d)] G[n,q,d]: one Taichi
-        launch forms the per-point Hessians (in registers) contracted with Gv for the 6 blocks
-        a <= c (:func:`hessian_rows`), one GEMM with G2 sums over points; the 3 blocks c < a are
-        transposes (H_n is symmetric). ``project = 3`` takes the per-point 9x9 Hessians from
-        :func:`eval_points`, clamps their eigenvalues in NumPy and contracts them in NumPy (a
-        slow reference of the analytic projection)."""
+        launch forms the per-point Hessians (in registers) and writes the entries of the 6 blocks
+        a <= c (:func:`hessian_blocks`), one batched matmul contracts them with Gv, one GEMM with
+        G2 sums over points; the 3 blocks c < a are transposes (H_n is symmetric). ``project = 3``
+        takes the per-point 9x9 Hessians from :func:`eval_points`, clamps their eigenvalues in
+        NumPy and contracts them in NumPy (a slow reference of the analytic projection)."""
         project = self.cfg.project if project is None else project
         Gv = self.Gv                                        # (C,3,K) volume-weighted dF/dZ
         n, K = Gv.shape[0], self.K
         if self._Y is None:
+            self._Hb = aligned_empty((n, 18, 3))
             self._Y = aligned_empty((n, 3, 6, K))
         Yt = self._Y
         if project == 3:
@@ -325,9 +326,10 @@ class ReducedSolver:
         else:
             mode = 2 if project == 2 else 1
             if mode not in self._hessian_launch:
-                self._hessian_launch[mode] = PreparedLaunch(hessian_rows, self._F3, self._mat, self.axes,
-                                                            float(bool(self.cfg.stable)), mode, Gv, Yt)
+                self._hessian_launch[mode] = PreparedLaunch(hessian_blocks, self._F3, self._mat, self.axes,
+                                                            float(bool(self.cfg.stable)), mode, self._Hb)
             self._hessian_launch[mode].launch()
+            np.matmul(self._Hb, Gv, out=Yt.reshape(n, 18, K))  # [n, (d, t), p]
         Bt = self.G2 @ Yt.reshape(3 * n, 6 * K)             # [q, (t, p)] = block_t[p, q]
         Hs = np.empty((3, K, 3, K))
         for t, (a, c) in enumerate(HESSIAN_BLOCKS):
@@ -500,7 +502,7 @@ class ReducedSolver:
         terms are, so its Cholesky factor is cached under their key."""
         key = (self._H_version, self._quad_key)  # the lagged Hessian and the quadratic terms' matrix
         if self._factor_key == key and self.floor is None:
-            return _chol_solve(self._factor, v)
+            return self._factor @ v
         A = self._newton_matrix(ctx)
         if self.floor is not None:
             A = A + self._floor_terms(Z, ctx["x_start"], ctx["lam_n"], 2)[2]
@@ -511,7 +513,16 @@ class ReducedSolver:
         except (LinAlgError, ValueError) as exc:
             raise Diverged(f"singular or non-finite Newton system: {exc}") from exc
         if self.floor is None:
-            self._factor, self._factor_key = fac, key
+            # reused for many products: keep the explicit inverse (from the Cholesky factor, LAPACK
+            # potri). A (3r)^2 mat-vec is ~2 us against ~7 us for potrs and its wrapper; for an SPD
+            # matrix both have forward error O(cond(A) eps), and this is only the Newton/L-BFGS
+            # H0 (every accepted iterate is checked on the true energy).
+            inv, info = dpotri(fac[0], lower=1)
+            if info != 0:
+                raise Diverged(f"Newton matrix inversion failed (LAPACK info {info})")
+            inv = np.tril(inv)
+            self._factor = inv + np.tril(inv, -1).T
+            self._factor_key = key
         return _chol_solve(fac, v)
 
     def _lbfgs_direction(self, gr, ctx, Z, hist: SecantHistory):
@@ -576,7 +587,7 @@ class ReducedSolver:
                 d = -gr
                 slope = -float(gr @ gr)
             d3 = d.reshape(3, -1)
-            step_m2 = float(np.sum((d3 @ Mf) * d3))  # |dZ|_M^2 (mass-weighted squared update)
+            step_m2 = float(np.vdot(d3 @ Mf, d3))  # |dZ|_M^2 (mass-weighted squared update)
             if step_m2 < tol2:  # the RMS Newton update at Z is below tol: Z is the answer
                 converged = True
                 break

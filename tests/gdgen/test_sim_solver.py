@@ -306,9 +306,9 @@ def test_compressed_start_is_bounded_or_reported(E):
 
 
 @pytest.mark.parametrize("project", [0, 2])
-def test_hessian_rows_assembly_matches_a_slow_numpy_reference(project):
-    """The reduced elastic Hessian (one Taichi launch for the per-point Hessians contracted with
-    dF/dZ, one GEMM) equals sum_n vol_n G_n^T H_n G_n formed in NumPy from the per-point 9x9
+def test_hessian_block_assembly_matches_a_slow_numpy_reference(project):
+    """The reduced elastic Hessian (one Taichi launch for the per-point Hessians' block entries,
+    their contraction with dF/dZ in a batched matmul, one GEMM) equals sum_n vol_n G_n^T H_n G_n formed in NumPy from the per-point 9x9
     Hessians (exact for project 0; eigenvalue-clamped per point for project 2, which the
     analytic projection equals for an isotropic material). The kernel's output buffer is
     NaN-poisoned first, so an unwritten element fails."""
@@ -317,7 +317,9 @@ def test_hessian_rows_assembly_matches_a_slow_numpy_reference(project):
     model = _bar(E=(3e4, 0.0, 0.0, 0.0))
     s = ReducedSolver(model, 1 / 30, config=SolverConfig(n_cubature=120))
     Z = 0.15 * np.random.default_rng(9).standard_normal((3, s.K))
-    s._Y = np.full((len(s.cub), 3, 6, s.K), np.nan)
+    s.elastic_hessian(Z, project)  # allocates the scratch buffers, binds the kernel to them
+    s._Hb[:] = np.nan
+    s._Y[:] = np.nan
     Hs = s.elastic_hessian(Z, project)
     F = s.deformation_gradients(Z)
     _, _, H = eval_points(F, s.mu, s.lam, s.alpha, s.axes, True, 1)
