@@ -56,11 +56,12 @@ Hessians contracted with dF/dZ in one Taichi launch, then one GEMM for the six K
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import LinAlgError, cho_factor
-from scipy.linalg.lapack import dpotri, dpotrs
+from scipy.linalg.blas import dsymv
+from scipy.linalg.lapack import dpotrf, dpotri, dpotrs
 from threadpoolctl import threadpool_limits
 
 from gdgen.methods import Diverged
@@ -151,8 +152,11 @@ def aligned_empty(shape, align: int = 64) -> np.ndarray:
     return buf[k:k + n].reshape(shape)
 
 
+_HESSIAN_CHUNK = 128  # points per chunk of the Hessian contraction (see ReducedSolver._hessian_at_F)
+
+
 def _chol_solve(fac, b: np.ndarray) -> np.ndarray:
-    """A^-1 b from ``cho_factor(A, lower=True)``: LAPACK potrs directly (scipy's cho_solve
+    """A^-1 b from a lower Cholesky factor ``(c, True)`` (LAPACK potrf): potrs directly (scipy's cho_solve
     wrapper costs ~15 us of checks per call, more than the 100 x 100 solve itself)."""
     c, lower = fac
     x, info = dpotrs(c, b, lower=int(lower))
@@ -179,6 +183,7 @@ class ReducedSolver:
         self.K = 4 * model.n_handles
         self.hbasis = point_basis(X, model.w)                    # (N,K)
         self.mass = np.asarray(model.mass, np.float64)
+        self._mtot = float(self.mass.sum())
         self.M = (self.hbasis * self.mass[:, None]).T @ self.hbasis  # (K,K)
         self._h_max = float(np.linalg.norm(self.hbasis, axis=1).max())
         self.scale_len = float(np.linalg.norm(X.max(0) - X.min(0))) or 1.0
@@ -192,7 +197,7 @@ class ReducedSolver:
         self.G = gradient_basis(X[idx], model.w[idx], model.grad_w[idx])  # (C,K,3)
         self.Gv = aligned_empty((len(idx), 3, self.K))   # (C,3,K) volume-weighted dF/dZ
         self.Gv[:] = (self.G * self.cvol[:, None, None]).transpose(0, 2, 1)
-        self._Y = None  # scratch of the Hessian assembly
+        self._Hb = self._Y = None  # scratch of the Hessian assembly
         # [q, (n,d)]: F = I + Z G2; G2.T (a view) is dF/dZ in [(n,d), q] for the gradient. G2 is the
         # top of G2I = [G2; E], E[b', (n,b)] = d_b'b, so that F = [Z | I3] G2I is one GEMM with the
         # identity included (three strided += passes over F cost ~30 % of that GEMM)
@@ -312,25 +317,35 @@ class ReducedSolver:
         project = self.cfg.project if project is None else project
         Gv = self.Gv                                        # (C,3,K) volume-weighted dF/dZ
         n, K = Gv.shape[0], self.K
-        if self._Y is None:
+        if self._Hb is None:
             self._Hb = aligned_empty((n, 18, 3))
-            self._Y = aligned_empty((n, 3, 6, K))
-        Yt = self._Y
         if project == 3:
+            Yt = np.empty((n, 3, 6, K))
             F = np.ascontiguousarray(self._F3.transpose(1, 0, 2))
             _, _, H = eval_points(F, self.mu, self.lam, self.alpha, self.axes, self.cfg.stable, 1)
             lam_, V = np.linalg.eigh(H)
             H5 = ((V * np.maximum(lam_, 0.0)[:, None, :]) @ np.transpose(V, (0, 2, 1))).reshape(n, 3, 3, 3, 3)
             for t, (a, c) in enumerate(HESSIAN_BLOCKS):
                 Yt[:, :, t, :] = np.einsum("nbp,nbd->ndp", Gv, H5[:, a, :, c, :])
+            Bt = self.G2 @ Yt.reshape(3 * n, 6 * K)         # [q, (t, p)] = block_t[p, q]
         else:
             mode = 2 if project == 2 else 1
             if mode not in self._hessian_launch:
                 self._hessian_launch[mode] = PreparedLaunch(hessian_blocks, self._F3, self._mat, self.axes,
                                                             float(bool(self.cfg.stable)), mode, self._Hb)
             self._hessian_launch[mode].launch()
-            np.matmul(self._Hb, Gv, out=Yt.reshape(n, 18, K))  # [n, (d, t), p]
-        Bt = self.G2 @ Yt.reshape(3 * n, 6 * K)             # [q, (t, p)] = block_t[p, q]
+            # contraction and point sum in chunks of _HESSIAN_CHUNK points, so that each chunk's
+            # rows Y[n, (d, t), p] (~0.7 MB) stay in L2 between the matmul writing and the GEMM
+            # reading them (all 1000 points at once: 5 MB through L3/RAM, ~0.2-0.6 ms more)
+            c = _HESSIAN_CHUNK
+            if self._Y is None:
+                self._Y = aligned_empty((min(c, n), 18, K))
+            Bt = np.zeros((K, 6 * K))
+            for i in range(0, n, c):
+                m = min(c, n - i)
+                Y = self._Y[:m]
+                np.matmul(self._Hb[i:i + m], Gv[i:i + m], out=Y)        # [n, (d, t), p]
+                Bt += self.G2[:, 3 * i:3 * (i + m)] @ Y.reshape(3 * m, 6 * K)  # [q, (t, p)] = block_t[p, q]
         Hs = np.empty((3, K, 3, K))
         for t, (a, c) in enumerate(HESSIAN_BLOCKS):
             B = Bt[:, t * K:(t + 1) * K]
@@ -502,27 +517,27 @@ class ReducedSolver:
         terms are, so its Cholesky factor is cached under their key."""
         key = (self._H_version, self._quad_key)  # the lagged Hessian and the quadratic terms' matrix
         if self._factor_key == key and self.floor is None:
-            return self._factor @ v
+            return dsymv(1.0, self._factor, v, lower=1)
         A = self._newton_matrix(ctx)
         if self.floor is not None:
             A = A + self._floor_terms(Z, ctx["x_start"], ctx["lam_n"], 2)[2]
         Ar = A if self.n_removed == 0 else self._kron_blocks()[2].T @ A @ self._kron_blocks()[2]
         Ar = Ar + 1e-12 * np.trace(Ar) / len(Ar) * np.eye(len(Ar))
-        try:
-            fac = cho_factor(Ar, lower=True, check_finite=True)
-        except (LinAlgError, ValueError) as exc:
-            raise Diverged(f"singular or non-finite Newton system: {exc}") from exc
+        if not np.isfinite(Ar).all():
+            raise Diverged("non-finite Newton system")
+        c, info = dpotrf(Ar, lower=1, clean=0)
+        if info != 0:
+            raise Diverged(f"singular Newton system (Cholesky: LAPACK info {info})")
+        fac = (c, True)
         if self.floor is None:
             # reused for many products: keep the explicit inverse (from the Cholesky factor, LAPACK
             # potri). A (3r)^2 mat-vec is ~2 us against ~7 us for potrs and its wrapper; for an SPD
             # matrix both have forward error O(cond(A) eps), and this is only the Newton/L-BFGS
             # H0 (every accepted iterate is checked on the true energy).
-            inv, info = dpotri(fac[0], lower=1)
+            inv, info = dpotri(fac[0], lower=1)  # lower triangle of A^-1 (dsymv reads only that)
             if info != 0:
                 raise Diverged(f"Newton matrix inversion failed (LAPACK info {info})")
-            inv = np.tril(inv)
-            self._factor = inv + np.tril(inv, -1).T
-            self._factor_key = key
+            self._factor, self._factor_key = inv, key
         return _chol_solve(fac, v)
 
     def _lbfgs_direction(self, gr, ctx, Z, hist: SecantHistory):
@@ -560,7 +575,7 @@ class ReducedSolver:
         e0 = e
         gr = reduced(g)
         gnorm = float(np.sqrt(gr @ gr))
-        tol2 = (cfg.tol * self.scale_len) ** 2 * float(self.mass.sum())  # |update|_M^2 below this: converged
+        tol2 = (cfg.tol * self.scale_len) ** 2 * self._mtot  # |update|_M^2 below this: converged
         trace = [e] if record_energy else None
         converged = False
         halvings = 0
@@ -581,7 +596,7 @@ class ReducedSolver:
                 hist, hist_version = SecantHistory(max(cfg.lbfgs, 1), n_free), self._H_version
             d = self._solve(gr, ctx, Z) if len(hist) == 0 else self._lbfgs_direction(gr, ctx, Z, hist)
             slope = float(gr @ d)
-            if not np.isfinite(slope):
+            if not math.isfinite(slope):
                 raise Diverged("non-finite Newton direction")
             if slope >= 0:  # not a descent direction (cannot happen with PSD H); use -g
                 d = -gr
@@ -597,7 +612,7 @@ class ReducedSolver:
                 Zt = Z + alpha * dZ
                 trial = self.step_energy(Zt, ctx, order=1)  # the gradient costs ~1 GEMM more than the energy
                 et = trial[0]
-                if np.isfinite(et) and et <= e + 1e-4 * alpha * slope + 1e-14 * abs(e):
+                if math.isfinite(et) and et <= e + 1e-4 * alpha * slope + 1e-14 * abs(e):
                     break
                 alpha *= 0.5
                 halvings += 1
@@ -627,12 +642,12 @@ class ReducedSolver:
             gnorm = gn
             if trace is not None:
                 trace.append(e)
-            if not np.isfinite(e):
+            if not math.isfinite(e):
                 raise Diverged("non-finite step energy")
         if not np.isfinite(Z).all():
             raise Diverged("non-finite DOFs")
         # |x_i - X_i| = |Z h_i| <= |Z|_F max_i |h_i|: the exact check only when the bound fails
-        if np.linalg.norm(Z) * self._h_max > cfg.max_extent * self.scale_len:
+        if np.sqrt(np.vdot(Z, Z)) * self._h_max > cfg.max_extent * self.scale_len:
             ext = np.abs(self.positions(Z) - self.X).max()
             if ext > cfg.max_extent * self.scale_len:
                 raise Diverged(f"state left {cfg.max_extent:g} x the body size (|dx| = {ext:.3g} m)")

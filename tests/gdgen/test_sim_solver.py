@@ -305,21 +305,28 @@ def test_compressed_start_is_bounded_or_reported(E):
     assert max(e) - e0 <= 10 * scale
 
 
-@pytest.mark.parametrize("project", [0, 2])
-def test_hessian_block_assembly_matches_a_slow_numpy_reference(project):
+@pytest.mark.parametrize("project,chunk", [(0, 128), (2, 128), (2, 16)])
+def test_hessian_block_assembly_matches_a_slow_numpy_reference(project, chunk, monkeypatch):
     """The reduced elastic Hessian (one Taichi launch for the per-point Hessians' block entries,
-    their contraction with dF/dZ in a batched matmul, one GEMM) equals sum_n vol_n G_n^T H_n G_n formed in NumPy from the per-point 9x9
+    their contraction with dF/dZ in batched matmuls over chunks of points, one GEMM per chunk;
+    chunk 16 over the 72 points: four full chunks and a partial one) equals
+    sum_n vol_n G_n^T H_n G_n formed in NumPy from the per-point 9x9
     Hessians (exact for project 0; eigenvalue-clamped per point for project 2, which the
     analytic projection equals for an isotropic material). The kernel's output buffer is
     NaN-poisoned first, so an unwritten element fails."""
     from gdgen.sim.kernels import eval_points
 
+    import gdgen.sim.reduced_solver as reduced_solver
+
+    monkeypatch.setattr(reduced_solver, "_HESSIAN_CHUNK", chunk)
     model = _bar(E=(3e4, 0.0, 0.0, 0.0))
     s = ReducedSolver(model, 1 / 30, config=SolverConfig(n_cubature=120))
+    assert len(s.cub) == 72
     Z = 0.15 * np.random.default_rng(9).standard_normal((3, s.K))
     s.elastic_hessian(Z, project)  # allocates the scratch buffers, binds the kernel to them
     s._Hb[:] = np.nan
-    s._Y[:] = np.nan
+    if s._Y is not None:
+        s._Y[:] = np.nan
     Hs = s.elastic_hessian(Z, project)
     F = s.deformation_gradients(Z)
     _, _, H = eval_points(F, s.mu, s.lam, s.alpha, s.axes, True, 1)
