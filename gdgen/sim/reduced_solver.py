@@ -49,10 +49,12 @@ constant-acceleration prediction Z_n + h V_n + h (V_n - V_{n-1}) when a step con
 previous one (``predictor``); the minimiser does not depend on the start.
 
 Cost (J = 8, 1000 cubature points, this project's 2-vCPU machine): one energy + gradient
-evaluation ~0.1 ms (F of all points in one GEMM, energy and stress in one prepared Taichi
-launch, the gradient in one GEMM); one Hessian assembly ~3 ms (per-point projected 9x9
-Hessians contracted with dF/dZ in one Taichi launch, then one GEMM for the six K x K blocks);
-~1000 steps/s with the defaults (``scripts/benchmark_sim.py``).
+evaluation ~0.09 ms (F of all points in one GEMM with the identity folded in, energy and stress
+in one prepared Taichi launch, the gradient in one GEMM, operands cache-line aligned); one
+Hessian assembly ~2.2 ms (per-point projected 9x9 Hessians in one Taichi launch, their
+contraction with dF/dZ in batched matmuls and the sum over points in GEMMs, chunked to stay in
+L2); ~1200 steps/s over the 30-step release transient of ``scripts/benchmark_sim.py``, ~2100
+over 90 steps, with the defaults.
 """
 from __future__ import annotations
 
@@ -88,7 +90,7 @@ class SolverConfig:
     c_floor: float = 1e2            # floor penalty relative to mass / h^2
     friction_eps: float = 1e-3      # m/s, Huber velocity of the smoothed Coulomb friction
     max_extent: float = 1e3         # x bbox diag: a state further away is a divergence
-    # modified Newton: reuse the last assembled elastic Hessian (the costly part: ~25 MFlop, ~3 ms
+    # modified Newton: reuse the last assembled elastic Hessian (the costly part: ~50 MFlop, ~2.2 ms
     # at J = 8, 1000 cubature points) while the gradient norm falls by at least ``refresh_ratio``
     # per iteration; reassemble it otherwise. False: a fresh Hessian every iteration.
     hessian_reuse: bool = True
