@@ -3,7 +3,8 @@
 
 Model: a 0.4 x 0.1 x 0.1 m bar (lattice of sample points), J Gaussian-RBF handles + the
 constant handle, anisotropic E = (1e5, 2e4, 2e4, 5e4) Pa, density 1000 kg/m^3, fixed at one
-end, sagging under gravity with dt = 1/30 s (the regime of the built-in scenes). Each row
+end, sagging under gravity with dt = 1/30 s (the regime of the built-in scenes), strain-rate
+damping gamma = 0.01 s unless ``--damping`` says otherwise. Each row
 times ``--steps`` backward-Euler steps after one warm-up step (Taichi compile excluded).
 
     python scripts/benchmark_sim.py                     # J in 1..32, cubature 100..4000
@@ -39,7 +40,7 @@ def run(J: int, n_cub: int, steps: int, project: int, n_points: int, reuse: bool
     rates, its, hess, conv = [], [], [], []
     for _ in range(max(1, repeat)):
         s = ReducedSolver(model, 1 / 30, fixed=fixed, config=SolverConfig(
-            n_cubature=n_cub, project=project, damping=0.01, hessian_reuse=reuse, **solver_kw))
+            n_cubature=n_cub, project=project, hessian_reuse=reuse, **solver_kw))
         Fext = s.external_load([0.0, 0.0, -9.81])
         Z = np.zeros((3, s.K))
         V = np.zeros_like(Z)
@@ -76,15 +77,23 @@ def main(argv=None) -> int:
                    help="SolverConfig.refresh_ratio: reassemble the lagged Hessian when an iteration cuts the "
                         "gradient norm by less than this factor")
     p.add_argument("--no-predictor", action="store_true", help="SolverConfig.predictor=False: start Newton at Z + h V")
-    p.add_argument("--lbfgs", type=int, default=None, help="SolverConfig.lbfgs: L-BFGS pairs on the lagged Newton matrix")
+    p.add_argument("--damping", type=float, default=0.01,
+                   help="SolverConfig.damping gamma (s) of the strain-rate damping (default 0.01; 0: undamped)")
+    p.add_argument("--lbfgs", type=int, default=None,
+                   help="SolverConfig.lbfgs: pairs of the limited-memory form (0: no secant updates)")
+    p.add_argument("--quasi-newton", choices=["bfgs", "lbfgs"], default=None,
+                   help="SolverConfig.quasi_newton: explicit full-memory BFGS inverse (default) or L-BFGS")
     args = p.parse_args(argv)
     kw = {}
     if args.refresh_ratio is not None:
         kw["refresh_ratio"] = args.refresh_ratio
     if args.no_predictor:
         kw["predictor"] = False
+    kw["damping"] = args.damping
     if args.lbfgs is not None:
         kw["lbfgs"] = args.lbfgs
+    if args.quasi_newton is not None:
+        kw["quasi_newton"] = args.quasi_newton
     from gdgen.ti_runtime import ensure_init
 
     ensure_init()

@@ -368,6 +368,90 @@ def stress_eval(F: _nd3, mat: _nd2, axes: _nd2, stable: ti.f64, Pv: _nd3, out: _
             Pv[a, n, b] = v * Pm[a, b]
 
 
+@ti.func
+def _viscous(Fm, Fo, v0, v1, v2, v3, v4, Ax: ti.template()):
+    """Strain-rate damping of one point over a step from F_n to F (see
+    :func:`stress_eval_damped`): (D', dD'/dF) with D' = S : M(S) = v0 |S|^2 + v1 tr(S)^2
+    + sum_k v_{2+k} (a_k . S a_k)^2, S = (F^T F - F_n^T F_n) / 2 the Green-strain increment;
+    dD'/dF = 2 F T, T = M(S) = v0 S + v1 tr(S) I + sum_k v_{2+k} (a_k . S a_k) a_k a_k^T
+    (dS = sym(F^T dF) and T is symmetric)."""
+    S = 0.5 * (Fm.transpose() @ Fm - Fo.transpose() @ Fo)
+    tr = S.trace()
+    eD = v0 * S.norm_sqr() + v1 * tr * tr
+    T = v0 * S + v1 * tr * ti.Matrix.identity(ti.f64, 3)
+    vk = ti.Vector([v2, v3, v4], ti.f64)
+    for k in ti.static(range(3)):
+        ak = ti.Vector([Ax[k, 0], Ax[k, 1], Ax[k, 2]], ti.f64)
+        q = ak.dot(S @ ak)
+        eD += vk[k] * q * q
+        T += vk[k] * q * ak.outer_product(ak)
+    return eD, 2.0 * (Fm @ T)
+
+
+@ti.kernel
+def stress_eval_damped(F: _nd3, mat: _nd2, axes: _nd2, stable: ti.f64, Fn: _nd3, visc: _nd2, gam: _nd1,
+                       Pv: _nd3, out: _nd1):
+    """:func:`stress_eval` plus the backward-Euler dissipation of strain-rate (Kelvin-Voigt)
+    damping over the step from F_n (Fn, same layout as F), gam[0] = gamma / h (gamma in s):
+
+        out[0] = sum_c vol_c W(F_c) + gamma/(2h) sum_c D'_c,
+        D'_c = vol_c [2 mu_c |S_c|^2 + lam_c tr(S_c)^2 + 4 sum_k alpha_ck (a_k . S_c a_k)^2],
+        S_c = (F_c^T F_c - F_n,c^T F_n,c) / 2   (the Green-strain increment of the step)
+
+    i.e. h R(S / h) for the viscous dissipation potential R(E') = gamma/2 E' : C_0 : E' of the
+    Green-strain rate with the elastic moduli C_0 at rest. visc (C,5) rows vol_c (2 mu, lam,
+    4 alpha_1..3), lam the material's linear Lame parameter (before the stable-Neo-Hookean
+    shift): for a small step from rest, D' is the quadratic form of the elastic Hessian at rest
+    (Rayleigh stiffness damping gamma K_0) to leading order, and any rigid motion of any
+    configuration, of any size (C unchanged), dissipates exactly nothing."""
+    Ax = _axes_matrix(axes)
+    g = gam[0]
+    out[0] = 0.0
+    ti.loop_config(serialize=_SERIAL_SMALL)
+    for n in range(F.shape[1]):
+        Fm = ti.Matrix.zero(ti.f64, 3, 3)
+        Fo = ti.Matrix.zero(ti.f64, 3, 3)
+        for a, b in ti.static(ti.ndrange(3, 3)):
+            Fm[a, b] = F[a, n, b]
+            Fo[a, b] = Fn[a, n, b]
+        e, Pm, _g, _d = _energy_stress(Fm, mat[n, 1], mat[n, 2], mat[n, 3], mat[n, 4], mat[n, 5], Ax, stable)
+        eD, PD = _viscous(Fm, Fo, visc[n, 0], visc[n, 1], visc[n, 2], visc[n, 3], visc[n, 4], Ax)
+        v = mat[n, 0]
+        out[0] += v * e + 0.5 * g * eD
+        for a, b in ti.static(ti.ndrange(3, 3)):
+            Pv[a, n, b] = v * Pm[a, b] + 0.5 * g * PD[a, b]
+
+
+def damping_numpy(F, Fn, visc, axes):
+    """Slow NumPy reference of the per-point damping terms of :func:`stress_eval_damped`:
+    F, Fn (N,3,3) -> (D' (N,), dD'/dF (N,3,3), d2D'/dF2 (N,9,9) in the vec index 3a + b)."""
+    F = np.asarray(F, np.float64)
+    Fn = np.asarray(Fn, np.float64)
+    visc = np.asarray(visc, np.float64)
+    A = np.asarray(axes, np.float64)
+    S = 0.5 * (np.einsum("nki,nkj->nij", F, F) - np.einsum("nki,nkj->nij", Fn, Fn))
+
+    def moduli(S):  # T = M(S)
+        tr = np.trace(S, axis1=1, axis2=2)
+        T = visc[:, 0, None, None] * S + (visc[:, 1] * tr)[:, None, None] * np.eye(3)
+        for k in range(3):
+            q = np.einsum("i,nij,j->n", A[k], S, A[k])
+            T = T + (visc[:, 2 + k] * q)[:, None, None] * np.outer(A[k], A[k])
+        return T
+
+    T = moduli(S)
+    D = np.einsum("nij,nij->n", S, T)
+    P = 2.0 * F @ T
+    # d(2 F T)[X] = 2 X T + 2 F M(sym(F^T X)), X = e_c e_d^T
+    H = np.empty((len(F), 3, 3, 3, 3))
+    for c, d in np.ndindex(3, 3):
+        X = np.zeros((len(F), 3, 3))
+        X[:, c, d] = 1.0
+        FX = np.einsum("nki,nkj->nij", F, X)
+        H[:, :, :, c, d] = 2.0 * X @ T + 2.0 * F @ moduli(0.5 * (FX + np.transpose(FX, (0, 2, 1))))
+    return D, P, H.reshape(-1, 9, 9)
+
+
 # the 6 blocks (a <= c) of the symmetric reduced Hessian
 HESSIAN_BLOCKS = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
 

@@ -1,5 +1,10 @@
-"""Limited-memory BFGS inverse-Hessian products with a given initial inverse H0 (a factored
-Newton matrix), in matrix form.
+"""Quasi-Newton (BFGS) inverse-Hessian products on top of an initial inverse H0 (the inverse of
+the reduced solver's lagged Newton matrix): :class:`InverseBFGS` keeps the full-memory BFGS
+inverse as an explicit symmetric matrix (the small dense case: one rank-2 update per pair, one
+mat-vec per product), :class:`SecantHistory` the limited-memory form for an H0 that is only
+available as a solve (it may change between products).
+
+Limited memory, in matrix form:
 
 The textbook two-loop recursion (Nocedal & Wright, Alg. 7.4) costs 4m dot/axpy calls per
 product; from Python on 100-vectors that is ~1.5 us each, more than the whole product's
@@ -20,6 +25,7 @@ r0 + S^T gamma (pairs ordered oldest first).
 from __future__ import annotations
 
 import numpy as np
+from scipy.linalg.blas import dsymv, dsyr2
 
 
 class SecantHistory:
@@ -92,6 +98,48 @@ class SecantHistory:
         r0 = h0_apply(q - alpha @ Y)
         gamma = self._Tl[:k, :k] @ (alpha - rho * (Y @ r0))
         return r0 + gamma @ S
+
+
+class InverseBFGS:
+    """Full-memory BFGS inverse-Hessian approximation H (n x n), kept explicitly.
+
+    Starts from a given symmetric positive-definite H0 and applies, per secant pair (s, y) with
+    s . y > 0 (the caller checks it), the BFGS inverse update (Nocedal & Wright, eq. 6.17)
+
+        H <- (I - rho s y^T) H (I - rho y s^T) + rho s s^T,   rho = 1 / (s . y)
+           = H + s u^T + u s^T,   u = -rho H y + (rho + rho^2 y^T H y) / 2 s
+
+    as one symmetric rank-2 update (BLAS syr2, lower triangle only; products by symv). For n ~ 100
+    an update is ~4 BLAS calls and a product one mat-vec (~2 us), against ~15 + ~10 us for the
+    16-pair limited-memory form; and no pair is ever dropped (the limited-memory result with
+    m >= the number of pairs, :func:`two_loop_reference`, is the same matrix: tested). Keeps
+    positive definiteness in exact arithmetic for s . y > 0."""
+
+    def __init__(self, H0_lower: np.ndarray):
+        """H0_lower: (n, n), only its lower triangle is read (e.g. LAPACK potri's output)."""
+        self.H = np.array(H0_lower, dtype=np.float64, order="F")  # own copy, lower triangle valid
+        self._k = 0
+
+    def __len__(self) -> int:
+        return self._k
+
+    def add(self, s: np.ndarray, y: np.ndarray) -> None:
+        sy = float(s @ y)
+        rho = 1.0 / sy
+        Hy = dsymv(1.0, self.H, y, lower=1)
+        u = (0.5 * (rho + rho * rho * float(y @ Hy))) * s - rho * Hy
+        self.H = dsyr2(1.0, s, u, lower=1, a=self.H, overwrite_a=1)
+        self._k += 1
+
+    def apply(self, q: np.ndarray, h0_apply=None) -> np.ndarray:
+        """H q (``h0_apply`` is ignored: H0 is part of H; the argument keeps the interface of
+        :meth:`SecantHistory.apply`)."""
+        return dsymv(1.0, self.H, q, lower=1)
+
+    def matrix(self) -> np.ndarray:
+        """H as a full symmetric (n, n) array (for tests)."""
+        L = np.tril(self.H)
+        return L + np.tril(L, -1).T
 
 
 def two_loop_reference(q: np.ndarray, pairs: list[tuple[np.ndarray, np.ndarray]], h0_apply) -> np.ndarray:

@@ -11,15 +11,21 @@ so h_i and G_c are precomputed once per model (dF/dZ is constant).
 Step (time step h, state Z_n, V_n): minimise the incremental potential
 
     E(Z) = 1/(2h^2) |Z - Z_n - h V_n|^2_M + s sum_c vol_c W(F_c(Z)) - <F_ext, Z>
-           + gamma/(2h) |Z - Z_n|^2_{K_n}                      (Rayleigh stiffness damping)
+           + gamma/(2h) sum_c D'_c(F_c(Z), F_c(Z_n))           (strain-rate damping)
            + c_fix/(2h^2) sum_{i fixed} m_i |Z h_i|^2          (residual fixed-point penalty)
            + floor penalty c_floor/(2h^2) m_i max(0, z_f - x_iz)^2 + lagged friction
 
 with the reduced mass matrix M = sum_i m_i h_i h_i^T (K,K) over all sample points,
 F_ext = sum_i (m_i g + f_i) h_i^T, and |X|^2_M = sum_a X_a M X_a^T. The elastic term sums
 over a cubature subset of the sample points with volumes rescaled to the total volume.
-K_n is the PSD elastic Hessian at Z_n (lagged, so rigid motions are undamped: they are in
-its null space; with ``hessian_reuse`` the most recently assembled elastic Hessian). Fixed points: the directions of span{h_i : i fixed} with singular values
+Damping (Kelvin-Voigt viscosity gamma x the elastic moduli at rest on the Green-strain rate):
+D'_c = vol_c s [2 mu |S|^2 + lam tr(S)^2 + 4 sum_k alpha_k (a_k . S a_k)^2] with
+S = (F^T F - F_n^T F_n) / 2 the step's Green-strain increment
+(:func:`gdgen.sim.kernels.stress_eval_damped`). Near rest it is Rayleigh stiffness damping
+gamma K_0 (K_0 the elastic Hessian at F = I) to leading order; unlike gamma K_0, or any lagged
+K, a rigid motion of any configuration (F -> R F) dissipates nothing, and it is a property of
+the model alone: no solver setting changes it.
+Fixed points: the directions of span{h_i : i fixed} with singular values
 above ``fix_rtol`` of the largest are eliminated exactly (hard constraint on the reduced
 space, "fixed DOFs removed"), the small remainder is penalised. The model's joint anchors
 (``ReducedModel.joint_anchors``: points with their own w, inferred from an observation by
@@ -36,15 +42,17 @@ returned (every returned iterate has had its energy checked). Per-step iteration
 recorded in ``stats``. NaN or unbounded states raise :class:`gdgen.methods.Diverged`. With
 ``hessian_reuse`` (default) the elastic Hessian is lagged (modified Newton): kept across
 iterations and steps while each iteration cuts the gradient norm by ``refresh_ratio`` or more,
-reassembled when one does not (and then used for the damping term K_n too); the kinetic, fixed
-and floor terms are exact every iteration. Without a floor the Newton matrix is then constant
-between refreshes and its Cholesky factor is reused. Every accepted iterate still decreases the
-energy (Armijo); only the direction uses the lagged matrix. By default (``lbfgs = 16``) the
-direction is L-BFGS with the lagged Newton matrix as the initial inverse Hessian (Liu et al.
-2017): the secant pairs of accepted iterates correct the lagged matrix, so it is refreshed only
-on stagnation (``refresh_ratio = 0.9``). Without a floor the pairs are carried from step to step
-(each step's potential differs from the last only by linear terms while the lagged matrix is
-kept). Newton starts from a
+reassembled when one does not; the damping's Hessian is approximated by gamma/h x that matrix;
+the kinetic, fixed and floor terms are exact every iteration. Without a floor the Newton matrix
+is then constant between refreshes and its inverse is reused. Every accepted iterate still
+decreases the energy (Armijo); only the direction uses the lagged matrix. By default
+(``quasi_newton = "bfgs"``) the direction is quasi-Newton with the lagged Newton matrix as the
+initial inverse Hessian (Liu et al. 2017): the secant pairs of accepted iterates correct the
+lagged matrix (an explicit BFGS inverse without a floor, L-BFGS with one), so it is refreshed
+only on stagnation (``refresh_ratio = 0.9``). Without a floor the pairs are carried from step to
+step (the elastic and kinetic parts of each step's potential differ from the last only by linear
+terms; the damping term's metric follows F_n, a slow change the line search absorbs).
+Newton starts from a
 constant-acceleration prediction Z_n + h V_n + h (V_n - V_{n-1}) when a step continues the
 previous one (``predictor``); the minimiser does not depend on the start.
 
@@ -68,8 +76,9 @@ from threadpoolctl import threadpool_limits
 
 from gdgen.methods import Diverged
 from gdgen.reduced_model import ReducedModel
-from gdgen.sim.lbfgs import SecantHistory
-from gdgen.sim.kernels import HESSIAN_BLOCKS, eval_points, hessian_blocks, lame, stress_eval
+from gdgen.sim.lbfgs import InverseBFGS, SecantHistory
+from gdgen.sim.kernels import (HESSIAN_BLOCKS, damping_numpy, eval_points, hessian_blocks, lame, stress_eval,
+                               stress_eval_damped)
 from gdgen.ti_runtime import PreparedLaunch
 
 
@@ -82,7 +91,7 @@ class SolverConfig:
     max_iter: int = 30              # Newton iterations cap per step
     tol: float = 1e-5               # RMS mass-weighted Newton update to stop, x bbox diag
     stiffness_scale: float = 1.0    # s: global multiplier of every modulus
-    damping: float = 0.0            # gamma (s): Rayleigh stiffness-proportional damping
+    damping: float = 0.0            # gamma (s): strain-rate (Kelvin-Voigt) damping, gamma x the elastic moduli
     stable: bool = True             # rest-stable Neo-Hookean correction (see kernels)
     project: int = 2                # 2 analytic iso eigensystem clamp (Taichi), 3 full 9x9 eigh clamp (numpy), 0 none
     fix_rtol: float = 1e-3          # singular-value ratio above which fixed directions are removed
@@ -99,10 +108,14 @@ class SolverConfig:
     refresh_ratio: float = 0.9
     # Newton start from a constant-acceleration extrapolation of the previous step (else Z_n + h V_n)
     predictor: bool = True
-    # L-BFGS secant pairs on top of the lagged Newton matrix (0: plain modified Newton), carried
-    # across steps (no floor). Default 16: at J = 8, 1000 cubature points 2.8 iterations and 0.03
-    # Hessian assemblies per step against 3.5 and 0.35 for plain modified Newton
-    # (docs/results/benchmark_sim.md)
+    # secant (quasi-Newton) updates of the lagged Newton matrix from accepted iterates, carried
+    # across steps without a floor. "bfgs": every pair since the last refresh updates an explicit
+    # (3r x 3r) inverse (no floor; with a floor the limited-memory form is used, as the floor's
+    # Hessian changes every iteration); "lbfgs": the last ``lbfgs`` pairs in the limited-memory
+    # recursion. At J = 8, 1000 cubature points, 90 steps: 2.3 iterations per step (bfgs),
+    # 2.6 (lbfgs, 16 pairs), 3.5 with no secant updates (docs/results/benchmark_sim.md)
+    quasi_newton: str = "bfgs"
+    # pairs of the limited-memory form; 0: no secant updates at all (plain modified Newton)
     lbfgs: int = 16
     seed: int = 0
 
@@ -177,6 +190,8 @@ class ReducedSolver:
                  floor=None, config: SolverConfig | None = None):
         self.model = model
         self.cfg = cfg = config or SolverConfig()
+        if cfg.quasi_newton not in ("bfgs", "lbfgs"):
+            raise ValueError(f"SolverConfig.quasi_newton must be 'bfgs' or 'lbfgs', got {cfg.quasi_newton!r}")
         self.dt = float(dt)
         self.h = self.dt / max(1, int(cfg.substeps))
         X = np.asarray(model.rest_points, np.float64)
@@ -212,6 +227,8 @@ class ReducedSolver:
         self._Zaug[:, self.K:] = np.eye(3)
         self._F3 = aligned_empty((3, len(idx), 3))              # scratch: F[a,n,b], vol P[a,n,b]
         self._Pv = aligned_empty((3, len(idx), 3))
+        self._Fn3 = aligned_empty((3, len(idx), 3))             # F at the step start (damping)
+        self._gam = np.zeros(1)                                 # gamma / h of the current step context
         E = np.asarray(model.E, np.float64)
         if E.ndim == 1:
             E = np.stack([E, np.zeros_like(E), np.zeros_like(E), np.zeros_like(E)], 1)
@@ -263,6 +280,9 @@ class ReducedSolver:
         self._factor_key = None
         E = self.E * self.stiffness_scale
         self.mu, self.lam, self.alpha = lame(E[:, 0], E[:, 1:4], self.model.nu)
+        # strain-rate damping moduli: vol (2 mu, lam, 4 alpha) with the linear Lame lam (before the shift below)
+        self._visc = np.ascontiguousarray(self.cvol[:, None] * np.column_stack(
+            [2.0 * self.mu, self.lam, 4.0 * self.alpha]))
         if self.cfg.stable:
             # stable Neo-Hookean linearises to Lame (lam - mu, mu): shift so that small strains
             # follow linear elasticity with the given (E, nu) (Smith et al. 2018, sec. 3.4)
@@ -273,6 +293,9 @@ class ReducedSolver:
         # bound once to the scratch buffers: each evaluation only writes F into _F3 and relaunches
         self._stress_launch = PreparedLaunch(stress_eval, self._F3, self._mat, self.axes,
                                              float(bool(self.cfg.stable)), self._Pv, self._eout)
+        self._damped_launch = PreparedLaunch(stress_eval_damped, self._F3, self._mat, self.axes,
+                                             float(bool(self.cfg.stable)), self._Fn3, self._visc, self._gam,
+                                             self._Pv, self._eout)
         self._hessian_launch: dict[int, PreparedLaunch] = {}  # per Hessian mode, bound to _mat
 
     # ------------------------------------------------------------------ energy pieces
@@ -289,9 +312,14 @@ class ReducedSolver:
 
         F of all cubature points in one GEMM, energy and stress in one Taichi launch
         (:func:`stress_eval`), the gradient in one GEMM; order 2 adds :meth:`elastic_hessian`."""
+        return self._elastic(Z, order, project, damped=False)
+
+    def _elastic(self, Z, order, project=None, damped=False):
+        """:meth:`elastic`; ``damped``: plus the strain-rate dissipation from the F_n and gamma / h
+        of the last :meth:`make_context` (:func:`stress_eval_damped`; no Hessian term)."""
         n = self.G.shape[0]
         self._fill_F(Z)
-        self._stress_launch.launch()                    # F3 -> (sum vol W, vol P) in _eout, _Pv
+        (self._damped_launch if damped else self._stress_launch).launch()  # -> energy in _eout, vol P in _Pv
         # G2.T (a view, not a transposed copy): the second GEMM reads the matrix the first just streamed
         g = self._Pv.reshape(3, 3 * n) @ self.G2.T if order >= 1 else None
         H = self._hessian_at_F(project) if order >= 2 else None
@@ -427,18 +455,23 @@ class ReducedSolver:
         """Total incremental potential at Z for the step context ``ctx`` (see :meth:`step`):
         energy (J), gradient (3,K) for order >= 1, exact-at-Z PSD Hessian (3K,3K) for order 2.
 
-        Every term but the elastic and floor ones is quadratic in Z with a Hessian A that is
-        constant over the step (kinetic M/h^2, fixed-point penalty, lagged damping matrix), so it
-        is evaluated as 1/2 w^T A w + r^T w + c in w = Z - Zpred (centred at the predictor, where
-        w is the step's small correction): one (3K,3K) mat-vec instead of a product per term."""
+        The kinetic and fixed-point terms are quadratic in Z with a Hessian A that is constant per
+        solver, evaluated as 1/2 w^T A w + r^T w + c in w = Z - Zpred (centred at the predictor,
+        where w is the step's small correction): one (3K,3K) mat-vec. The damping dissipation is
+        summed over the cubature points with the elastic energy, in the same launch."""
         w = (Z - ctx["Zpred"]).ravel()
         Aw = ctx["A"] @ w
-        e_el, g_el, H_el = self.elastic(Z, order)
+        damped = ctx["gh"] > 0
+        e_el, g_el, H_el = self._elastic(Z, order, damped=damped)
         e = 0.5 * float(w @ Aw) + float(ctx["r"] @ w) + ctx["c"] + e_el
         g = None
         if order >= 1:
             g = (Aw + ctx["r"]).reshape(3, -1) + g_el
-        H = self._newton_matrix(ctx, H_el) if order >= 2 else None
+        H = None
+        if order >= 2:
+            H = ctx["A"] + H_el
+            if damped:
+                H = H + self.damping_hessian(Z, ctx)
         if self.floor is not None:
             e_f, g_f, H_f = self._floor_terms(Z, ctx["x_start"], ctx["lam_n"], order)
             e += e_f
@@ -447,6 +480,18 @@ class ReducedSolver:
             if order >= 2:
                 H = H + H_f
         return e, g, H
+
+    def damping_hessian(self, Z, ctx) -> np.ndarray:
+        """Exact Hessian (3K,3K) at Z of the step's damping dissipation gamma/(2h) sum_c D'_c
+        (:func:`gdgen.sim.kernels.stress_eval_damped`), from the slow per-point NumPy reference
+        :func:`damping_numpy` (for ``step_energy(order=2)`` and the FD tests; the Newton loop
+        approximates it by gamma/h x the lagged elastic Hessian, its leading term near rest)."""
+        F = self.deformation_gradients(Z)
+        Fn = np.ascontiguousarray(self._Fn3.transpose(1, 0, 2))
+        _, _, H9 = damping_numpy(F, Fn, self._visc, self.axes)
+        H5 = H9.reshape(-1, 3, 3, 3, 3)
+        Hd = np.einsum("npb,nabcd,nqd->apcq", self.G, H5, self.G).reshape(3 * self.K, 3 * self.K)
+        return ctx["gh"] * 0.5 * (0.5 * (Hd + Hd.T))
 
     def _kron_blocks(self):
         """(I3 x M/h^2, I3 x c_fix/h^2 M_fix, I3 x basis): constant per solver, built once
@@ -460,27 +505,23 @@ class ReducedSolver:
         return self._kron
 
     def make_context(self, Zn, Vn, Fext):
-        """The step's constants: predictor Zpred = Z_n + h V_n, load, and the quadratic part of
-        the incremental potential, 1/2 w^T A w + r^T w + c in w = Z - Zpred, with
-        A = I3 x M/h^2 + I3 x c_fix M_fix/h^2 + K_d (K_d = gamma/h x the lagged elastic Hessian),
-        r = A_fix Zpred + K_d (Zpred - Z_n) - F_ext and c its value at w = 0."""
+        """The step's constants: predictor Zpred = Z_n + h V_n, load, the quadratic part of the
+        incremental potential, 1/2 w^T A w + r^T w + c in w = Z - Zpred, with
+        A = I3 x M/h^2 + I3 x c_fix M_fix/h^2 (constant per solver), r = A_fix Zpred - F_ext and
+        c its value at w = 0; with damping, F at Z_n (into the solver's buffer read by the damped
+        stress kernel: a context is valid until the next make_context) and gh = gamma / h."""
         Zpred = Zn + self.h * Vn
-        ctx = {"Zpred": Zpred, "kd_version": None}
-        gamma = self.cfg.damping
+        gamma = float(self.cfg.damping)
+        ctx = {"Zpred": Zpred, "gh": gamma / self.h if gamma > 0 else 0.0}
         if gamma > 0:
-            if not (self.cfg.hessian_reuse and self._H_lag is not None):
-                self._assemble_hessian(Zn)
-            # lagged: the elastic Hessian of the last refresh (at Z_n without reuse)
-            ctx["kd_version"] = self._H_version
-        key = (self.h, self.cfg.c_fix, gamma, ctx["kd_version"])
-        if self._quad_key != key:  # A only changes with a new lagged Hessian (damping) or h
+            self._Zaug[:, :self.K] = Zn
+            np.matmul(self._Zaug, self._G2I, out=self._Fn3.reshape(3, -1))
+            self._gam[0] = ctx["gh"]
+        key = (self.h, self.cfg.c_fix)
+        if self._quad_key != key:  # A only changes with h
             kin, fix, _ = self._kron_blocks()
-            A = kin + fix if self.has_pins else kin.copy()
-            Kd = (gamma / self.h) * self._H_lag if gamma > 0 else None
-            if Kd is not None:
-                A += Kd
-            self._quad, self._quad_key = (A, Kd), key
-        A, Kd = self._quad
+            self._quad, self._quad_key = (kin + fix if self.has_pins else kin.copy()), key
+        A = self._quad
         zp = Zpred.ravel()
         r = -np.asarray(Fext, np.float64).ravel()
         c = float(r @ zp)
@@ -488,11 +529,6 @@ class ReducedSolver:
             fz = self._kron_blocks()[1] @ zp
             r = r + fz
             c += 0.5 * float(zp @ fz)
-        if Kd is not None:
-            dz = zp - Zn.ravel()
-            kz = Kd @ dz
-            r = r + kz
-            c += 0.5 * float(dz @ kz)
         ctx["A"], ctx["r"], ctx["c"] = A, r, c
         if self.floor is not None:
             ctx["x_start"] = self.positions(Zn)
@@ -504,10 +540,11 @@ class ReducedSolver:
         self._H_lag = self.elastic_hessian(Z)
         self._H_version += 1
 
-    def _newton_matrix(self, ctx, H_el=None):
-        """ctx["A"] (kinetic + fixed penalty + damping) + H_el (default: the lagged H_lag)
-        (3K,3K): the Hessian of every term of the step energy but the floor."""
-        return ctx["A"] + (self._H_lag if H_el is None else H_el)
+    def _newton_matrix(self, ctx):
+        """ctx["A"] (kinetic + fixed penalty) + (1 + gamma/h) H_lag (3K,3K): the Newton matrix of
+        every term but the floor, elastic Hessian lagged, the damping's Hessian approximated by
+        gamma/h x the elastic one (equal at rest; the line search checks the exact energy)."""
+        return ctx["A"] + (1.0 + ctx["gh"]) * self._H_lag
 
     def _solve(self, gr, ctx, Z):
         """Newton direction -A^-1 gr in the free directions (see :meth:`_newton_inverse`)."""
@@ -515,37 +552,62 @@ class ReducedSolver:
 
     def _newton_inverse(self, v, ctx, Z):
         """A^-1 v for the Newton matrix A (every Hessian term, the elastic one lagged) in the free
-        directions. Without a floor A is constant while the lagged Hessian and the quadratic
-        terms are, so its Cholesky factor is cached under their key."""
-        key = (self._H_version, self._quad_key)  # the lagged Hessian and the quadratic terms' matrix
-        if self._factor_key == key and self.floor is None:
-            return dsymv(1.0, self._factor, v, lower=1)
+        directions: from the cached explicit inverse without a floor, else a fresh Cholesky
+        factorisation (the floor's Hessian changes with Z)."""
+        if self.floor is None:
+            return dsymv(1.0, self._newton_inverse_matrix(ctx), v, lower=1)
+        return _chol_solve((self._newton_cholesky(ctx, Z), True), v)
+
+    def _newton_cholesky(self, ctx, Z):
+        """Lower Cholesky factor (LAPACK potrf, upper triangle not cleared) of A in the free
+        directions, floor terms at Z included when there is a floor."""
         A = self._newton_matrix(ctx)
         if self.floor is not None:
             A = A + self._floor_terms(Z, ctx["x_start"], ctx["lam_n"], 2)[2]
         Ar = A if self.n_removed == 0 else self._kron_blocks()[2].T @ A @ self._kron_blocks()[2]
-        Ar = Ar + 1e-12 * np.trace(Ar) / len(Ar) * np.eye(len(Ar))
         if not np.isfinite(Ar).all():
             raise Diverged("non-finite Newton system")
-        c, info = dpotrf(Ar, lower=1, clean=0)
-        if info != 0:
-            raise Diverged(f"singular Newton system (Cholesky: LAPACK info {info})")
-        fac = (c, True)
-        if self.floor is None:
-            # reused for many products: keep the explicit inverse (from the Cholesky factor, LAPACK
-            # potri). A (3r)^2 mat-vec is ~2 us against ~7 us for potrs and its wrapper; for an SPD
-            # matrix both have forward error O(cond(A) eps), and this is only the Newton/L-BFGS
-            # H0 (every accepted iterate is checked on the true energy).
-            inv, info = dpotri(fac[0], lower=1)  # lower triangle of A^-1 (dsymv reads only that)
+        # A is PSD + the mass term, so PD in exact arithmetic; a stiff, nearly collapsed state
+        # (E = 1e9 Pa, det F ~ 0.03) can lose that to round-off over a dynamic range of ~1e16:
+        # shift by a growing multiple of the largest diagonal (it is only the direction's matrix)
+        dmax = float(np.abs(np.diag(Ar)).max())
+        n = len(Ar)
+        info = 0
+        for shift in (1e-12 * np.trace(Ar) / n, 1e-10 * dmax, 1e-7 * dmax):
+            c, info = dpotrf(Ar + shift * np.eye(n), lower=1, clean=0)
+            if info == 0:
+                return c
+        raise Diverged(f"singular Newton system (Cholesky: LAPACK info {info})")
+
+    def _newton_inverse_matrix(self, ctx):
+        """Lower triangle of A^-1 (no floor), cached under (Hessian version, quadratic-term key): A
+        is constant while the lagged Hessian and the quadratic terms are. An explicit inverse
+        (LAPACK potri from the Cholesky factor) because it is applied many times: a (3r)^2 symv is
+        ~2 us against ~7 us for potrs and its wrapper; for an SPD matrix both have forward error
+        O(cond(A) eps), and it is only the Newton / quasi-Newton H0 (every accepted iterate is
+        checked on the true energy)."""
+        key = (self._H_version, self._quad_key)
+        if self._factor_key != key:
+            inv, info = dpotri(self._newton_cholesky(ctx, None), lower=1)
             if info != 0:
                 raise Diverged(f"Newton matrix inversion failed (LAPACK info {info})")
             self._factor, self._factor_key = inv, key
-        return _chol_solve(fac, v)
+        return self._factor
 
-    def _lbfgs_direction(self, gr, ctx, Z, hist: SecantHistory):
-        """-H gr for the L-BFGS inverse H with the lagged Newton matrix as H_0 (Liu et al. 2017,
-        quasi-Newton for hyperelastic simulation): the secant pairs (s, y) of accepted iterates
-        correct the lagged matrix towards the current Hessian (:mod:`gdgen.sim.lbfgs`)."""
+    def _secant_history(self, ctx, n_free):
+        """An empty quasi-Newton model on the current lagged Newton matrix (:mod:`gdgen.sim.lbfgs`):
+        the explicit full-memory BFGS inverse without a floor (``quasi_newton = "bfgs"``), else
+        the ``lbfgs``-pair limited-memory form (its H0, the Newton matrix with the floor's Hessian
+        at the current iterate, changes every iteration)."""
+        if self.floor is None and self.cfg.quasi_newton == "bfgs":
+            return InverseBFGS(self._newton_inverse_matrix(ctx))
+        return SecantHistory(max(self.cfg.lbfgs, 1), n_free)
+
+    def _quasi_newton_direction(self, gr, ctx, Z, hist):
+        """-H gr for the quasi-Newton inverse H with the lagged Newton matrix as H_0 (Liu et al.
+        2017, quasi-Newton for hyperelastic simulation): the secant pairs (s, y) of accepted
+        iterates correct the lagged matrix towards the current Hessian; no pair: Newton with the
+        lagged matrix."""
         return -hist.apply(gr, lambda v: self._newton_inverse(v, ctx, Z))
 
     def _project(self, Z):
@@ -582,21 +644,21 @@ class ReducedSolver:
         converged = False
         halvings = 0
         it = 0
-        # L-BFGS pairs (s, y) on the lagged matrix. Without a floor every step minimises the same
-        # function up to linear terms (kinetic M/h^2, pins and damping K_d are quadratics fixed
-        # while the lagged Hessian is; Psi is the same), so the pairs of earlier steps remain
-        # curvature samples of this step's energy and are carried over; with a floor (contact
-        # set, lagged friction) they are not.
+        # Secant pairs (s, y) on the lagged matrix. Without a floor every step minimises the same
+        # function up to linear terms (kinetic M/h^2 and pins are fixed quadratics, Psi is the
+        # same) plus the damping term, whose metric moves with F_n, so the pairs of earlier steps
+        # remain (nearly) curvature samples of this step's energy and are carried over; with a
+        # floor (contact set, lagged friction) they are not.
         n_free = gr.size
-        # carried only under the same Newton matrix and quadratic terms (damping included) as when taken
+        # carried only under the same Newton matrix and quadratic terms as when taken
         hist, carry_key = self._lbfgs_carry
         if self.floor is not None or carry_key != (self._H_version, self._quad_key):
-            hist = SecantHistory(max(cfg.lbfgs, 1), n_free)
+            hist = self._secant_history(ctx, n_free)
         hist_version = self._H_version
         for it in range(1, cfg.max_iter + 1):
             if hist_version != self._H_version:  # a new Newton matrix: old secant pairs describe the old one
-                hist, hist_version = SecantHistory(max(cfg.lbfgs, 1), n_free), self._H_version
-            d = self._solve(gr, ctx, Z) if len(hist) == 0 else self._lbfgs_direction(gr, ctx, Z, hist)
+                hist, hist_version = self._secant_history(ctx, n_free), self._H_version
+            d = self._quasi_newton_direction(gr, ctx, Z, hist)
             slope = float(gr @ d)
             if not math.isfinite(slope):
                 raise Diverged("non-finite Newton direction")

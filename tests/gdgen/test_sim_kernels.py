@@ -134,6 +134,63 @@ def test_stress_eval_gemm_layout_matches_point_eval(stable):
                                atol=1e-13 * float(np.abs(vol[:, None, None] * P).max()))
 
 
+def _viscous_inputs(n, seed):
+    rng = np.random.default_rng(seed)
+    F = np.eye(3) + 0.3 * rng.standard_normal((n, 3, 3))
+    Fn = np.eye(3) + 0.3 * rng.standard_normal((n, 3, 3))
+    visc = rng.uniform(1e-2, 1.0, (n, 5))
+    axes, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    return F, Fn, visc, np.ascontiguousarray(axes.T)
+
+
+def test_damping_reference_derivatives_match_finite_differences():
+    """damping_numpy's gradient and Hessian of D'(F; F_n) against central differences
+    (O(h^2) truncation on a quartic polynomial: h = 1e-6 leaves ~1e-9 relative)."""
+    from gdgen.sim.kernels import damping_numpy
+
+    F, Fn, visc, axes = _viscous_inputs(6, 11)
+    D, P, H = damping_numpy(F, Fn, visc, axes)
+    h = 1e-6
+    for k in range(9):
+        d = np.zeros(9)
+        d[k] = h
+        Dp, Pp, _ = damping_numpy(F + d.reshape(3, 3), Fn, visc, axes)
+        Dm, Pm, _ = damping_numpy(F - d.reshape(3, 3), Fn, visc, axes)
+        np.testing.assert_allclose(P.reshape(-1, 9)[:, k], (Dp - Dm) / (2 * h), rtol=1e-6, atol=1e-8 * np.abs(P).max())
+        np.testing.assert_allclose(H[:, :, k], (Pp - Pm).reshape(-1, 9) / (2 * h), rtol=1e-6,
+                                   atol=1e-8 * np.abs(H).max())
+
+
+def test_stress_eval_damped_matches_numpy_reference_and_ignores_rigid_motion():
+    """The damped order-1 kernel = the elastic kernel + gamma/(2h) sum D' with gradient
+    gamma/(2h) dD'/dF (NumPy reference, random F, F_n; NaN-poisoned outputs); and D' is exactly
+    zero (round-off) when F = R F_n for a finite rotation R: the Green-strain increment of a
+    rigid motion vanishes."""
+    from gdgen.sim.kernels import damping_numpy, stress_eval, stress_eval_damped
+
+    F, mu, lam, alpha, axes = _random_inputs(n=41, seed=5)
+    _, Fn, visc, _ = _viscous_inputs(41, 6)
+    vol = np.random.default_rng(7).uniform(1e-6, 1e-4, len(F))
+    mat = np.ascontiguousarray(np.column_stack([vol, mu, lam, alpha]))
+    axes = np.ascontiguousarray(axes)
+    g = 0.37  # gamma / h, 1/s x s
+    F3 = np.ascontiguousarray(F.transpose(1, 0, 2))
+    Fn3 = np.ascontiguousarray(Fn.transpose(1, 0, 2))
+    Pv0, out0 = np.full((3, len(F), 3), np.nan), np.full(1, np.nan)
+    stress_eval(F3, mat, axes, 1.0, Pv0, out0)
+    Pv, out = np.full((3, len(F), 3), np.nan), np.full(1, np.nan)
+    stress_eval_damped(F3, mat, axes, 1.0, Fn3, visc, np.array([g]), Pv, out)
+    D, P, _ = damping_numpy(F, Fn, visc, axes)
+    np.testing.assert_allclose(out[0] - out0[0], 0.5 * g * D.sum(), rtol=1e-10)
+    np.testing.assert_allclose((Pv - Pv0).transpose(1, 0, 2), 0.5 * g * P, rtol=1e-10,
+                               atol=1e-12 * float(np.abs(P).max()))
+    rng = np.random.default_rng(8)
+    R = np.array([np.linalg.qr(rng.standard_normal((3, 3)))[0] for _ in range(len(F))])
+    R *= np.linalg.det(R)[:, None, None]
+    Dr, _, _ = damping_numpy(R @ Fn, Fn, visc, axes)
+    assert np.abs(Dr).max() < 1e-12 * np.abs(D).max()
+
+
 # ---------------------------------------------------------------- per-point eigen / SVD helpers
 from gdgen.sim import kernels as _k  # noqa: E402
 from gdgen.ti_runtime import ensure_init  # noqa: E402

@@ -56,3 +56,35 @@ def test_history_stores_copies_and_keeps_the_newest_m_pairs_oldest_first():
     np.testing.assert_array_equal(hist.S, np.array([p[0] for p in pairs[-3:]]))
     np.testing.assert_array_equal(hist.Y, np.array([p[1] for p in pairs[-3:]]))
     np.testing.assert_allclose(hist.rho, [1.0 / (p[0] @ p[1]) for p in pairs[-3:]], rtol=1e-15)
+
+
+@pytest.mark.parametrize("n_pairs", [1, 5, 20])
+def test_inverse_bfgs_equals_full_memory_recursion_and_stays_spd(n_pairs):
+    """InverseBFGS after k pairs is the BFGS inverse built on H0: the limited-memory recursion
+    with m >= k pairs gives the same products (it is the same formula, unrolled); the newest pair
+    satisfies the secant equation H y = s; H stays symmetric positive definite (s . y > 0)."""
+    from gdgen.sim.lbfgs import InverseBFGS
+
+    rng = np.random.default_rng(10 + n_pairs)
+    n = 30
+    A = _spd(n, rng)
+    H0 = np.linalg.inv(_spd(n, rng))
+    qn = InverseBFGS(np.tril(H0) + np.triu(np.full((n, n), np.nan), 1))  # only the lower triangle is read
+    pairs = []
+    for _ in range(n_pairs):
+        s = rng.standard_normal(n)
+        y = A @ s
+        qn.add(s, y)
+        pairs.append((s, y))
+    assert len(qn) == n_pairs
+    h0 = lambda v: H0 @ v  # noqa: E731
+    for _ in range(3):
+        q = rng.standard_normal(n)
+        ref = two_loop_reference(q, pairs, h0)
+        # both are O(k) sequences of products with condition ~ cond(A) cond(H0): ~1e-12 relative
+        np.testing.assert_allclose(qn.apply(q), ref, rtol=1e-9, atol=1e-11 * np.abs(ref).max())
+    s, y = pairs[-1]
+    np.testing.assert_allclose(qn.apply(y), s, rtol=1e-9, atol=1e-11 * np.abs(s).max())
+    H = qn.matrix()
+    np.testing.assert_array_equal(H, H.T)
+    assert np.linalg.eigvalsh(H).min() > 0

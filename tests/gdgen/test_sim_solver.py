@@ -138,9 +138,11 @@ def test_newton_decreases_energy_every_accepted_iteration():
     assert all(st.converged for st in s.stats)
 
 
-def test_hessian_reuse_solves_the_same_backward_euler_steps():
-    """Modified Newton (lagged elastic Hessian) minimises the same incremental potential: an
-    undamped rollout matches the fresh-Hessian one to the Newton tolerance. Each step stops
+@pytest.mark.parametrize("damping", [0.0, 0.02])
+def test_hessian_reuse_solves_the_same_backward_euler_steps(damping):
+    """Modified Newton (lagged elastic Hessian) minimises the same incremental potential: a
+    rollout matches the fresh-Hessian one to the Newton tolerance, damped or not (the damping
+    term is part of the energy, not of the solver's matrices). Each step stops
     once the mass-weighted RMS update is < tol * L = 1e-5 L; over 12 steps and a ~2x safety
     on the last (unmeasured) update the trajectories may differ by ~12 * 2 * 1e-5 L in RMS;
     per point (max) allow 10x that. It must also assemble fewer Hessians."""
@@ -148,7 +150,7 @@ def test_hessian_reuse_solves_the_same_backward_euler_steps():
     X = model.rest_points
     out = {}
     for reuse in (False, True):
-        s = ReducedSolver(model, 1 / 30, fixed=fixed, config=SolverConfig(hessian_reuse=reuse))
+        s = ReducedSolver(model, 1 / 30, fixed=fixed, config=SolverConfig(hessian_reuse=reuse, damping=damping))
         Zs, _ = s.rollout(13, G)
         out[reuse] = (s.frames_to_points(Zs), s.hessian_assemblies, s)
         assert all(st.converged for st in s.stats)
@@ -159,17 +161,19 @@ def test_hessian_reuse_solves_the_same_backward_euler_steps():
     assert n1 < n0  # how many fewer depends on the motion: scripts/benchmark_sim.py measures it
 
 
-def test_lbfgs_on_the_lagged_matrix_solves_the_same_steps_with_decreasing_energy():
-    """SolverConfig.lbfgs (on by default): secant corrections of the lagged Newton matrix change only the
-    direction; the rollout matches the fresh-Hessian one to the Newton tolerance (same bound as
-    the reuse test), every accepted iterate lowers the step energy, and fewer Hessians are
-    assembled than with the plain lagged matrix."""
+@pytest.mark.parametrize("quasi_newton", ["bfgs", "lbfgs"])
+def test_lbfgs_on_the_lagged_matrix_solves_the_same_steps_with_decreasing_energy(quasi_newton):
+    """Secant (quasi-Newton) corrections of the lagged Newton matrix (on by default: the explicit
+    BFGS inverse, or L-BFGS with 16 pairs) change only the direction; the damped rollout matches
+    the fresh-Hessian one to the Newton tolerance (same bound as the reuse test), every accepted
+    iterate lowers the step energy, and fewer Hessians are assembled than with the plain lagged
+    matrix."""
     model, fixed = _cantilever()
     X = model.rest_points
     G13 = {}
-    for name, cfg in (("fresh", SolverConfig(hessian_reuse=False, lbfgs=0)),
-                      ("lagged", SolverConfig(lbfgs=0, refresh_ratio=0.5)),
-                      ("lbfgs", SolverConfig())):  # the default: lbfgs = 16, refresh_ratio = 0.9
+    for name, cfg in (("fresh", SolverConfig(hessian_reuse=False, lbfgs=0, damping=0.02)),
+                      ("lagged", SolverConfig(lbfgs=0, refresh_ratio=0.5, damping=0.02)),
+                      ("lbfgs", SolverConfig(quasi_newton=quasi_newton, damping=0.02))):
         s = ReducedSolver(model, 1 / 30, fixed=fixed, config=cfg)
         Fext = s.external_load(G)
         Z = np.zeros((3, s.K))
@@ -351,3 +355,91 @@ def test_stiffness_scale_rebinds_the_prepared_kernels():
     assert abs(e2 - 2.5 * e1) <= 1e-12 * abs(e2)
     np.testing.assert_allclose(g2, 2.5 * g1, rtol=1e-12, atol=1e-12 * np.abs(g2).max())
     np.testing.assert_allclose(H2, 2.5 * H1, rtol=1e-10, atol=1e-12 * np.abs(H2).max())
+
+
+def _rotate(Z, R):
+    """DOFs of x -> R x applied to the configuration Z (handle 0 is the constant handle, w = 1):
+    R (X + Z h) = X + Z' h with Z' = R Z, plus R - I on the constant handle's linear part."""
+    Zr = R @ Z
+    Zr[:, :3] += R - np.eye(3)
+    return Zr
+
+
+def _damping_energy(s, Z, Zn, gamma):
+    """gamma/(2h) sum_c D'_c at Z for a step from Zn: the damped minus the undamped step energy."""
+    zeros = np.zeros_like(Zn)
+    s.cfg.damping = 0.0
+    e0 = s.step_energy(Z, s.make_context(Zn, zeros, zeros), order=0)[0]
+    s.cfg.damping = gamma
+    e1 = s.step_energy(Z, s.make_context(Zn, zeros, zeros), order=0)[0]
+    return e1 - e0
+
+
+def test_damping_is_rayleigh_k0_near_rest_and_dissipates_nothing_under_rigid_motion():
+    """Strain-rate damping: (a) for a small step from rest it is Rayleigh stiffness damping
+    gamma/(2h) dZ^T K_0 dZ (K_0 the exact elastic Hessian at rest, stable Neo-Hookean +
+    anisotropic) up to O(|dZ|) relative (S = sym dF + dF^T dF / 2); (b) a finite rigid rotation of
+    a deformed, rotated configuration dissipates nothing (the Green strain does not change),
+    where a lagged-stiffness damping dZ^T K dZ would not vanish."""
+    model = _bar(E=(1e5, 2e4, 3e4, 5e4))
+    gamma = 0.05
+    s = ReducedSolver(model, 1 / 30, config=SolverConfig(damping=gamma))
+    rng = np.random.default_rng(12)
+    K0 = s.elastic_hessian(np.zeros((3, s.K)), project=0)
+    for eps in (1e-3, 1e-4):
+        dZ = eps * rng.standard_normal((3, s.K))
+        ref = 0.5 * (gamma / s.h) * float(dZ.ravel() @ K0 @ dZ.ravel())
+        assert abs(_damping_energy(s, dZ, np.zeros_like(dZ), gamma) / ref - 1) < 30 * eps
+    Zn = _rotate(0.05 * rng.standard_normal((3, s.K)), _rot_z(0.4))
+    Zr = _rotate(Zn, _rot_xyz(rng))
+    d_rigid = _damping_energy(s, Zr, Zn, gamma)
+    d_strain = _damping_energy(s, Zn + 0.01 * rng.standard_normal(Zn.shape), Zn, gamma)
+    assert d_strain > 0
+    assert abs(d_rigid) < 1e-10 * d_strain
+
+
+def _rot_z(t):
+    c, s_ = np.cos(t), np.sin(t)
+    return np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _rot_xyz(rng):
+    q, r = np.linalg.qr(rng.standard_normal((3, 3)))
+    q = q * np.sign(np.diag(r))
+    return q * np.linalg.det(q)
+
+
+def test_damping_slows_vibration_but_not_free_rotation():
+    """Dynamics of the strain-rate damping. A stretched free bar released at dt = 1 ms vibrates
+    axially (fundamental omega = pi sqrt(E/rho)/L ~ 160 rad/s): with gamma = 0.01 s the damping
+    ratio is gamma omega / 2 ~ 0.8, so after 20 ms (~half a period) most of the energy the undamped
+    run keeps (backward Euler alone: ~(1 + (omega dt)^2)^-20 ~ 0.6 of it for that mode) is gone:
+    < 0.5 x (exp(-2 zeta omega t) ~ 0.01 for the fundamental alone; the bar's slower lateral
+    content decays less; a damping that does nothing gives 1). A
+    slowly spinning bar (1 rad/s, 1 s at dt = 1/30 s) keeps its kinetic energy: the only strain
+    rate is the centrifugal stretch (rho omega^2 L^2 / E ~ 4e-4), whose elastic energy is ~5e-3
+    of the kinetic energy, so damped and undamped runs differ by < 1e-2 relative."""
+    model = _bar(E=(1e5, 0.0, 0.0, 0.0))
+    X = model.rest_points
+    c = X.mean(0)
+    res = {}
+    for gamma in (0.0, 0.01):
+        s = ReducedSolver(model, 1e-3, config=SolverConfig(damping=gamma))
+        Z0 = np.zeros((3, s.K))
+        Z0[0, 0] = 0.02  # 2 % axial stretch of the constant handle (x-axis is the long axis)
+        Z0[0, 3] = -0.02 * c[0]
+        Zs, Vs = s.rollout(21, np.zeros(3), Z0=Z0)
+        res[("vib", gamma)] = s.mechanical_energy(Zs[-1], Vs[-1], np.zeros_like(Z0))
+        res[("vib0", gamma)] = s.mechanical_energy(Z0, np.zeros_like(Z0), np.zeros_like(Z0))
+        s = ReducedSolver(model, 1 / 30, config=SolverConfig(damping=gamma))
+        V0 = np.zeros((3, s.K))
+        W = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])  # 1 rad/s about z
+        V0[:, :3] = W
+        V0[:, 3] = -W @ c
+        Zs, Vs = s.rollout(31, np.zeros(3), V0=V0)
+        res[("spin", gamma)] = 0.5 * float(np.sum((Vs[-1] @ s.M) * Vs[-1]))
+        res[("spin0", gamma)] = 0.5 * float(np.sum((V0 @ s.M) * V0))
+    assert res[("vib", 0.01)] < 0.5 * res[("vib", 0.0)]
+    assert res[("vib", 0.0)] > 0.3 * res[("vib0", 0.0)]  # undamped: only backward Euler's own loss (~0.6)
+    assert abs(res[("spin", 0.01)] / res[("spin", 0.0)] - 1) < 1e-2
+    assert res[("spin", 0.0)] > 0.9 * res[("spin0", 0.0)]  # the body did keep spinning
