@@ -76,6 +76,8 @@ def main(argv=None) -> int:
     p.add_argument("--refresh-ratio", type=float, default=None,
                    help="SolverConfig.refresh_ratio: reassemble the lagged Hessian when an iteration cuts the "
                         "gradient norm by less than this factor")
+    p.add_argument("--refresh-iter", type=int, default=None,
+                   help="SolverConfig.refresh_iter: also reassemble after this many iterations of one step")
     p.add_argument("--no-predictor", action="store_true", help="SolverConfig.predictor=False: start Newton at Z + h V")
     p.add_argument("--damping", type=float, default=0.01,
                    help="SolverConfig.damping gamma (s) of the strain-rate damping (default 0.01; 0: undamped)")
@@ -87,6 +89,8 @@ def main(argv=None) -> int:
     kw = {}
     if args.refresh_ratio is not None:
         kw["refresh_ratio"] = args.refresh_ratio
+    if args.refresh_iter is not None:
+        kw["refresh_iter"] = args.refresh_iter
     if args.no_predictor:
         kw["predictor"] = False
     kw["damping"] = args.damping

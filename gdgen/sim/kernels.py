@@ -72,6 +72,19 @@ def _cof(F):
 @ti.func
 def _energy_stress(Fm, m, l, al0, al1, al2, axes: ti.template(), stable):
     """(W(F) J/m^3, P = dW/dF Pa, cof(F), psi'(J) Pa) of one point (see module docstring)."""
+    e, Pm, g, dpsi = _energy_stress_visc(Fm, m, l, al0, al1, al2, axes, stable, False,
+                                         ti.Vector.zero(ti.f64, 9), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    return e, Pm, g, dpsi
+
+
+@ti.func
+def _energy_stress_visc(Fm, m, l, al0, al1, al2, axes: ti.template(), stable, damped: ti.template(),
+                        ref, v0, v1, v2, v3, v4, gh):
+    """:func:`_energy_stress`, with ``damped`` (compile-time) plus the step's strain-rate
+    dissipation gh/2 D' and its gradient (see :func:`stress_eval_damped`), sharing F a_k and
+    I4_k with the anisotropic term. ref: (C_n00, C_n11, C_n22, C_n01, C_n02, C_n12, I4n_0..2)
+    of the step's start F_n (C_n = F_n^T F_n, I4n_k = a_k . C_n a_k); v0..v4 (2 mu, lam,
+    4 alpha_1..3) Pa; gh = gamma / h. Per unit volume, like the elastic terms."""
     J = Fm.determinant()
     g = _cof(Fm)
     trC = 0.0
@@ -80,13 +93,27 @@ def _energy_stress(Fm, m, l, al0, al1, al2, axes: ti.template(), stable):
     e = 0.5 * m * (trC - 3.0) + 0.5 * l * (J - 1.0) ** 2 - stable * m * (J - 1.0)
     dpsi = l * (J - 1.0) - stable * m
     Pm = m * Fm + dpsi * g
+    if ti.static(damped):
+        # S = (C - C_n) / 2; D'_iso = v0 |S|^2 + v1 tr(S)^2, dD'_iso/dF = 2 F (v0 S + v1 tr(S) I)
+        C = Fm.transpose() @ Fm
+        S = 0.5 * (C - ti.Matrix([[ref[0], ref[3], ref[4]], [ref[3], ref[1], ref[5]], [ref[4], ref[5], ref[2]]],
+                                 ti.f64))
+        trS = S.trace()
+        e += 0.5 * gh * (v0 * S.norm_sqr() + v1 * trS * trS)
+        Pm += gh * (v0 * (Fm @ S) + v1 * trS * Fm)
     al = ti.Vector([al0, al1, al2], ti.f64)
+    vk = ti.Vector([v2, v3, v4], ti.f64)
     for k in ti.static(range(3)):
         ak = ti.Vector([axes[k, 0], axes[k, 1], axes[k, 2]], ti.f64)
         Fa = Fm @ ak
         I4 = Fa.dot(Fa)
         e += 0.5 * al[k] * (I4 - 1.0) ** 2
-        Pm += 2.0 * al[k] * (I4 - 1.0) * Fa.outer_product(ak)
+        ck = 2.0 * al[k] * (I4 - 1.0)
+        if ti.static(damped):
+            q = 0.5 * (I4 - ref[6 + k])            # a_k . S a_k
+            e += 0.5 * gh * vk[k] * q * q
+            ck += gh * vk[k] * q                   # 2 F (v q a a^T) x gh / 2
+        Pm += ck * Fa.outer_product(ak)
     return e, Pm, g, dpsi
 
 
@@ -368,58 +395,74 @@ def stress_eval(F: _nd3, mat: _nd2, axes: _nd2, stable: ti.f64, Pv: _nd3, out: _
             Pv[a, n, b] = v * Pm[a, b]
 
 
-@ti.func
-def _viscous(Fm, Fo, v0, v1, v2, v3, v4, Ax: ti.template()):
-    """Strain-rate damping of one point over a step from F_n to F (see
-    :func:`stress_eval_damped`): (D', dD'/dF) with D' = S : M(S) = v0 |S|^2 + v1 tr(S)^2
-    + sum_k v_{2+k} (a_k . S a_k)^2, S = (F^T F - F_n^T F_n) / 2 the Green-strain increment;
-    dD'/dF = 2 F T, T = M(S) = v0 S + v1 tr(S) I + sum_k v_{2+k} (a_k . S a_k) a_k a_k^T
-    (dS = sym(F^T dF) and T is symmetric)."""
-    S = 0.5 * (Fm.transpose() @ Fm - Fo.transpose() @ Fo)
-    tr = S.trace()
-    eD = v0 * S.norm_sqr() + v1 * tr * tr
-    T = v0 * S + v1 * tr * ti.Matrix.identity(ti.f64, 3)
-    vk = ti.Vector([v2, v3, v4], ti.f64)
-    for k in ti.static(range(3)):
-        ak = ti.Vector([Ax[k, 0], Ax[k, 1], Ax[k, 2]], ti.f64)
-        q = ak.dot(S @ ak)
-        eD += vk[k] * q * q
-        T += vk[k] * q * ak.outer_product(ak)
-    return eD, 2.0 * (Fm @ T)
-
-
 @ti.kernel
-def stress_eval_damped(F: _nd3, mat: _nd2, axes: _nd2, stable: ti.f64, Fn: _nd3, visc: _nd2, gam: _nd1,
+def stress_eval_damped(F: _nd3, mat: _nd2, axes: _nd2, stable: ti.f64, ref: _nd2, visc: _nd2, gam: _nd1,
                        Pv: _nd3, out: _nd1):
     """:func:`stress_eval` plus the backward-Euler dissipation of strain-rate (Kelvin-Voigt)
-    damping over the step from F_n (Fn, same layout as F), gam[0] = gamma / h (gamma in s):
+    damping over the step from F_n, gam[0] = gamma / h (gamma in s):
 
         out[0] = sum_c vol_c W(F_c) + gamma/(2h) sum_c D'_c,
         D'_c = vol_c [2 mu_c |S_c|^2 + lam_c tr(S_c)^2 + 4 sum_k alpha_ck (a_k . S_c a_k)^2],
         S_c = (F_c^T F_c - F_n,c^T F_n,c) / 2   (the Green-strain increment of the step)
 
     i.e. h R(S / h) for the viscous dissipation potential R(E') = gamma/2 E' : C_0 : E' of the
-    Green-strain rate with the elastic moduli C_0 at rest. visc (C,5) rows vol_c (2 mu, lam,
-    4 alpha_1..3), lam the material's linear Lame parameter (before the stable-Neo-Hookean
-    shift): for a small step from rest, D' is the quadratic form of the elastic Hessian at rest
-    (Rayleigh stiffness damping gamma K_0) to leading order, and any rigid motion of any
-    configuration, of any size (C unchanged), dissipates exactly nothing."""
+    Green-strain rate with the elastic moduli C_0 at rest. ref (C,9): the step start's
+    (C_n00, C_n11, C_n22, C_n01, C_n02, C_n12, a_k . C_n a_k) from :func:`damping_reference`;
+    visc (C,5) rows (2 mu, lam, 4 alpha_1..3) Pa, lam the material's linear Lame parameter
+    (before the stable-Neo-Hookean shift): for a small step from rest, D' is the quadratic form of
+    the elastic Hessian at rest (Rayleigh stiffness damping gamma K_0) to leading order, and any
+    rigid motion of any configuration, of any size (C unchanged), dissipates exactly nothing.
+    (:func:`damping_numpy` is the slow reference.)"""
     Ax = _axes_matrix(axes)
-    g = gam[0]
+    gh = gam[0]
     out[0] = 0.0
     ti.loop_config(serialize=_SERIAL_SMALL)
     for n in range(F.shape[1]):
         Fm = ti.Matrix.zero(ti.f64, 3, 3)
-        Fo = ti.Matrix.zero(ti.f64, 3, 3)
         for a, b in ti.static(ti.ndrange(3, 3)):
             Fm[a, b] = F[a, n, b]
-            Fo[a, b] = Fn[a, n, b]
-        e, Pm, _g, _d = _energy_stress(Fm, mat[n, 1], mat[n, 2], mat[n, 3], mat[n, 4], mat[n, 5], Ax, stable)
-        eD, PD = _viscous(Fm, Fo, visc[n, 0], visc[n, 1], visc[n, 2], visc[n, 3], visc[n, 4], Ax)
+        rf = ti.Vector.zero(ti.f64, 9)
+        for k in ti.static(range(9)):
+            rf[k] = ref[n, k]
+        e, Pm, _g, _d = _energy_stress_visc(Fm, mat[n, 1], mat[n, 2], mat[n, 3], mat[n, 4], mat[n, 5], Ax, stable,
+                                            True, rf, visc[n, 0], visc[n, 1], visc[n, 2], visc[n, 3], visc[n, 4],
+                                            gh)
         v = mat[n, 0]
-        out[0] += v * e + 0.5 * g * eD
+        out[0] += v * e
         for a, b in ti.static(ti.ndrange(3, 3)):
-            Pv[a, n, b] = v * Pm[a, b] + 0.5 * g * PD[a, b]
+            Pv[a, n, b] = v * Pm[a, b]
+
+
+@ti.kernel
+def damping_reference_eval(Fn: _nd3, axes: _nd2, ref: _nd2):
+    """Per-step input of :func:`stress_eval_damped`: ref[n] = (C_n00, C_n11, C_n22, C_n01, C_n02,
+    C_n12, a_k . C_n a_k) with C_n = F_n^T F_n, F_n in the solver's (3,C,3) layout
+    (:func:`damping_reference` is the NumPy reference)."""
+    Ax = _axes_matrix(axes)
+    ti.loop_config(serialize=_SERIAL_SMALL)
+    for n in range(Fn.shape[1]):
+        Fo = ti.Matrix.zero(ti.f64, 3, 3)
+        for a, b in ti.static(ti.ndrange(3, 3)):
+            Fo[a, b] = Fn[a, n, b]
+        C = Fo.transpose() @ Fo
+        ref[n, 0], ref[n, 1], ref[n, 2] = C[0, 0], C[1, 1], C[2, 2]
+        ref[n, 3], ref[n, 4], ref[n, 5] = C[0, 1], C[0, 2], C[1, 2]
+        for k in ti.static(range(3)):
+            ak = ti.Vector([Ax[k, 0], Ax[k, 1], Ax[k, 2]], ti.f64)
+            ref[n, 6 + k] = ak.dot(C @ ak)
+
+
+def damping_reference(Fn3: np.ndarray, axes: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """(C,9) rows (C_n00, C_n11, C_n22, C_n01, C_n02, C_n12, a_k . C_n a_k) of the step start,
+    C_n = F_n^T F_n, from F_n in the solver's (3,C,3) layout F[a,n,b]: the per-step input of
+    :func:`stress_eval_damped`."""
+    Cn = np.einsum("anb,and->nbd", Fn3, Fn3)
+    if out is None:
+        out = np.empty((Fn3.shape[1], 9))
+    out[:, 0], out[:, 1], out[:, 2] = Cn[:, 0, 0], Cn[:, 1, 1], Cn[:, 2, 2]
+    out[:, 3], out[:, 4], out[:, 5] = Cn[:, 0, 1], Cn[:, 0, 2], Cn[:, 1, 2]
+    out[:, 6:9] = np.einsum("kb,nbd,kd->nk", axes, Cn, axes)
+    return out
 
 
 def damping_numpy(F, Fn, visc, axes):

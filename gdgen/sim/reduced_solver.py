@@ -77,8 +77,8 @@ from threadpoolctl import threadpool_limits
 from gdgen.methods import Diverged
 from gdgen.reduced_model import ReducedModel
 from gdgen.sim.lbfgs import InverseBFGS, SecantHistory
-from gdgen.sim.kernels import (HESSIAN_BLOCKS, damping_numpy, eval_points, hessian_blocks, lame, stress_eval,
-                               stress_eval_damped)
+from gdgen.sim.kernels import (HESSIAN_BLOCKS, damping_numpy, damping_reference_eval, eval_points, hessian_blocks,
+                               lame, stress_eval, stress_eval_damped)
 from gdgen.ti_runtime import PreparedLaunch
 
 
@@ -103,9 +103,13 @@ class SolverConfig:
     # at J = 8, 1000 cubature points) while the gradient norm falls by at least ``refresh_ratio``
     # per iteration; reassemble it otherwise. False: a fresh Hessian every iteration.
     hessian_reuse: bool = True
-    # 0.9 with L-BFGS (refresh only on stagnation: the secant pairs track the Hessian's drift);
-    # 0.5 suits plain modified Newton (lbfgs = 0)
-    refresh_ratio: float = 0.9
+    # with the quasi-Newton corrections a refresh (~12 iterations' worth) rarely pays: reassemble
+    # only when an iteration doubles the gradient norm (the model is off) or a step has taken
+    # ``refresh_iter`` iterations (and again at 2x, ...). Use ~0.5 for plain modified Newton
+    # (lbfgs = 0). J = 8 / 1000 points, 30 steps: 0.9 -> 5.4 iterations + 0.33 Hessians per step,
+    # 2.0 -> 6.5 + 0.03, about 1.5x faster (docs/results/benchmark_sim.md)
+    refresh_ratio: float = 2.0
+    refresh_iter: int = 10
     # Newton start from a constant-acceleration extrapolation of the previous step (else Z_n + h V_n)
     predictor: bool = True
     # secant (quasi-Newton) updates of the lagged Newton matrix from accepted iterates, carried
@@ -228,6 +232,7 @@ class ReducedSolver:
         self._F3 = aligned_empty((3, len(idx), 3))              # scratch: F[a,n,b], vol P[a,n,b]
         self._Pv = aligned_empty((3, len(idx), 3))
         self._Fn3 = aligned_empty((3, len(idx), 3))             # F at the step start (damping)
+        self._ref = aligned_empty((len(idx), 9))                # its C_n = F_n^T F_n and a_k . C_n a_k
         self._gam = np.zeros(1)                                 # gamma / h of the current step context
         E = np.asarray(model.E, np.float64)
         if E.ndim == 1:
@@ -280,9 +285,8 @@ class ReducedSolver:
         self._factor_key = None
         E = self.E * self.stiffness_scale
         self.mu, self.lam, self.alpha = lame(E[:, 0], E[:, 1:4], self.model.nu)
-        # strain-rate damping moduli: vol (2 mu, lam, 4 alpha) with the linear Lame lam (before the shift below)
-        self._visc = np.ascontiguousarray(self.cvol[:, None] * np.column_stack(
-            [2.0 * self.mu, self.lam, 4.0 * self.alpha]))
+        # strain-rate damping moduli (2 mu, lam, 4 alpha) with the linear Lame lam (before the shift below)
+        self._visc = np.ascontiguousarray(np.column_stack([2.0 * self.mu, self.lam, 4.0 * self.alpha]))
         if self.cfg.stable:
             # stable Neo-Hookean linearises to Lame (lam - mu, mu): shift so that small strains
             # follow linear elasticity with the given (E, nu) (Smith et al. 2018, sec. 3.4)
@@ -293,8 +297,9 @@ class ReducedSolver:
         # bound once to the scratch buffers: each evaluation only writes F into _F3 and relaunches
         self._stress_launch = PreparedLaunch(stress_eval, self._F3, self._mat, self.axes,
                                              float(bool(self.cfg.stable)), self._Pv, self._eout)
+        self._ref_launch = PreparedLaunch(damping_reference_eval, self._Fn3, self.axes, self._ref)
         self._damped_launch = PreparedLaunch(stress_eval_damped, self._F3, self._mat, self.axes,
-                                             float(bool(self.cfg.stable)), self._Fn3, self._visc, self._gam,
+                                             float(bool(self.cfg.stable)), self._ref, self._visc, self._gam,
                                              self._Pv, self._eout)
         self._hessian_launch: dict[int, PreparedLaunch] = {}  # per Hessian mode, bound to _mat
 
@@ -488,7 +493,7 @@ class ReducedSolver:
         approximates it by gamma/h x the lagged elastic Hessian, its leading term near rest)."""
         F = self.deformation_gradients(Z)
         Fn = np.ascontiguousarray(self._Fn3.transpose(1, 0, 2))
-        _, _, H9 = damping_numpy(F, Fn, self._visc, self.axes)
+        _, _, H9 = damping_numpy(F, Fn, self.cvol[:, None] * self._visc, self.axes)
         H5 = H9.reshape(-1, 3, 3, 3, 3)
         Hd = np.einsum("npb,nabcd,nqd->apcq", self.G, H5, self.G).reshape(3 * self.K, 3 * self.K)
         return ctx["gh"] * 0.5 * (0.5 * (Hd + Hd.T))
@@ -516,6 +521,7 @@ class ReducedSolver:
         if gamma > 0:
             self._Zaug[:, :self.K] = Zn
             np.matmul(self._Zaug, self._G2I, out=self._Fn3.reshape(3, -1))
+            self._ref_launch.launch()  # C_n, a_k . C_n a_k of F_n into _ref
             self._gam[0] = ctx["gh"]
         key = (self.h, self.cfg.c_fix)
         if self._quad_key != key:  # A only changes with h
@@ -644,6 +650,7 @@ class ReducedSolver:
         converged = False
         halvings = 0
         it = 0
+        prev_m2 = None  # |s|_M^2 of the last accepted update
         # Secant pairs (s, y) on the lagged matrix. Without a floor every step minimises the same
         # function up to linear terms (kinetic M/h^2 and pins are fixed quadratics, Psi is the
         # same) plus the damping term, whose metric moves with F_n, so the pairs of earlier steps
@@ -667,7 +674,15 @@ class ReducedSolver:
                 slope = -float(gr @ gr)
             d3 = d.reshape(3, -1)
             step_m2 = float(np.vdot(d3 @ Mf, d3))  # |dZ|_M^2 (mass-weighted squared update)
-            if step_m2 < tol2:  # the RMS Newton update at Z is below tol: Z is the answer
+            # distance of Z to the minimiser: |d| alone with an accurate matrix; with a lagged one the
+            # iterates converge linearly at the observed rate rho = |d_k| / |s_(k-1)|, and the rest
+            # of the path is ~|d_k| / (1 - rho) (a lagged matrix from before a large rotation gives
+            # rho ~ 0.9: stopping at |d| < tol there left 10-15 % velocity errors after 30 steps)
+            est2 = step_m2
+            if prev_m2 is not None:
+                rho = min(math.sqrt(step_m2 / prev_m2), 0.95) if prev_m2 > 0 else 0.95
+                est2 = step_m2 / (1.0 - rho) ** 2
+            if est2 < tol2:  # the estimated RMS distance to the step's minimiser is below tol
                 converged = True
                 break
             dZ = d3 if B is None else d3 @ Bt
@@ -689,6 +704,7 @@ class ReducedSolver:
                     continue
                 converged = step_m2 < 1e6 * tol2  # no decrease possible: at the minimum up to round-off
                 break
+            prev_m2 = alpha * alpha * step_m2
             gr_t = reduced(trial[1])
             if cfg.lbfgs > 0:
                 s_k = alpha * d
@@ -700,7 +716,9 @@ class ReducedSolver:
             gr = gr_t
             fresh = False
             gn = float(np.sqrt(gr @ gr))
-            if not reuse or gn > cfg.refresh_ratio * gnorm:  # slow progress: reassemble here
+            # reassemble here when an iteration made the gradient norm grow by refresh_ratio, or once
+            # a step has taken refresh_iter iterations (the quasi-Newton model is not catching up)
+            if not reuse or gn > cfg.refresh_ratio * gnorm or it % cfg.refresh_iter == 0:
                 self._assemble_hessian(Z)
                 fresh = True
             gnorm = gn

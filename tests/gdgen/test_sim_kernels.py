@@ -162,11 +162,12 @@ def test_damping_reference_derivatives_match_finite_differences():
 
 
 def test_stress_eval_damped_matches_numpy_reference_and_ignores_rigid_motion():
-    """The damped order-1 kernel = the elastic kernel + gamma/(2h) sum D' with gradient
-    gamma/(2h) dD'/dF (NumPy reference, random F, F_n; NaN-poisoned outputs); and D' is exactly
+    """The damped order-1 kernel = the elastic kernel + gamma/(2h) sum vol D' with gradient
+    gamma/(2h) vol dD'/dF (NumPy reference, random F, F_n; NaN-poisoned outputs); and D' is exactly
     zero (round-off) when F = R F_n for a finite rotation R: the Green-strain increment of a
     rigid motion vanishes."""
-    from gdgen.sim.kernels import damping_numpy, stress_eval, stress_eval_damped
+    from gdgen.sim.kernels import (damping_numpy, damping_reference, damping_reference_eval, stress_eval,
+                                   stress_eval_damped)
 
     F, mu, lam, alpha, axes = _random_inputs(n=41, seed=5)
     _, Fn, visc, _ = _viscous_inputs(41, 6)
@@ -179,11 +180,16 @@ def test_stress_eval_damped_matches_numpy_reference_and_ignores_rigid_motion():
     Pv0, out0 = np.full((3, len(F), 3), np.nan), np.full(1, np.nan)
     stress_eval(F3, mat, axes, 1.0, Pv0, out0)
     Pv, out = np.full((3, len(F), 3), np.nan), np.full(1, np.nan)
-    stress_eval_damped(F3, mat, axes, 1.0, Fn3, visc, np.array([g]), Pv, out)
-    D, P, _ = damping_numpy(F, Fn, visc, axes)
-    np.testing.assert_allclose(out[0] - out0[0], 0.5 * g * D.sum(), rtol=1e-10)
-    np.testing.assert_allclose((Pv - Pv0).transpose(1, 0, 2), 0.5 * g * P, rtol=1e-10,
-                               atol=1e-12 * float(np.abs(P).max()))
+    ref = np.full((len(F), 9), np.nan)
+    damping_reference_eval(Fn3, axes, ref)  # the Taichi per-step input, against its NumPy reference
+    np.testing.assert_allclose(ref, damping_reference(Fn3, axes), rtol=1e-13, atol=1e-14)
+    stress_eval_damped(F3, mat, axes, 1.0, ref, visc, np.array([g]), Pv, out)
+    D, P, _ = damping_numpy(F, Fn, vol[:, None] * visc, axes)
+    # the damped minus the undamped kernel: round-off of the elastic terms (a few ulps of them)
+    # survives the difference
+    np.testing.assert_allclose(out[0] - out0[0], 0.5 * g * D.sum(), rtol=1e-10, atol=1e-13 * abs(out0[0]))
+    np.testing.assert_allclose((Pv - Pv0).transpose(1, 0, 2), 0.5 * g * P, rtol=1e-9,
+                               atol=1e-11 * float(np.abs(P).max()) + 1e-13 * float(np.abs(Pv0).max()))
     rng = np.random.default_rng(8)
     R = np.array([np.linalg.qr(rng.standard_normal((3, 3)))[0] for _ in range(len(F))])
     R *= np.linalg.det(R)[:, None, None]
