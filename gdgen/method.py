@@ -1,7 +1,7 @@
 """GDGen as a :mod:`gdgen.methods` method: fit (``gdgen.fit.fit_gdgen``), calibrate, simulate.
 
 fit: observation-driven eigenmodes + anisotropic material field (Torch, :mod:`gdgen.fit`),
-then the global stiffness scale and Rayleigh damping calibrated on the observed window
+then the global stiffness scale and strain-rate damping calibrated on the observed window
 (:mod:`gdgen.sim.calibrate`: once for rollouts from rest, once more for continuations,
 which the ``future`` rollout uses). rollout: the reduced anisotropic backward-Euler Newton
 simulator (:mod:`gdgen.sim.reduced_solver`) on the scene's sample points; ``covariances``

@@ -12,7 +12,7 @@ What we changed, and why:
 - simulation: the shared reduced solver :mod:`gdgen.sim.reduced_solver` (same integrator,
   contact, damping, fixed points), isotropic constant E, no anisotropic term;
 - material: the original takes E from the user; here its single global stiffness (and the
-  Rayleigh damping) are calibrated on the observed window exactly as GDGen's scalars are
+  strain-rate damping) are calibrated on the observed window exactly as GDGen's scalars are
   (:mod:`gdgen.sim.calibrate`), so the comparison is fair on 3D point supervision.
 """
 from __future__ import annotations

@@ -7,7 +7,7 @@ Method (robust search, no differentiable simulation):
    ``s0 * 10^[-decades, +decades]`` with s0 chosen so the scaled median E_iso equals
    ``E_ref = 100 rho |g| L`` (a body whose static gravity sag is ~1 % of its size L), then
    ``n_golden`` golden-section iterations on log s inside the bracket of the best grid point;
-2. Rayleigh damping gamma (s) on a grid of ``damping_grid`` x dt at the calibrated s;
+2. strain-rate damping gamma (s) on a grid of ``damping_grid`` x dt at the calibrated s;
 
 each candidate scored by simulating the observed window from rest under the scene's
 gravity with a cheaper solver (``calib_cubature`` points) and measuring the mean point
@@ -155,7 +155,7 @@ def calibrate_continuation(model, scene, solver_cfg: SolverConfig, calib: CalibC
     """Calibration for the future rollout: the same search, scoring rollouts that start from
     the projected state of the middle observed frame (with its finite-difference velocity)
     against the rest of the observed window, with a wider damping grid (up to 30 dt: heavy
-    Rayleigh damping is how a physics rollout can hold a pose). None when the observation is
+    damping is how a physics rollout can hold a pose). None when the observation is
     untracked or too short (the future then uses the main calibration). With ``main`` (the
     result of :func:`calibrate`), the stiffness search spans +-1 decade around its scale."""
     obs = scene.observed

@@ -125,7 +125,7 @@ def register(subparsers) -> None:
     p.add_argument("--frames", type=int, help="frames to simulate (default: novel segment length or 60)")
     p.add_argument("--out", help="output directory (default <scene>_sim)")
     p.add_argument("--stiffness-scale", type=float, help="skip calibration, use this global stiffness scale")
-    p.add_argument("--damping", type=float, help="Rayleigh damping gamma, s (overrides calibration)")
+    p.add_argument("--damping", type=float, help="strain-rate (Kelvin-Voigt) damping gamma, s (overrides calibration)")
     p.add_argument("--preset", default="default", choices=["default", "quick"])
     p.add_argument("--no-snapshot", action="store_true", help="skip the Open3D snapshot")
     p.set_defaults(func=run)

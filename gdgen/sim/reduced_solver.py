@@ -35,34 +35,37 @@ point (stiffness relative to mass, so the static penetration is g h^2 / c_floor)
 Huber-smoothed Coulomb friction mu lambda_n f(|u_T|) using the normal force lambda_n from
 the start of the step (lagged, as in IPC).
 
-Newton: PSD Hessian (see :mod:`gdgen.sim.kernels`), Cholesky solve (scipy), Armijo
-backtracking; a step stops when the Newton update computed at the current iterate has a
-mass-weighted RMS below ``tol`` (x bbox diagonal, m), or at the cap ``max_iter``; that iterate is
-returned (every returned iterate has had its energy checked). Per-step iterations/convergence are
-recorded in ``stats``. NaN or unbounded states raise :class:`gdgen.methods.Diverged`. With
-``hessian_reuse`` (default) the elastic Hessian is lagged (modified Newton): kept across
-iterations and steps while each iteration cuts the gradient norm by ``refresh_ratio`` or more,
-reassembled when one does not; the damping's Hessian is approximated by gamma/h x that matrix;
-the kinetic, fixed and floor terms are exact every iteration. Without a floor the Newton matrix
-is then constant between refreshes and its inverse is reused. Every accepted iterate still
+Newton: PSD Hessian (see :mod:`gdgen.sim.kernels`), Cholesky factorisation (LAPACK), Armijo
+backtracking. A step stops when the estimated distance of the current iterate to the step's
+minimiser, |d|_M / (1 - rho) with d the update computed there and rho = |d| / |s_prev| the observed
+contraction (capped at 0.95; |d|_M alone at the first iterate), has a mass-weighted RMS below
+``tol`` (x bbox diagonal, m), or at the cap ``max_iter``; that iterate is returned (every returned
+iterate has had its energy checked). Per-step iterations/convergence are recorded in ``stats``.
+NaN or unbounded states raise :class:`gdgen.methods.Diverged`. With ``hessian_reuse`` (default)
+the elastic Hessian is lagged (modified Newton): kept across iterations and steps, reassembled
+when an iteration makes the gradient norm grow by ``refresh_ratio`` (2 by default) or a step
+reaches ``refresh_iter`` iterations; the damping's Hessian is approximated by gamma/h x that
+matrix; the kinetic, fixed and floor terms are exact every iteration. Without a floor the Newton
+matrix is then constant between refreshes and its inverse is reused. Every accepted iterate still
 decreases the energy (Armijo); only the direction uses the lagged matrix. By default
 (``quasi_newton = "bfgs"``) the direction is quasi-Newton with the lagged Newton matrix as the
 initial inverse Hessian (Liu et al. 2017): the secant pairs of accepted iterates correct the
-lagged matrix (an explicit BFGS inverse without a floor, L-BFGS with one), so it is refreshed
-only on stagnation (``refresh_ratio = 0.9``). Without a floor the pairs are carried from step to
-step (the elastic and kinetic parts of each step's potential differ from the last only by linear
-terms; the damping term's metric follows F_n, a slow change the line search absorbs).
+lagged matrix (an explicit BFGS inverse without a floor, L-BFGS with one), which is why it needs
+refreshing so rarely. Without a floor the pairs are carried from step to step (the elastic and
+kinetic parts of each step's potential differ from the last only by linear terms; the damping
+term's metric follows F_n, a slow change the line search absorbs).
 Newton starts from a
 constant-acceleration prediction Z_n + h V_n + h (V_n - V_{n-1}) when a step continues the
 previous one (``predictor``); the minimiser does not depend on the start.
 
 Cost (J = 8, 1000 cubature points, this project's 2-vCPU machine): one energy + gradient
-evaluation ~0.09 ms (F of all points in one GEMM with the identity folded in, energy and stress
-in one prepared Taichi launch, the gradient in one GEMM, operands cache-line aligned); one
-Hessian assembly ~2.2 ms (per-point projected 9x9 Hessians in one Taichi launch, their
-contraction with dF/dZ in batched matmuls and the sum over points in GEMMs, chunked to stay in
-L2); ~1200 steps/s over the 30-step release transient of ``scripts/benchmark_sim.py``, ~2100
-over 90 steps, with the defaults.
+evaluation ~0.09 ms undamped, ~0.11 ms damped (F of all points in one GEMM with the identity
+folded in, energy, damping and stress in one prepared Taichi launch, the gradient in one GEMM,
+operands cache-line aligned); one Hessian assembly ~2.2 ms (per-point projected 9x9 Hessians in
+one Taichi launch, their contraction with dF/dZ in batched matmuls and the sum over points in
+GEMMs, chunked to stay in L2). ``scripts/benchmark_sim.py`` (a clamped bar released from rest):
+~830 steps/s over the 30-step release transient with gamma = 0.01 s, ~1000 undamped; ~1450 and
+~1770 over 90 steps.
 """
 from __future__ import annotations
 
@@ -89,7 +92,7 @@ class SolverConfig:
     n_cubature: int = 1000          # elastic quadrature points (subset of the sample points)
     substeps: int = 1               # backward-Euler steps per frame
     max_iter: int = 30              # Newton iterations cap per step
-    tol: float = 1e-5               # RMS mass-weighted Newton update to stop, x bbox diag
+    tol: float = 1e-5               # stop: estimated RMS mass-weighted distance to the step's minimiser, x bbox diag
     stiffness_scale: float = 1.0    # s: global multiplier of every modulus
     damping: float = 0.0            # gamma (s): strain-rate (Kelvin-Voigt) damping, gamma x the elastic moduli
     stable: bool = True             # rest-stable Neo-Hookean correction (see kernels)
@@ -100,14 +103,14 @@ class SolverConfig:
     friction_eps: float = 1e-3      # m/s, Huber velocity of the smoothed Coulomb friction
     max_extent: float = 1e3         # x bbox diag: a state further away is a divergence
     # modified Newton: reuse the last assembled elastic Hessian (the costly part: ~50 MFlop, ~2.2 ms
-    # at J = 8, 1000 cubature points) while the gradient norm falls by at least ``refresh_ratio``
-    # per iteration; reassemble it otherwise. False: a fresh Hessian every iteration.
+    # at J = 8, 1000 cubature points) across iterations and steps, reassembled as below. False: a
+    # fresh Hessian every iteration.
     hessian_reuse: bool = True
     # with the quasi-Newton corrections a refresh (~12 iterations' worth) rarely pays: reassemble
     # only when an iteration doubles the gradient norm (the model is off) or a step has taken
     # ``refresh_iter`` iterations (and again at 2x, ...). Use ~0.5 for plain modified Newton
-    # (lbfgs = 0). J = 8 / 1000 points, 30 steps: 0.9 -> 5.4 iterations + 0.33 Hessians per step,
-    # 2.0 -> 6.5 + 0.03, about 1.5x faster (docs/results/benchmark_sim.md)
+    # (lbfgs = 0). J = 8 / 1000 points, 30 damped steps: 0.9 -> 5.4 iterations + 0.33 Hessians per
+    # step, 2.0 with refresh_iter 10 -> 6.4 + 0.07, about 1.5x faster (docs/results/benchmark_sim.md)
     refresh_ratio: float = 2.0
     refresh_iter: int = 10
     # Newton start from a constant-acceleration extrapolation of the previous step (else Z_n + h V_n)
@@ -116,8 +119,8 @@ class SolverConfig:
     # across steps without a floor. "bfgs": every pair since the last refresh updates an explicit
     # (3r x 3r) inverse (no floor; with a floor the limited-memory form is used, as the floor's
     # Hessian changes every iteration); "lbfgs": the last ``lbfgs`` pairs in the limited-memory
-    # recursion. At J = 8, 1000 cubature points, 90 steps: 2.3 iterations per step (bfgs),
-    # 2.6 (lbfgs, 16 pairs), 3.5 with no secant updates (docs/results/benchmark_sim.md)
+    # recursion. At J = 8, 1000 cubature points, 30 steps (the old damping model): 3.6 iterations
+    # per step (bfgs), 4.0 (lbfgs, 16 pairs) (docs/results/benchmark_sim.md)
     quasi_newton: str = "bfgs"
     # pairs of the limited-memory form; 0: no secant updates at all (plain modified Newton)
     lbfgs: int = 16
@@ -272,7 +275,7 @@ class ReducedSolver:
         self._factor_key = None
         self._last = None  # (Z, V, V_in) of the last step, for the predictor
         self._kron_key = None  # (h, c_fix) of the cached _kron_blocks
-        self._quad_key = None  # (h, c_fix, damping, H version) of the cached quadratic-term matrix
+        self._quad_key = None  # (h, c_fix, gamma / h) of the cached quadratic-term matrix
         self._lbfgs_carry = (None, None)  # SecantHistory of the last step, keyed as in _step
         self.hessian_assemblies = 0
         self.stats: list[StepStats] = []
@@ -523,8 +526,10 @@ class ReducedSolver:
             np.matmul(self._Zaug, self._G2I, out=self._Fn3.reshape(3, -1))
             self._ref_launch.launch()  # C_n, a_k . C_n a_k of F_n into _ref
             self._gam[0] = ctx["gh"]
-        key = (self.h, self.cfg.c_fix)
-        if self._quad_key != key:  # A only changes with h
+        # A only changes with h; gamma / h is in the key because the Newton matrix (and so the
+        # cached inverse and the carried secant pairs, keyed on this) contains (1 + gamma / h) H_lag
+        key = (self.h, self.cfg.c_fix, ctx["gh"])
+        if self._quad_key != key:
             kin, fix, _ = self._kron_blocks()
             self._quad, self._quad_key = (kin + fix if self.has_pins else kin.copy()), key
         A = self._quad

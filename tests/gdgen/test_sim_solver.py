@@ -464,3 +464,29 @@ def test_lagged_matrix_does_not_stop_early_on_a_rotating_body():
     L = s.scale_len
     assert np.abs(out[True][0] - out[False][0]).max() < 10 * 30 * 2 * 1e-5 * L
     assert out[True][1] < 10  # it did run on lagged matrices (the fresh run assembles ~60)
+
+
+def test_cached_newton_inverse_follows_a_changed_damping():
+    """Calibration changes ``cfg.damping`` between rollouts of one solver: the cached inverse of
+    the Newton matrix A + (1 + gamma/h) H_lag (free directions) must follow it, not keep the
+    previous gamma's (a stale one would be off by the factor (1 + gamma/h) in its elastic part)."""
+    model, fixed = _cantilever()
+    s = ReducedSolver(model, 1 / 30, fixed=fixed)
+    Fext = s.external_load(G)
+    Z = np.zeros((3, s.K))
+    V = np.zeros_like(Z)
+    Z, V = s.step(Z, V, Fext)
+    Q = np.kron(np.eye(3), s.basis)
+    for gamma in (0.0, 0.3, 0.0):
+        s.cfg.damping = gamma
+        ctx = s.make_context(Z, V, Fext)
+        Ar = Q.T @ (ctx["A"] + (1 + gamma / s.h) * s._H_lag) @ Q
+        n = len(Ar)
+        Ar += 1e-12 * np.trace(Ar) / n * np.eye(n)  # the solver's regularising shift
+        inv = np.tril(s._newton_inverse_matrix(ctx))
+        inv = inv + np.tril(inv, -1).T
+        ref = np.linalg.inv(Ar)
+        # two inverses of an SPD matrix: relative difference ~ n cond(Ar) eps; a stale gamma is
+        # off by O(gamma / h) = O(1)
+        err = np.abs(inv - ref).max() / np.abs(ref).max()
+        assert err < n * np.linalg.cond(Ar) * np.finfo(float).eps
