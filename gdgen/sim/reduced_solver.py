@@ -199,6 +199,9 @@ class ReducedSolver:
         self.cfg = cfg = config or SolverConfig()
         if cfg.quasi_newton not in ("bfgs", "lbfgs"):
             raise ValueError(f"SolverConfig.quasi_newton must be 'bfgs' or 'lbfgs', got {cfg.quasi_newton!r}")
+        if int(cfg.refresh_iter) < 1 or not cfg.refresh_ratio > 0:
+            raise ValueError(f"SolverConfig.refresh_iter must be >= 1 and refresh_ratio > 0, got "
+                             f"{cfg.refresh_iter!r}, {cfg.refresh_ratio!r}")
         self.dt = float(dt)
         self.h = self.dt / max(1, int(cfg.substeps))
         X = np.asarray(model.rest_points, np.float64)

@@ -490,3 +490,10 @@ def test_cached_newton_inverse_follows_a_changed_damping():
         # off by O(gamma / h) = O(1)
         err = np.abs(inv - ref).max() / np.abs(ref).max()
         assert err < n * np.linalg.cond(Ar) * np.finfo(float).eps
+
+
+@pytest.mark.parametrize("bad", [{"quasi_newton": "newton"}, {"refresh_iter": 0}, {"refresh_ratio": 0.0}])
+def test_invalid_solver_settings_are_rejected_by_name(bad):
+    model = _bar()
+    with pytest.raises(ValueError, match=next(iter(bad))):
+        ReducedSolver(model, 1 / 30, config=SolverConfig(**bad))
