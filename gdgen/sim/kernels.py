@@ -365,6 +365,22 @@ def energy_density_numpy(F, mu, lam, alpha, axes=None, stable=True):
 
 
 @ti.func
+def _load_gemm_layout(F: ti.template(), n):
+    """Point n's 3x3 matrix from the solver's (3,C,3) GEMM layout F[a,n,b]."""
+    Fm = ti.Matrix.zero(ti.f64, 3, 3)
+    for a, b in ti.static(ti.ndrange(3, 3)):
+        Fm[a, b] = F[a, n, b]
+    return Fm
+
+
+@ti.func
+def _store_gemm_layout(P: ti.template(), n, M):
+    """Point n's 3x3 matrix M into the (3,C,3) GEMM layout P[a,n,b]."""
+    for a, b in ti.static(ti.ndrange(3, 3)):
+        P[a, n, b] = M[a, b]
+
+
+@ti.func
 def _axes_matrix(axes: ti.template()):
     """The (3,3) axes ndarray as a register matrix: read once per launch, not once per point
     (the compiler cannot hoist ndarray loads past the output stores, which might alias)."""
@@ -385,14 +401,11 @@ def stress_eval(F: _nd3, mat: _nd2, axes: _nd2, stable: ti.f64, Pv: _nd3, out: _
     out[0] = 0.0
     ti.loop_config(serialize=_SERIAL_SMALL)
     for n in range(F.shape[1]):
-        Fm = ti.Matrix.zero(ti.f64, 3, 3)
-        for a, b in ti.static(ti.ndrange(3, 3)):
-            Fm[a, b] = F[a, n, b]
+        Fm = _load_gemm_layout(F, n)
         e, Pm, _g, _d = _energy_stress(Fm, mat[n, 1], mat[n, 2], mat[n, 3], mat[n, 4], mat[n, 5], Ax, stable)
         v = mat[n, 0]
         out[0] += v * e
-        for a, b in ti.static(ti.ndrange(3, 3)):
-            Pv[a, n, b] = v * Pm[a, b]
+        _store_gemm_layout(Pv, n, v * Pm)
 
 
 @ti.kernel
@@ -418,9 +431,7 @@ def stress_eval_damped(F: _nd3, mat: _nd2, axes: _nd2, stable: ti.f64, ref: _nd2
     out[0] = 0.0
     ti.loop_config(serialize=_SERIAL_SMALL)
     for n in range(F.shape[1]):
-        Fm = ti.Matrix.zero(ti.f64, 3, 3)
-        for a, b in ti.static(ti.ndrange(3, 3)):
-            Fm[a, b] = F[a, n, b]
+        Fm = _load_gemm_layout(F, n)
         rf = ti.Vector.zero(ti.f64, 9)
         for k in ti.static(range(9)):
             rf[k] = ref[n, k]
@@ -429,8 +440,7 @@ def stress_eval_damped(F: _nd3, mat: _nd2, axes: _nd2, stable: ti.f64, ref: _nd2
                                             gh)
         v = mat[n, 0]
         out[0] += v * e
-        for a, b in ti.static(ti.ndrange(3, 3)):
-            Pv[a, n, b] = v * Pm[a, b]
+        _store_gemm_layout(Pv, n, v * Pm)
 
 
 @ti.kernel
@@ -441,9 +451,7 @@ def damping_reference_eval(Fn: _nd3, axes: _nd2, ref: _nd2):
     Ax = _axes_matrix(axes)
     ti.loop_config(serialize=_SERIAL_SMALL)
     for n in range(Fn.shape[1]):
-        Fo = ti.Matrix.zero(ti.f64, 3, 3)
-        for a, b in ti.static(ti.ndrange(3, 3)):
-            Fo[a, b] = Fn[a, n, b]
+        Fo = _load_gemm_layout(Fn, n)
         C = Fo.transpose() @ Fo
         ref[n, 0], ref[n, 1], ref[n, 2] = C[0, 0], C[1, 1], C[2, 2]
         ref[n, 3], ref[n, 4], ref[n, 5] = C[0, 1], C[0, 2], C[1, 2]
@@ -516,9 +524,7 @@ def hessian_blocks(F: _nd3, mat: _nd2, axes: _nd2, stable: ti.f64, mode: ti.i32,
     Ax = _axes_matrix(axes)
     ti.loop_config(serialize=_SERIAL_SMALL)
     for n in range(F.shape[1]):
-        Fm = ti.Matrix.zero(ti.f64, 3, 3)
-        for a, b in ti.static(ti.ndrange(3, 3)):
-            Fm[a, b] = F[a, n, b]
+        Fm = _load_gemm_layout(F, n)
         Hm = _hessian(Fm, mat[n, 1], mat[n, 2], mat[n, 3], mat[n, 4], mat[n, 5], Ax, stable, mode)
         for t in ti.static(range(6)):
             a, c = ti.static(HESSIAN_BLOCKS[t])
