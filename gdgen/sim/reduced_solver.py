@@ -177,11 +177,10 @@ def aligned_empty(shape, align: int = 64) -> np.ndarray:
 _HESSIAN_CHUNK = 128  # points per chunk of the Hessian contraction (see ReducedSolver._hessian_at_F)
 
 
-def _chol_solve(fac, b: np.ndarray) -> np.ndarray:
-    """A^-1 b from a lower Cholesky factor ``(c, True)`` (LAPACK potrf): potrs directly (scipy's cho_solve
-    wrapper costs ~15 us of checks per call, more than the 100 x 100 solve itself)."""
-    c, lower = fac
-    x, info = dpotrs(c, b, lower=int(lower))
+def _chol_solve(c, b: np.ndarray) -> np.ndarray:
+    """A^-1 b from the lower Cholesky factor c of A (LAPACK potrf): potrs directly (scipy's
+    cho_solve wrapper costs ~15 us of checks per call, more than the 100 x 100 solve itself)."""
+    x, info = dpotrs(c, b, lower=1)
     if info != 0:
         raise Diverged(f"Cholesky solve failed (LAPACK info {info})")
     return x
@@ -275,11 +274,11 @@ class ReducedSolver:
         self.floor = floor
         self._H_lag = None  # lagged elastic Hessian (3K,3K) for hessian_reuse
         self._H_version = 0  # bumped at every assembly: key of the cached Newton factor
-        self._factor_key = None
+        self._newton_inv_key = None
         self._last = None  # (Z, V, V_in) of the last step, for the predictor
         self._kron_key = None  # (h, c_fix) of the cached _kron_blocks
         self._quad_key = None  # (h, c_fix, gamma / h) of the cached quadratic-term matrix
-        self._lbfgs_carry = (None, None)  # SecantHistory of the last step, keyed as in _step
+        self._secant_carry = (None, None)  # quasi-Newton model of the last step, keyed as in _step
         self.hessian_assemblies = 0
         self.stats: list[StepStats] = []
         self.energy_trace: list[list[float]] | None = None
@@ -288,7 +287,7 @@ class ReducedSolver:
     def set_stiffness_scale(self, s: float):
         self.stiffness_scale = float(s)
         self._H_lag = None
-        self._factor_key = None
+        self._newton_inv_key = None
         E = self.E * self.stiffness_scale
         self.mu, self.lam, self.alpha = lame(E[:, 0], E[:, 1:4], self.model.nu)
         # strain-rate damping moduli (2 mu, lam, 4 alpha) with the linear Lame lam (before the shift below)
@@ -341,10 +340,11 @@ class ReducedSolver:
         self._fill_F(Z)
         return self._hessian_at_F(project)
 
-    def _fill_F(self, Z):
-        """F of every cubature point into the scratch _F3[a, n, b] = F_n[a, b] (one GEMM)."""
+    def _fill_F(self, Z, out=None):
+        """F of every cubature point into ``out`` (default the scratch _F3) in the layout
+        out[a, n, b] = F_n[a, b]: one GEMM [Z | I3] [G2; E]."""
         self._Zaug[:, :self.K] = Z
-        np.matmul(self._Zaug, self._G2I, out=self._F3.reshape(3, -1))
+        np.matmul(self._Zaug, self._G2I, out=(self._F3 if out is None else out).reshape(3, -1))
 
     def _hessian_at_F(self, project=None):
         """sum_n vol_n dF_n/dZ^T H_n dF_n/dZ (3K,3K) at the F in _F3.
@@ -502,7 +502,7 @@ class ReducedSolver:
         _, _, H9 = damping_numpy(F, Fn, self.cvol[:, None] * self._visc, self.axes)
         H5 = H9.reshape(-1, 3, 3, 3, 3)
         Hd = np.einsum("npb,nabcd,nqd->apcq", self.G, H5, self.G).reshape(3 * self.K, 3 * self.K)
-        return ctx["gh"] * 0.5 * (0.5 * (Hd + Hd.T))
+        return (0.5 * ctx["gh"]) * (0.5 * (Hd + Hd.T))  # gamma/(2h) x the symmetrised sum
 
     def _kron_blocks(self):
         """(I3 x M/h^2, I3 x c_fix/h^2 M_fix, I3 x basis): constant per solver, built once
@@ -525,8 +525,7 @@ class ReducedSolver:
         gamma = float(self.cfg.damping)
         ctx = {"Zpred": Zpred, "gh": gamma / self.h if gamma > 0 else 0.0}
         if gamma > 0:
-            self._Zaug[:, :self.K] = Zn
-            np.matmul(self._Zaug, self._G2I, out=self._Fn3.reshape(3, -1))
+            self._fill_F(Zn, out=self._Fn3)
             self._ref_launch.launch()  # C_n, a_k . C_n a_k of F_n into _ref
             self._gam[0] = ctx["gh"]
         # A only changes with h; gamma / h is in the key because the Newton matrix (and so the
@@ -560,17 +559,13 @@ class ReducedSolver:
         gamma/h x the elastic one (equal at rest; the line search checks the exact energy)."""
         return ctx["A"] + (1.0 + ctx["gh"]) * self._H_lag
 
-    def _solve(self, gr, ctx, Z):
-        """Newton direction -A^-1 gr in the free directions (see :meth:`_newton_inverse`)."""
-        return -self._newton_inverse(gr, ctx, Z)
-
     def _newton_inverse(self, v, ctx, Z):
         """A^-1 v for the Newton matrix A (every Hessian term, the elastic one lagged) in the free
         directions: from the cached explicit inverse without a floor, else a fresh Cholesky
         factorisation (the floor's Hessian changes with Z)."""
         if self.floor is None:
             return dsymv(1.0, self._newton_inverse_matrix(ctx), v, lower=1)
-        return _chol_solve((self._newton_cholesky(ctx, Z), True), v)
+        return _chol_solve(self._newton_cholesky(ctx, Z), v)
 
     def _newton_cholesky(self, ctx, Z):
         """Lower Cholesky factor (LAPACK potrf, upper triangle not cleared) of A in the free
@@ -578,7 +573,10 @@ class ReducedSolver:
         A = self._newton_matrix(ctx)
         if self.floor is not None:
             A = A + self._floor_terms(Z, ctx["x_start"], ctx["lam_n"], 2)[2]
-        Ar = A if self.n_removed == 0 else self._kron_blocks()[2].T @ A @ self._kron_blocks()[2]
+        if self.n_removed:
+            Q = self._kron_blocks()[2]
+            A = Q.T @ A @ Q
+        Ar = A
         if not np.isfinite(Ar).all():
             raise Diverged("non-finite Newton system")
         # A is PSD + the mass term, so PD in exact arithmetic; a stiff, nearly collapsed state
@@ -601,12 +599,12 @@ class ReducedSolver:
         O(cond(A) eps), and it is only the Newton / quasi-Newton H0 (every accepted iterate is
         checked on the true energy)."""
         key = (self._H_version, self._quad_key)
-        if self._factor_key != key:
+        if self._newton_inv_key != key:
             inv, info = dpotri(self._newton_cholesky(ctx, None), lower=1)
             if info != 0:
                 raise Diverged(f"Newton matrix inversion failed (LAPACK info {info})")
-            self._factor, self._factor_key = inv, key
-        return self._factor
+            self._newton_inv, self._newton_inv_key = inv, key
+        return self._newton_inv
 
     def _secant_history(self, ctx, n_free):
         """An empty quasi-Newton model on the current lagged Newton matrix (:mod:`gdgen.sim.lbfgs`):
@@ -666,7 +664,7 @@ class ReducedSolver:
         # floor (contact set, lagged friction) they are not.
         n_free = gr.size
         # carried only under the same Newton matrix and quadratic terms as when taken
-        hist, carry_key = self._lbfgs_carry
+        hist, carry_key = self._secant_carry
         if self.floor is not None or carry_key != (self._H_version, self._quad_key):
             hist = self._secant_history(ctx, n_free)
         hist_version = self._H_version
@@ -742,7 +740,7 @@ class ReducedSolver:
             if ext > cfg.max_extent * self.scale_len:
                 raise Diverged(f"state left {cfg.max_extent:g} x the body size (|dx| = {ext:.3g} m)")
         self.stats.append(StepStats(it, converged, e0 - e, halvings))
-        self._lbfgs_carry = (hist, (hist_version, self._quad_key))
+        self._secant_carry = (hist, (hist_version, self._quad_key))
         if trace is not None:
             if self.energy_trace is None:
                 self.energy_trace = []
