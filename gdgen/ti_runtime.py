@@ -48,7 +48,7 @@ class PreparedLaunch:
     so a launch context that holds the buffers' addresses can be reused: ``launch()`` then costs
     ~13 us. The caller writes new inputs *into* the bound arrays (``np.matmul(..., out=)``,
     ``arr[...] = ...``) and reads outputs from them; rebinding (new arrays) needs a new
-    PreparedLaunch. Arrays must be C-contiguous of the annotated dtype and ndim; scalars are
+    PreparedLaunch. Arrays must be C-contiguous of the annotated dtype (f64 or i32) and ndim; scalars are
     fixed at bind time.
 
     Uses Taichi's kernel-launch internals (taichi 1.7.x, pinned); on another arch, another
@@ -80,9 +80,12 @@ class PreparedLaunch:
         for i, (a, arg) in enumerate(zip(self.args, k.arguments)):
             ann = arg.annotation
             if isinstance(ann, ndarray_type.NdarrayType):
+                want = (np.float64 if ann.dtype == primitive_types.f64
+                        else np.int32 if ann.dtype == primitive_types.i32 else None)
                 if not (isinstance(a, np.ndarray) and a.flags.c_contiguous and a.ndim == ann.ndim
-                        and a.dtype == np.float64 and ann.dtype == primitive_types.f64):
-                    raise TypeError(f"argument {i}: a C-contiguous float64 array of ndim {ann.ndim} is needed")
+                        and want is not None and a.dtype == want):
+                    raise TypeError(f"argument {i}: a C-contiguous float64 or int32 array (as annotated) of "
+                                    f"ndim {ann.ndim} is needed")
                 ctx.set_arg_external_array_with_shape((i,), int(a.ctypes.data), a.nbytes, a.shape, 0)
             elif id(ann) in primitive_types.real_type_ids:
                 ctx.set_arg_float((i,), float(a))

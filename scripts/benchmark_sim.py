@@ -37,7 +37,7 @@ def run(J: int, n_cub: int, steps: int, project: int, n_points: int, reuse: bool
     X, v = lattice_box([0.4, 0.1, 0.1], [nx, n_yz, n_yz])
     model = smooth_model(X, v, J, E=(1e5, 2e4, 2e4, 5e4))
     fixed = X[:, 0] < X[:, 0].min() + 1e-9
-    rates, its, hess, conv = [], [], [], []
+    rates, its, hess, conv, warps = [], [], [], [], []
     for _ in range(max(1, repeat)):
         s = ReducedSolver(model, 1 / 30, fixed=fixed, config=SolverConfig(
             n_cubature=n_cub, project=project, hessian_reuse=reuse, **solver_kw))
@@ -47,6 +47,7 @@ def run(J: int, n_cub: int, steps: int, project: int, n_points: int, reuse: bool
         Z, V = s.step(Z, V, Fext)  # warm-up (kernel compile / caches)
         s.stats.clear()
         s.hessian_assemblies = 0
+        s.warps = 0
         with threadpool_limits(1, user_api="blas"):
             t0 = time.perf_counter()
             for _ in range(steps):
@@ -55,12 +56,13 @@ def run(J: int, n_cub: int, steps: int, project: int, n_points: int, reuse: bool
         rates.append(steps / elapsed)
         its.append(np.mean([st.iterations for st in s.stats]))
         hess.append(s.hessian_assemblies / steps)
+        warps.append(getattr(s, "warps", 0) / steps)  # (a solver from before warping has none)
         conv.append(np.mean([st.converged for st in s.stats]))
     med = float(np.median(rates))
     return {"J": J, "cubature": len(s.cub), "points": len(X), "K": s.K, "steps_per_s": med,
             "steps_per_s_min": float(min(rates)), "steps_per_s_max": float(max(rates)),
             "newton_per_step": float(np.mean(its)), "ms_per_newton_iter": 1e3 / (med * float(np.mean(its))),
-            "hessians_per_step": float(np.mean(hess)), "converged": float(np.mean(conv))}
+            "hessians_per_step": float(np.mean(hess)), "warps_per_step": float(np.mean(warps)), "converged": float(np.mean(conv))}
 
 
 def main(argv=None) -> int:
@@ -85,6 +87,11 @@ def main(argv=None) -> int:
                    help="SolverConfig.lbfgs: pairs of the limited-memory form (0: no secant updates)")
     p.add_argument("--quasi-newton", choices=["bfgs", "lbfgs"], default=None,
                    help="SolverConfig.quasi_newton: explicit full-memory BFGS inverse (default) or L-BFGS")
+    p.add_argument("--warp-clusters", type=int, default=None,
+                   help="SolverConfig.warp_clusters: spatial clusters of the rotation-warped lagged Hessian "
+                        "(0: no warping)")
+    p.add_argument("--warp-angle", type=float, default=None,
+                   help="SolverConfig.warp_angle (rad): re-warp once a cluster has turned by more than this")
     args = p.parse_args(argv)
     kw = {}
     if args.refresh_ratio is not None:
@@ -98,20 +105,24 @@ def main(argv=None) -> int:
         kw["lbfgs"] = args.lbfgs
     if args.quasi_newton is not None:
         kw["quasi_newton"] = args.quasi_newton
+    if args.warp_clusters is not None:
+        kw["warp_clusters"] = args.warp_clusters
+    if args.warp_angle is not None:
+        kw["warp_angle"] = args.warp_angle
     from gdgen.ti_runtime import ensure_init
 
     ensure_init()
     print(f"# reduced solver benchmark, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}, project={args.project}, "
           f"hessian_reuse={not args.no_reuse}, {kw or 'default refresh/predictor'}")
     print(f"{'J':>3} {'cub':>5} {'K':>4} {'steps/s':>9} {'(min-max)':>13} {'newton/step':>11} {'ms/iter':>8} "
-          f"{'H/step':>6} {'conv':>5}")
+          f"{'H/step':>6} {'W/step':>6} {'conv':>5}")
     for J in args.J:
         for c in args.cubature:
             steps = args.steps if (J + 1) * c <= 9 * 1000 else max(3, args.steps // 4)
             r = run(J, c, steps, args.project, max(args.points, c), not args.no_reuse, args.repeat, **kw)
             rng = f"{r['steps_per_s_min']:.0f}-{r['steps_per_s_max']:.0f}"
             print(f"{r['J']:>3} {r['cubature']:>5} {r['K']:>4} {r['steps_per_s']:>9.1f} {rng:>13} {r['newton_per_step']:>11.2f} "
-                  f"{r['ms_per_newton_iter']:>8.2f} {r['hessians_per_step']:>6.2f} {r['converged']:>5.2f}", flush=True)
+                  f"{r['ms_per_newton_iter']:>8.2f} {r['hessians_per_step']:>6.2f} {r['warps_per_step']:>6.2f} {r['converged']:>5.2f}", flush=True)
     return 0
 
 

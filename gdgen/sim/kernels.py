@@ -530,3 +530,25 @@ def hessian_blocks(F: _nd3, mat: _nd2, axes: _nd2, stable: ti.f64, mode: ti.i32,
             a, c = ti.static(HESSIAN_BLOCKS[t])
             for d, b in ti.static(ti.ndrange(3, 3)):
                 Hb[n, 6 * d + t, b] = Hm[3 * a + b, 3 * c + d]
+
+
+_nd1i = ti.types.ndarray(dtype=ti.i32, ndim=1)
+
+
+@ti.kernel
+def cluster_rotations(F: _nd3, mat: _nd2, bounds: _nd1i, R: _nd3):
+    """Rotation of each cluster of cubature points: R[k] = the polar rotation (U V^T of
+    :func:`_svd_rv`, in SO(3)) of the cluster's volume-weighted mean deformation gradient
+    sum_n vol_n F_n over the points n in [bounds[k], bounds[k + 1]) (clusters contiguous in the
+    solver's order). F (3,C,3) in the GEMM layout F[a,n,b] = F_n[a,b]; mat (C,6) rows (vol, ...);
+    R (k,3,3). The reduced solver warps its lagged Hessian with these
+    (:mod:`gdgen.sim.warp`); :func:`gdgen.sim.warp.cluster_rotations_numpy` is the reference."""
+    ti.loop_config(serialize=_SERIAL_SMALL)
+    for k in range(R.shape[0]):
+        Fs = ti.Matrix.zero(ti.f64, 3, 3)
+        for n in range(bounds[k], bounds[k + 1]):
+            Fs += mat[n, 0] * _load_gemm_layout(F, n)
+        U, _S, V = _svd_rv(Fs)
+        Rk = U @ V.transpose()
+        for a, b in ti.static(ti.ndrange(3, 3)):
+            R[k, a, b] = Rk[a, b]

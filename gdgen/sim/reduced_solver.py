@@ -46,14 +46,18 @@ the elastic Hessian is lagged (modified Newton): kept across iterations and step
 when an iteration makes the gradient norm grow by ``refresh_ratio`` (2 by default) or a step
 reaches ``refresh_iter`` iterations; the damping's Hessian is approximated by gamma/h x that
 matrix; the kinetic, fixed and floor terms are exact every iteration. Without a floor the Newton
-matrix is then constant between refreshes and its inverse is reused. Every accepted iterate still
-decreases the energy (Armijo); only the direction uses the lagged matrix. By default
-(``quasi_newton = "bfgs"``) the direction is quasi-Newton with the lagged Newton matrix as the
-initial inverse Hessian (Liu et al. 2017): the secant pairs of accepted iterates correct the
-lagged matrix (an explicit BFGS inverse without a floor, L-BFGS with one), which is why it needs
-refreshing so rarely. Without a floor the pairs are carried from step to step (the elastic and
-kinetic parts of each step's potential differ from the last only by linear terms; the damping
-term's metric follows F_n, a slow change the line search absorbs).
+matrix is then constant between refreshes and warps and its factorisation is reused. The lagged
+Hessian is *rotation-warped* (``warp_clusters``, :mod:`gdgen.sim.warp`): the cubature points form
+spatial clusters, each cluster's part of the Hessian is kept, and at the start of a step each is
+rotated by the rotation its points have turned through since the assembly (exact for a rigidly
+turned cluster, since W(R F) = W(F) and F is linear in Z), whenever some cluster has turned by more
+than ``warp_angle``. Every accepted iterate still decreases the energy (Armijo); only the direction
+uses the lagged matrix. The direction is quasi-Newton with the lagged Newton matrix as the initial
+inverse Hessian (Liu et al. 2017): the secant pairs of accepted iterates correct it (L-BFGS,
+``quasi_newton = "lbfgs"``, default; or an explicit full-memory BFGS inverse without a floor,
+"bfgs"). Without a floor the pairs are carried from step to step while the matrix is unchanged
+(the elastic and kinetic parts of each step's potential differ from the last only by linear terms;
+the damping term's metric follows F_n, a slow change the line search absorbs).
 Newton starts from a
 constant-acceleration prediction Z_n + h V_n + h (V_n - V_{n-1}) when a step continues the
 previous one (``predictor``); the minimiser does not depend on the start.
@@ -63,9 +67,10 @@ evaluation ~0.09 ms undamped, ~0.11 ms damped (F of all points in one GEMM with 
 folded in, energy, damping and stress in one prepared Taichi launch, the gradient in one GEMM,
 operands cache-line aligned); one Hessian assembly ~2.2 ms (per-point projected 9x9 Hessians in
 one Taichi launch, their contraction with dF/dZ in batched matmuls and the sum over points in
-GEMMs, chunked to stay in L2). ``scripts/benchmark_sim.py`` (a clamped bar released from rest):
-~830 steps/s over the 30-step release transient with gamma = 0.01 s, ~1000 undamped; ~1450 and
-~1770 over 90 steps.
+GEMMs, chunked to stay in L2); a re-warp and refactorisation ~0.15 ms. ``scripts/benchmark_sim.py``
+(a clamped bar released from rest, gamma = 0.01 s): ~3.5 Newton iterations per step over the
+30-step release transient with warping against ~6.4 without (see ``docs/results/benchmark_sim.md``
+for steps/s).
 """
 from __future__ import annotations
 
@@ -80,8 +85,9 @@ from threadpoolctl import threadpool_limits
 from gdgen.methods import Diverged
 from gdgen.reduced_model import ReducedModel
 from gdgen.sim.lbfgs import InverseBFGS, SecantHistory
-from gdgen.sim.kernels import (HESSIAN_BLOCKS, damping_numpy, damping_reference_eval, eval_points, hessian_blocks,
-                               lame, stress_eval, stress_eval_damped)
+from gdgen.sim.kernels import (HESSIAN_BLOCKS, cluster_rotations, damping_numpy, damping_reference_eval, eval_points,
+                               hessian_blocks, lame, stress_eval, stress_eval_damped)
+from gdgen.sim.warp import free_cluster_blocks, rotation_angles, spatial_clusters, warp_matrix
 from gdgen.ti_runtime import PreparedLaunch
 
 
@@ -109,21 +115,31 @@ class SolverConfig:
     # with the quasi-Newton corrections a refresh (~12 iterations' worth) rarely pays: reassemble
     # only when an iteration doubles the gradient norm (the model is off) or a step has taken
     # ``refresh_iter`` iterations (and again at 2x, ...). Use ~0.5 for plain modified Newton
-    # (lbfgs = 0). J = 8 / 1000 points, 30 damped steps: 0.9 -> 5.4 iterations + 0.33 Hessians per
-    # step, 2.0 with refresh_iter 10 -> 6.4 + 0.07, about 1.5x faster (docs/results/benchmark_sim.md)
+    # (lbfgs = 0). J = 8 / 1000 points, 30 damped steps, before warping: 0.9 -> 5.4 iterations +
+    # 0.33 Hessians per step, 2.0 with refresh_iter 10 -> 6.4 + 0.07, about 1.5x faster
+    # (docs/results/benchmark_sim.md)
     refresh_ratio: float = 2.0
     refresh_iter: int = 10
     # Newton start from a constant-acceleration extrapolation of the previous step (else Z_n + h V_n)
     predictor: bool = True
     # secant (quasi-Newton) updates of the lagged Newton matrix from accepted iterates, carried
-    # across steps without a floor. "bfgs": every pair since the last refresh updates an explicit
-    # (3r x 3r) inverse (no floor; with a floor the limited-memory form is used, as the floor's
-    # Hessian changes every iteration); "lbfgs": the last ``lbfgs`` pairs in the limited-memory
-    # recursion. At J = 8, 1000 cubature points, 30 steps (the old damping model): 3.6 iterations
-    # per step (bfgs), 4.0 (lbfgs, 16 pairs) (docs/results/benchmark_sim.md)
-    quasi_newton: str = "bfgs"
+    # across steps without a floor while the matrix is unchanged. "lbfgs": the last ``lbfgs`` pairs
+    # in the limited-memory recursion on the matrix's Cholesky factor; "bfgs": every pair since the
+    # last new matrix updates an explicit (3r x 3r) inverse (no floor; with a floor the
+    # limited-memory form is used, as the floor's Hessian changes every iteration). "bfgs" was the
+    # faster one before warping (long-lived matrices, many pairs); with warping a matrix lives ~1
+    # step, the pairs are few (the two are then the same matrix) and the explicit inverse (potri,
+    # ~5 solves) does not pay (docs/results/benchmark_sim.md)
+    quasi_newton: str = "lbfgs"
     # pairs of the limited-memory form; 0: no secant updates at all (plain modified Newton)
     lbfgs: int = 16
+    # rotation-warped lagged Hessian (gdgen.sim.warp): the cubature points form this many spatial
+    # clusters; at the start of each step every cluster's part of the lagged Hessian is rotated by
+    # the rotation its points turned through since the assembly (0: no warping). A re-warp resets the
+    # secant pairs, so it is done only when some cluster has turned by more than warp_angle (rad)
+    # since the last one.
+    warp_clusters: int = 8
+    warp_angle: float = 0.03
     seed: int = 0
 
 
@@ -198,6 +214,9 @@ class ReducedSolver:
         self.cfg = cfg = config or SolverConfig()
         if cfg.quasi_newton not in ("bfgs", "lbfgs"):
             raise ValueError(f"SolverConfig.quasi_newton must be 'bfgs' or 'lbfgs', got {cfg.quasi_newton!r}")
+        if int(cfg.warp_clusters) < 0 or not cfg.warp_angle >= 0:
+            raise ValueError(f"SolverConfig.warp_clusters and warp_angle must be >= 0, got "
+                             f"{cfg.warp_clusters!r}, {cfg.warp_angle!r}")
         if int(cfg.refresh_iter) < 1 or not cfg.refresh_ratio > 0:
             raise ValueError(f"SolverConfig.refresh_iter must be >= 1 and refresh_ratio > 0, got "
                              f"{cfg.refresh_iter!r}, {cfg.refresh_ratio!r}")
@@ -217,6 +236,15 @@ class ReducedSolver:
         rng = np.random.default_rng(cfg.seed)
         nc = min(int(cfg.n_cubature), n)
         idx = np.sort(rng.choice(n, nc, replace=False)) if nc < n else np.arange(n)
+        # spatial clusters of the cubature points for the warped lagged Hessian, each contiguous in
+        # the cubature order (so that its part of the Hessian is one range of the assembly)
+        self.n_clusters = 0
+        if int(cfg.warp_clusters) > 0:
+            lab = spatial_clusters(X[idx], int(cfg.warp_clusters))
+            order = np.argsort(lab, kind="stable")
+            idx, lab = idx[order], lab[order]
+            self.n_clusters = int(lab.max()) + 1
+            self._cluster_bounds = np.searchsorted(lab, np.arange(self.n_clusters + 1)).astype(np.int32)
         self.cub = idx
         vol = np.asarray(model.volume, np.float64)
         self.cvol = vol[idx] * (vol.sum() / vol[idx].sum())
@@ -237,6 +265,7 @@ class ReducedSolver:
         self._F3 = aligned_empty((3, len(idx), 3))              # scratch: F[a,n,b], vol P[a,n,b]
         self._Pv = aligned_empty((3, len(idx), 3))
         self._Fn3 = aligned_empty((3, len(idx), 3))             # F at the step start (damping)
+        self._F3_Z = np.full((3, self.K), np.nan)               # the Z whose F is in _F3
         self._ref = aligned_empty((len(idx), 9))                # its C_n = F_n^T F_n and a_k . C_n a_k
         self._gam = np.zeros(1)                                 # gamma / h of the current step context
         E = np.asarray(model.E, np.float64)
@@ -272,9 +301,11 @@ class ReducedSolver:
         self._basis_t = np.ascontiguousarray(self.basis.T)
         self._M_free = self.M if self.n_removed == 0 else self.basis.T @ self.M @ self.basis
         self.floor = floor
-        self._H_lag = None  # lagged elastic Hessian (3K,3K) for hessian_reuse
+        self._H_free = None  # lagged elastic Hessian in the free coordinates (3r,3r) for hessian_reuse
+        self._A_free = self._A_free_key = None  # the quadratic terms' matrix in free coordinates, keyed on _quad_key
+        self.warps = 0  # re-warps of the lagged Hessian (SolverConfig.warp_clusters)
         self._H_version = 0  # bumped at every assembly: key of the cached Newton factor
-        self._newton_inv_key = None
+        self._newton_inv_key = self._newton_fac_key = None
         self._last = None  # (Z, V, V_in) of the last step, for the predictor
         self._kron_key = None  # (h, c_fix) of the cached _kron_blocks
         self._quad_key = None  # (h, c_fix, gamma / h) of the cached quadratic-term matrix
@@ -286,8 +317,8 @@ class ReducedSolver:
     # ------------------------------------------------------------------ parameters
     def set_stiffness_scale(self, s: float):
         self.stiffness_scale = float(s)
-        self._H_lag = None
-        self._newton_inv_key = None
+        self._H_free = None
+        self._newton_inv_key = self._newton_fac_key = None
         E = self.E * self.stiffness_scale
         self.mu, self.lam, self.alpha = lame(E[:, 0], E[:, 1:4], self.model.nu)
         # strain-rate damping moduli (2 mu, lam, 4 alpha) with the linear Lame lam (before the shift below)
@@ -307,6 +338,9 @@ class ReducedSolver:
                                              float(bool(self.cfg.stable)), self._ref, self._visc, self._gam,
                                              self._Pv, self._eout)
         self._hessian_launch: dict[int, PreparedLaunch] = {}  # per Hessian mode, bound to _mat
+        if self.n_clusters:
+            self._Rc = np.empty((self.n_clusters, 3, 3))       # cluster rotations at the F in _F3
+            self._rot_launch = PreparedLaunch(cluster_rotations, self._F3, self._mat, self._cluster_bounds, self._Rc)
 
     # ------------------------------------------------------------------ energy pieces
     def positions(self, Z: np.ndarray) -> np.ndarray:
@@ -342,12 +376,16 @@ class ReducedSolver:
 
     def _fill_F(self, Z, out=None):
         """F of every cubature point into ``out`` (default the scratch _F3) in the layout
-        out[a, n, b] = F_n[a, b]: one GEMM [Z | I3] [G2; E]."""
+        out[a, n, b] = F_n[a, b]: one GEMM [Z | I3] [G2; E]. The Z of the scratch's F is kept
+        (``_F3_Z``): the next step's F_n is usually the last F evaluated, a copy instead of a GEMM."""
         self._Zaug[:, :self.K] = Z
         np.matmul(self._Zaug, self._G2I, out=(self._F3 if out is None else out).reshape(3, -1))
+        if out is None:
+            self._F3_Z[...] = Z
 
-    def _hessian_at_F(self, project=None):
-        """sum_n vol_n dF_n/dZ^T H_n dF_n/dZ (3K,3K) at the F in _F3.
+    def _hessian_at_F(self, project=None, clusters=False):
+        """sum_n vol_n dF_n/dZ^T H_n dF_n/dZ (3K,3K) at the F in _F3; ``clusters``: also each
+        spatial cluster's part as the assembly buffers (k, K, 6K) of :func:`free_cluster_blocks`.
 
         Hs[(a,p),(c,q)] = sum_n vol_n sum_{b,d} G[n,p,b] H_n[(a,b),(c,d)] G[n,q,d]: one Taichi
         launch forms the per-point Hessians (in registers) and writes the entries of the 6 blocks
@@ -358,6 +396,10 @@ class ReducedSolver:
         project = self.cfg.project if project is None else project
         Gv = self.Gv                                        # (C,3,K) volume-weighted dF/dZ
         n, K = Gv.shape[0], self.K
+        # point ranges summed separately: the clusters (contiguous), or all points at once
+        ranges = (list(zip(self._cluster_bounds[:-1], self._cluster_bounds[1:])) if clusters and self.n_clusters
+                  else [(0, n)])
+        Bk = np.zeros((len(ranges), K, 6 * K))              # [range, q, (t, p)] = block_t[p, q]
         if self._Hb is None:
             self._Hb = aligned_empty((n, 18, 3))
         if project == 3:
@@ -368,7 +410,8 @@ class ReducedSolver:
             H5 = ((V * np.maximum(lam_, 0.0)[:, None, :]) @ np.transpose(V, (0, 2, 1))).reshape(n, 3, 3, 3, 3)
             for t, (a, c) in enumerate(HESSIAN_BLOCKS):
                 Yt[:, :, t, :] = np.einsum("nbp,nbd->ndp", Gv, H5[:, a, :, c, :])
-            Bt = self.G2 @ Yt.reshape(3 * n, 6 * K)         # [q, (t, p)] = block_t[p, q]
+            for k, (i0, i1) in enumerate(ranges):
+                Bk[k] = self.G2[:, 3 * i0:3 * i1] @ Yt[i0:i1].reshape(3 * (i1 - i0), 6 * K)
         else:
             mode = 2 if project == 2 else 1
             if mode not in self._hessian_launch:
@@ -381,12 +424,13 @@ class ReducedSolver:
             c = _HESSIAN_CHUNK
             if self._Y is None:
                 self._Y = aligned_empty((min(c, n), 18, K))
-            Bt = np.zeros((K, 6 * K))
-            for i in range(0, n, c):
-                m = min(c, n - i)
-                Y = self._Y[:m]
-                np.matmul(self._Hb[i:i + m], Gv[i:i + m], out=Y)        # [n, (d, t), p]
-                Bt += self.G2[:, 3 * i:3 * (i + m)] @ Y.reshape(3 * m, 6 * K)  # [q, (t, p)] = block_t[p, q]
+            for k, (i0, i1) in enumerate(ranges):
+                for i in range(i0, i1, c):
+                    m = min(c, i1 - i)
+                    Y = self._Y[:m]
+                    np.matmul(self._Hb[i:i + m], Gv[i:i + m], out=Y)        # [n, (d, t), p]
+                    Bk[k] += self.G2[:, 3 * i:3 * (i + m)] @ Y.reshape(3 * m, 6 * K)  # [q, (t, p)]
+        Bt = Bk[0] if len(ranges) == 1 else Bk.sum(0)
         Hs = np.empty((3, K, 3, K))
         for t, (a, c) in enumerate(HESSIAN_BLOCKS):
             B = Bt[:, t * K:(t + 1) * K]
@@ -396,7 +440,8 @@ class ReducedSolver:
                 Hs[a, :, c, :] = B.T
                 Hs[c, :, a, :] = B
         self.hessian_assemblies += 1
-        return Hs.reshape(3 * K, 3 * K)
+        Hs = Hs.reshape(3 * K, 3 * K)
+        return (Hs, Bk) if clusters else Hs
 
     def _floor_terms(self, Z, x_start, lam_n, order):
         """Floor penalty + lagged friction: energy, grad (3,K), Hessian (3K,3K) or zeros."""
@@ -525,7 +570,10 @@ class ReducedSolver:
         gamma = float(self.cfg.damping)
         ctx = {"Zpred": Zpred, "gh": gamma / self.h if gamma > 0 else 0.0}
         if gamma > 0:
-            self._fill_F(Zn, out=self._Fn3)
+            if (self._F3_Z == Zn).all():  # F(Z_n) was the last F evaluated (the step's final iterate)
+                np.copyto(self._Fn3, self._F3)
+            else:
+                self._fill_F(Zn, out=self._Fn3)
             self._ref_launch.launch()  # C_n, a_k . C_n a_k of F_n into _ref
             self._gam[0] = ctx["gh"]
         # A only changes with h; gamma / h is in the key because the Newton matrix (and so the
@@ -549,44 +597,92 @@ class ReducedSolver:
         return ctx
 
     def _assemble_hessian(self, Z):
-        """Assemble the PSD elastic Hessian at Z as the (lagged) Newton matrix."""
-        self._H_lag = self.elastic_hessian(Z)
+        """Assemble the PSD elastic Hessian at Z as the (lagged) Newton matrix's elastic part, in
+        the free coordinates (``_H_free``, 3r x 3r); with warping also each cluster's part
+        (``_warp_blocks``) and the clusters' rotations at Z (``_R_lag``)."""
+        self._fill_F(Z)
+        if self.n_clusters:
+            Hs, Bk = self._hessian_at_F(clusters=True)
+            self._rot_launch.launch()                         # cluster rotations at the F in _F3
+            self._R_lag = self._Rc.copy()
+            self._R_warp = self._R_lag                         # the rotations _H_free is warped to
+            k, r = self.n_clusters, self.basis.shape[1]
+            self._warp_blocks = free_cluster_blocks(Bk, self.basis).reshape(9 * k, r * r)
+        else:
+            Hs = self._hessian_at_F()
+        self._H_free = self._to_free(Hs)
         self._H_version += 1
 
+    def _to_free(self, H):
+        """(3K,3K) -> (3r,3r): Q^T H Q with Q = I3 x basis (the free directions)."""
+        if self.n_removed == 0:
+            return H
+        Q = self._kron_blocks()[2]
+        return Q.T @ H @ Q
+
+    def _warp_lagged_hessian(self):
+        """Rotate each cluster's part of the lagged Hessian by the rotation the cluster has turned
+        through since the assembly (:mod:`gdgen.sim.warp`), reading F from _F3 (the Newton start,
+        just evaluated). Only when some cluster has turned by more than ``warp_angle`` since the
+        matrix was last warped (a new matrix resets the secant pairs). Returns whether it warped."""
+        self._rot_launch.launch()
+        Rc = self._Rc
+        if float(rotation_angles(Rc, self._R_warp).max()) <= self.cfg.warp_angle:
+            return False
+        dR = Rc @ np.transpose(self._R_lag, (0, 2, 1))
+        self._H_free = warp_matrix(self._warp_blocks, dR)
+        self._R_warp = Rc.copy()
+        self._H_version += 1
+        self.warps += 1
+        return True
+
     def _newton_matrix(self, ctx):
-        """ctx["A"] (kinetic + fixed penalty) + (1 + gamma/h) H_lag (3K,3K): the Newton matrix of
-        every term but the floor, elastic Hessian lagged, the damping's Hessian approximated by
-        gamma/h x the elastic one (equal at rest; the line search checks the exact energy)."""
-        return ctx["A"] + (1.0 + ctx["gh"]) * self._H_lag
+        """Free-coordinate Newton matrix (3r,3r) of every term but the floor: the kinetic and
+        fixed-penalty quadratic ctx["A"] projected, plus (1 + gamma/h) x the lagged (warped)
+        elastic Hessian, the damping's Hessian approximated by gamma/h x the elastic one (equal at
+        rest; the line search checks the exact energy)."""
+        if self._A_free_key != self._quad_key:
+            self._A_free, self._A_free_key = self._to_free(ctx["A"]), self._quad_key
+        return self._A_free + (1.0 + ctx["gh"]) * self._H_free
 
     def _newton_inverse(self, v, ctx, Z):
         """A^-1 v for the Newton matrix A (every Hessian term, the elastic one lagged) in the free
-        directions: from the cached explicit inverse without a floor, else a fresh Cholesky
-        factorisation (the floor's Hessian changes with Z)."""
+        directions. Without a floor A is constant between refreshes and warps: its cached explicit
+        inverse for the explicit BFGS model (``quasi_newton = "bfgs"``, whose H0 it is), else its
+        cached Cholesky factor (potrs: no potri per new matrix, which costs ~5 solves at n ~ 100).
+        With a floor a fresh factorisation (the floor's Hessian changes with Z)."""
         if self.floor is None:
-            return dsymv(1.0, self._newton_inverse_matrix(ctx), v, lower=1)
+            if self.cfg.quasi_newton == "bfgs":
+                return dsymv(1.0, self._newton_inverse_matrix(ctx), v, lower=1)
+            return _chol_solve(self._newton_factor(ctx), v)
         return _chol_solve(self._newton_cholesky(ctx, Z), v)
+
+    def _newton_factor(self, ctx):
+        """Cholesky factor of A (no floor), cached under (Hessian version, quadratic-term key)."""
+        key = (self._H_version, self._quad_key)
+        if self._newton_fac_key != key:
+            self._newton_fac, self._newton_fac_key = self._newton_cholesky(ctx, None), key
+        return self._newton_fac
 
     def _newton_cholesky(self, ctx, Z):
         """Lower Cholesky factor (LAPACK potrf, upper triangle not cleared) of A in the free
         directions, floor terms at Z included when there is a floor."""
-        A = self._newton_matrix(ctx)
+        Ar = self._newton_matrix(ctx)
         if self.floor is not None:
-            A = A + self._floor_terms(Z, ctx["x_start"], ctx["lam_n"], 2)[2]
-        if self.n_removed:
-            Q = self._kron_blocks()[2]
-            A = Q.T @ A @ Q
-        Ar = A
+            Ar = Ar + self._to_free(self._floor_terms(Z, ctx["x_start"], ctx["lam_n"], 2)[2])
         if not np.isfinite(Ar).all():
             raise Diverged("non-finite Newton system")
         # A is PSD + the mass term, so PD in exact arithmetic; a stiff, nearly collapsed state
         # (E = 1e9 Pa, det F ~ 0.03) can lose that to round-off over a dynamic range of ~1e16:
         # shift by a growing multiple of the largest diagonal (it is only the direction's matrix)
-        dmax = float(np.abs(np.diag(Ar)).max())
+        diag = np.diagonal(Ar)
+        dmax = float(np.abs(diag).max())
         n = len(Ar)
         info = 0
-        for shift in (1e-12 * np.trace(Ar) / n, 1e-10 * dmax, 1e-7 * dmax):
-            c, info = dpotrf(Ar + shift * np.eye(n), lower=1, clean=0)
+        for shift in (1e-12 * float(diag.sum()) / n, 1e-10 * dmax, 1e-7 * dmax):
+            As = Ar.copy()
+            As.flat[::n + 1] += shift  # the diagonal, in place
+            c, info = dpotrf(As, lower=1, clean=0, overwrite_a=1)
             if info == 0:
                 return c
         raise Diverged(f"singular Newton system (Cholesky: LAPACK info {info})")
@@ -600,7 +696,7 @@ class ReducedSolver:
         checked on the true energy)."""
         key = (self._H_version, self._quad_key)
         if self._newton_inv_key != key:
-            inv, info = dpotri(self._newton_cholesky(ctx, None), lower=1)
+            inv, info = dpotri(self._newton_factor(ctx), lower=1)
             if info != 0:
                 raise Diverged(f"Newton matrix inversion failed (LAPACK info {info})")
             self._newton_inv, self._newton_inv_key = inv, key
@@ -644,10 +740,12 @@ class ReducedSolver:
 
         Z = self._project(self._initial_guess(Zn, Vn, ctx["Zpred"]))
         reuse = bool(cfg.hessian_reuse)
-        fresh = not reuse or self._H_lag is None  # Newton matrix assembled at the current Z
+        fresh = not reuse or self._H_free is None  # Newton matrix assembled at the current Z
         if fresh:
             self._assemble_hessian(Z)
         e, g, _ = self.step_energy(Z, ctx, order=1)
+        if not fresh and self.n_clusters:
+            self._warp_lagged_hessian()  # to the rotations at the Newton start (F of Z is in _F3)
         e0 = e
         gr = reduced(g)
         gnorm = float(np.sqrt(gr @ gr))

@@ -468,7 +468,8 @@ def test_lagged_matrix_does_not_stop_early_on_a_rotating_body():
 
 def test_cached_newton_inverse_follows_a_changed_damping():
     """Calibration changes ``cfg.damping`` between rollouts of one solver: the cached inverse of
-    the Newton matrix A + (1 + gamma/h) H_lag (free directions) must follow it, not keep the
+    the Newton matrix A + (1 + gamma/h) H_lag (free directions, H_lag the lagged and possibly
+    rotation-warped elastic Hessian) must follow it, not keep the
     previous gamma's (a stale one would be off by the factor (1 + gamma/h) in its elastic part)."""
     model, fixed = _cantilever()
     s = ReducedSolver(model, 1 / 30, fixed=fixed)
@@ -480,7 +481,7 @@ def test_cached_newton_inverse_follows_a_changed_damping():
     for gamma in (0.0, 0.3, 0.0):
         s.cfg.damping = gamma
         ctx = s.make_context(Z, V, Fext)
-        Ar = Q.T @ (ctx["A"] + (1 + gamma / s.h) * s._H_lag) @ Q
+        Ar = Q.T @ ctx["A"] @ Q + (1 + gamma / s.h) * s._H_free
         n = len(Ar)
         Ar += 1e-12 * np.trace(Ar) / n * np.eye(n)  # the solver's regularising shift
         inv = np.tril(s._newton_inverse_matrix(ctx))
@@ -492,7 +493,8 @@ def test_cached_newton_inverse_follows_a_changed_damping():
         assert err < n * np.linalg.cond(Ar) * np.finfo(float).eps
 
 
-@pytest.mark.parametrize("bad", [{"quasi_newton": "newton"}, {"refresh_iter": 0}, {"refresh_ratio": 0.0}])
+@pytest.mark.parametrize("bad", [{"quasi_newton": "newton"}, {"refresh_iter": 0}, {"refresh_ratio": 0.0},
+                                 {"warp_clusters": -1}, {"warp_angle": -0.1}])
 def test_invalid_solver_settings_are_rejected_by_name(bad):
     model = _bar()
     with pytest.raises(ValueError, match=next(iter(bad))):

@@ -47,3 +47,23 @@ def test_prepared_launch_rejects_non_contiguous_buffers():
     y = np.zeros((6, 2))
     p = PreparedLaunch(_axpy, 1.0, 0, x, y)
     assert not p.fast  # a strided view is not bound by address
+
+
+@ti.kernel
+def _gather(idx: ti.types.ndarray(dtype=ti.i32, ndim=1), x: ti.types.ndarray(dtype=ti.f64, ndim=1),
+            y: ti.types.ndarray(dtype=ti.f64, ndim=1)):
+    for i in range(idx.shape[0]):
+        y[i] = x[idx[i]]
+
+
+def test_prepared_launch_binds_int32_arrays_and_rejects_other_integer_dtypes():
+    x = np.arange(10.0) * 1.5
+    idx = np.array([3, 1, 4, 1, 5], np.int32)
+    y = np.full(5, np.nan)
+    p = PreparedLaunch(_gather, idx, x, y)
+    assert p.fast
+    for _ in range(2):
+        idx[...] = idx[::-1].copy()  # new indices written into the bound buffer
+        p.launch()
+        np.testing.assert_array_equal(y, x[idx])
+    assert not PreparedLaunch(_gather, idx.astype(np.int64), x, y).fast  # not the annotated dtype
