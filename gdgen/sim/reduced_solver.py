@@ -641,7 +641,7 @@ class ReducedSolver:
         fixed-penalty quadratic ctx["A"] projected, plus (1 + gamma/h) x the lagged (warped)
         elastic Hessian, the damping's Hessian approximated by gamma/h x the elastic one (equal at
         rest; the line search checks the exact energy)."""
-        if self._A_free_key != self._quad_key:
+        if self._A_free is None or self._A_free_key != self._quad_key:
             self._A_free, self._A_free_key = self._to_free(ctx["A"]), self._quad_key
         return self._A_free + (1.0 + ctx["gh"]) * self._H_free
 
@@ -922,4 +922,5 @@ class ReducedSolver:
             return {"steps": 0}
         its = np.array([s.iterations for s in self.stats])
         return {"steps": int(len(its)), "newton_iter_mean": float(its.mean()), "newton_iter_max": int(its.max()),
-                "converged_fraction": float(np.mean([s.converged for s in self.stats]))}
+                "converged_fraction": float(np.mean([s.converged for s in self.stats])),
+                "hessian_assemblies": int(self.hessian_assemblies), "warps": int(self.warps)}
