@@ -311,6 +311,49 @@ def _hessian(Fm, m, l, al0, al1, al2, axes: ti.template(), stable, mode):
     return Hm
 
 
+@ti.func
+def _add_damping_gn(Hm: ti.template(), Fm, c, v0, v1, v2, v3, v4, axes: ti.template()):
+    """Hm += c x the Gauss-Newton Hessian of the strain-rate dissipation's quadratic form
+    Q(S) = v0 |S|^2 + v1 tr(S)^2 + sum_k v_(2+k) (a_k . S a_k)^2 in F, S = sym(F^T dF) (the
+    variation of (F^T F - C_n) / 2; exact at S = 0, PSD always). Per unit dF:
+    M[(a,b),(c,d)] = v0/2 ((F F^T)_ac d_bd + F_ad F_cb) + v1 F_ab F_cd + sum_k v_k g_k g_k^T,
+    g_k = vec((F a_k) a_k^T). :func:`damping_gn_numpy` is the reference."""
+    B = Fm @ Fm.transpose()
+    for a, b in ti.static(ti.ndrange(3, 3)):
+        for cc, d in ti.static(ti.ndrange(3, 3)):
+            t = v1 * Fm[a, b] * Fm[cc, d] + 0.5 * v0 * Fm[a, d] * Fm[cc, b]
+            if ti.static(b == d):
+                t += 0.5 * v0 * B[a, cc]
+            Hm[3 * a + b, 3 * cc + d] += c * t
+    vk = ti.Vector([v2, v3, v4], ti.f64)
+    for k in ti.static(range(3)):
+        ak = ti.Vector([axes[k, 0], axes[k, 1], axes[k, 2]], ti.f64)
+        _add_rank1(Hm, c * vk[k], _vec9((Fm @ ak).outer_product(ak)))
+
+
+def damping_gn_numpy(F: np.ndarray, visc: np.ndarray, axes: np.ndarray) -> np.ndarray:
+    """Slow reference of :func:`_add_damping_gn` with c = 1: (C,9,9) from F (C,3,3), visc (C,5)
+    rows (v0..v4), axes (3,3) rows a_k: the matrix M with vec(dF)^T M vec(dF) = Q(sym(F^T dF))."""
+    F = np.asarray(F, np.float64)
+    n = len(F)
+    out = np.zeros((n, 9, 9))
+    for p in range(n):
+        Fp, v = F[p], visc[p]
+        rows = []
+        for a in range(3):
+            for b in range(3):
+                E = np.zeros((3, 3))
+                E[a, b] = 1.0
+                rows.append(0.5 * (Fp.T @ E + E.T @ Fp))     # dS for dF = e_a e_b^T
+        for i in range(9):
+            for j in range(9):
+                Si, Sj = rows[i], rows[j]
+                q = v[0] * np.sum(Si * Sj) + v[1] * np.trace(Si) * np.trace(Sj)
+                q += sum(v[2 + k] * (axes[k] @ Si @ axes[k]) * (axes[k] @ Sj @ axes[k]) for k in range(3))
+                out[p, i, j] = q
+    return out
+
+
 @ti.kernel
 def point_eval(F: _nd3, mu: _nd1, lam: _nd1, alpha: _nd2, axes: _nd2, stable: ti.f64, mode: ti.i32,
                psi: _nd1, P: _nd3, H: _nd3):
@@ -508,7 +551,8 @@ HESSIAN_BLOCKS = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
 
 
 @ti.kernel
-def hessian_blocks(F: _nd3, mat: _nd2, axes: _nd2, stable: ti.f64, mode: ti.i32, Hb: _nd3):
+def hessian_blocks(F: _nd3, mat: _nd2, axes: _nd2, stable: ti.f64, mode: ti.i32, visc: _nd2, gam: _nd1,
+                   Hb: _nd3):
     """The entries of each point's 9x9 Hessian that the 6 blocks a <= c (``HESSIAN_BLOCKS``) of
     the reduced elastic Hessian need, laid out for one batched matmul with dF/dZ:
 
@@ -518,14 +562,20 @@ def hessian_blocks(F: _nd3, mat: _nd2, axes: _nd2, stable: ti.f64, mode: ti.i32,
     volume-weighted dF/dZ) and block t of the reduced Hessian is
     (G2 @ (Hb @ Gv).reshape(3C, 6K))[:, tK:(t+1)K].T with G2[q,(n,d)] = G_n[q,d].
     F (3,C,3) in the solver's GEMM layout F[a,n,b] = F_n[a,b]; mat (C,6) rows (vol, mu, lam,
-    alpha_1..3); mode 1 exact, 2 PSD-projected H_n (formed in registers). The contraction with
+    alpha_1..3); mode 1 exact, 2 PSD-projected H_n (formed in registers); with gam[0] = gamma/h
+    > 0 plus gamma/h x the Gauss-Newton Hessian of the strain-rate dissipation
+    (:func:`_add_damping_gn`, moduli visc (C,5) as in :func:`stress_eval_damped`), the damped
+    Newton matrix's per-point part (exact at the step start, PSD). The contraction with
     Gv is left to NumPy's batched matmul: Taichi's scalar loop over the K columns took ~1 ms of
     the ~1.8 ms of a fused kernel at J = 8, 1000 points; the matmul takes ~0.3 ms."""
     Ax = _axes_matrix(axes)
+    gh = gam[0]
     ti.loop_config(serialize=_SERIAL_SMALL)
     for n in range(F.shape[1]):
         Fm = _load_gemm_layout(F, n)
         Hm = _hessian(Fm, mat[n, 1], mat[n, 2], mat[n, 3], mat[n, 4], mat[n, 5], Ax, stable, mode)
+        if gh > 0.0:
+            _add_damping_gn(Hm, Fm, gh, visc[n, 0], visc[n, 1], visc[n, 2], visc[n, 3], visc[n, 4], Ax)
         for t in ti.static(range(6)):
             a, c = ti.static(HESSIAN_BLOCKS[t])
             for d, b in ti.static(ti.ndrange(3, 3)):

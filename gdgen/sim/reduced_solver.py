@@ -44,8 +44,9 @@ iterate has had its energy checked). Per-step iterations/convergence are recorde
 NaN or unbounded states raise :class:`gdgen.methods.Diverged`. With ``hessian_reuse`` (default)
 the elastic Hessian is lagged (modified Newton): kept across iterations and steps, reassembled
 when an iteration makes the gradient norm grow by ``refresh_ratio`` (2 by default) or a step
-reaches ``refresh_iter`` iterations; the damping's Hessian is approximated by gamma/h x that
-matrix; the kinetic, fixed and floor terms are exact every iteration. Without a floor the Newton
+reaches ``refresh_iter`` iterations; the damping's Hessian enters as its Gauss-Newton part
+gamma/h sum_c vol_c dS^T C_visc dS (exact at the step start, where S = 0; PSD), assembled and
+lagged with the elastic one; the kinetic, fixed and floor terms are exact every iteration. Without a floor the Newton
 matrix is then constant between refreshes and warps and its factorisation is reused. The lagged
 Hessian is *rotation-warped* (``warp_clusters``, :mod:`gdgen.sim.warp`): the cubature points form
 spatial clusters, each cluster's part of the Hessian is kept, and at the start of a step each is
@@ -85,8 +86,9 @@ from threadpoolctl import threadpool_limits
 from gdgen.methods import Diverged
 from gdgen.reduced_model import ReducedModel
 from gdgen.sim.lbfgs import InverseBFGS, SecantHistory
-from gdgen.sim.kernels import (HESSIAN_BLOCKS, cluster_rotations, damping_numpy, damping_reference_eval, eval_points,
-                               hessian_blocks, lame, stress_eval, stress_eval_damped)
+from gdgen.sim.kernels import (HESSIAN_BLOCKS, cluster_rotations, damping_gn_numpy, damping_numpy,
+                               damping_reference_eval, eval_points, hessian_blocks, lame, stress_eval,
+                               stress_eval_damped)
 from gdgen.sim.warp import free_cluster_blocks, rotation_angles, spatial_clusters, warp_matrix
 from gdgen.ti_runtime import PreparedLaunch
 
@@ -268,6 +270,7 @@ class ReducedSolver:
         self._F3_Z = np.full((3, self.K), np.nan)               # the Z whose F is in _F3
         self._ref = aligned_empty((len(idx), 9))                # its C_n = F_n^T F_n and a_k . C_n a_k
         self._gam = np.zeros(1)                                 # gamma / h of the current step context
+        self._gam_H = np.zeros(1)                               # gamma / h of the Hessian being assembled
         E = np.asarray(model.E, np.float64)
         if E.ndim == 1:
             E = np.stack([E, np.zeros_like(E), np.zeros_like(E), np.zeros_like(E)], 1)
@@ -302,6 +305,7 @@ class ReducedSolver:
         self._M_free = self.M if self.n_removed == 0 else self.basis.T @ self.M @ self.basis
         self.floor = floor
         self._H_free = None  # lagged elastic Hessian in the free coordinates (3r,3r) for hessian_reuse
+        self._H_gh, self._H_Z = 0.0, None  # the gamma / h and Z it was assembled with
         self._A_free = self._A_free_key = None  # the quadratic terms' matrix in free coordinates, keyed on _quad_key
         self.warps = 0  # re-warps of the lagged Hessian (SolverConfig.warp_clusters)
         self._H_version = 0  # bumped at every assembly: key of the cached Newton factor
@@ -383,9 +387,11 @@ class ReducedSolver:
         if out is None:
             self._F3_Z[...] = Z
 
-    def _hessian_at_F(self, project=None, clusters=False):
+    def _hessian_at_F(self, project=None, clusters=False, gh=0.0):
         """sum_n vol_n dF_n/dZ^T H_n dF_n/dZ (3K,3K) at the F in _F3; ``clusters``: also each
-        spatial cluster's part as the assembly buffers (k, K, 6K) of :func:`free_cluster_blocks`.
+        spatial cluster's part as the assembly buffers (k, K, 6K) of :func:`free_cluster_blocks`;
+        ``gh`` = gamma/h > 0: H_n plus gamma/h x the per-point Gauss-Newton Hessian of the
+        strain-rate dissipation (:func:`gdgen.sim.kernels.hessian_blocks`; the Newton matrix).
 
         Hs[(a,p),(c,q)] = sum_n vol_n sum_{b,d} G[n,p,b] H_n[(a,b),(c,d)] G[n,q,d]: one Taichi
         launch forms the per-point Hessians (in registers) and writes the entries of the 6 blocks
@@ -407,7 +413,10 @@ class ReducedSolver:
             F = np.ascontiguousarray(self._F3.transpose(1, 0, 2))
             _, _, H = eval_points(F, self.mu, self.lam, self.alpha, self.axes, self.cfg.stable, 1)
             lam_, V = np.linalg.eigh(H)
-            H5 = ((V * np.maximum(lam_, 0.0)[:, None, :]) @ np.transpose(V, (0, 2, 1))).reshape(n, 3, 3, 3, 3)
+            Hp = (V * np.maximum(lam_, 0.0)[:, None, :]) @ np.transpose(V, (0, 2, 1))
+            if gh > 0:
+                Hp = Hp + gh * damping_gn_numpy(F, self._visc, self.axes)
+            H5 = Hp.reshape(n, 3, 3, 3, 3)
             for t, (a, c) in enumerate(HESSIAN_BLOCKS):
                 Yt[:, :, t, :] = np.einsum("nbp,nbd->ndp", Gv, H5[:, a, :, c, :])
             for k, (i0, i1) in enumerate(ranges):
@@ -416,7 +425,9 @@ class ReducedSolver:
             mode = 2 if project == 2 else 1
             if mode not in self._hessian_launch:
                 self._hessian_launch[mode] = PreparedLaunch(hessian_blocks, self._F3, self._mat, self.axes,
-                                                            float(bool(self.cfg.stable)), mode, self._Hb)
+                                                            float(bool(self.cfg.stable)), mode, self._visc,
+                                                            self._gam_H, self._Hb)
+            self._gam_H[0] = gh
             self._hessian_launch[mode].launch()
             # contraction and point sum in chunks of _HESSIAN_CHUNK points, so that each chunk's
             # rows Y[n, (d, t), p] (~0.7 MB) stay in L2 between the matmul writing and the GEMM
@@ -541,7 +552,7 @@ class ReducedSolver:
         """Exact Hessian (3K,3K) at Z of the step's damping dissipation gamma/(2h) sum_c D'_c
         (:func:`gdgen.sim.kernels.stress_eval_damped`), from the slow per-point NumPy reference
         :func:`damping_numpy` (for ``step_energy(order=2)`` and the FD tests; the Newton loop
-        approximates it by gamma/h x the lagged elastic Hessian, its leading term near rest)."""
+        uses its Gauss-Newton part, lagged with the elastic Hessian: ``hessian_blocks``)."""
         F = self.deformation_gradients(Z)
         Fn = np.ascontiguousarray(self._Fn3.transpose(1, 0, 2))
         _, _, H9 = damping_numpy(F, Fn, self.cvol[:, None] * self._visc, self.axes)
@@ -596,20 +607,23 @@ class ReducedSolver:
             ctx["lam_n"] = self.normal_force(Zn)
         return ctx
 
-    def _assemble_hessian(self, Z):
-        """Assemble the PSD elastic Hessian at Z as the (lagged) Newton matrix's elastic part, in
-        the free coordinates (``_H_free``, 3r x 3r); with warping also each cluster's part
-        (``_warp_blocks``) and the clusters' rotations at Z (``_R_lag``)."""
+    def _assemble_hessian(self, Z, gh=0.0):
+        """Assemble the PSD elastic Hessian at Z, plus gh = gamma/h x the Gauss-Newton Hessian of
+        the strain-rate dissipation, as the (lagged) Newton matrix's material part, in the free
+        coordinates (``_H_free``, 3r x 3r); with warping also each cluster's part
+        (``_warp_blocks``) and the clusters' rotations at Z (``_R_lag``). Both parts satisfy
+        H(R F) = (R x I) H(F) (R x I)^T, so both are warped alike."""
         self._fill_F(Z)
+        self._H_gh, self._H_Z = float(gh), np.array(Z)
         if self.n_clusters:
-            Hs, Bk = self._hessian_at_F(clusters=True)
+            Hs, Bk = self._hessian_at_F(clusters=True, gh=gh)
             self._rot_launch.launch()                         # cluster rotations at the F in _F3
             self._R_lag = self._Rc.copy()
             self._R_warp = self._R_lag                         # the rotations _H_free is warped to
             k, r = self.n_clusters, self.basis.shape[1]
             self._warp_blocks = free_cluster_blocks(Bk, self.basis).reshape(9 * k, r * r)
         else:
-            Hs = self._hessian_at_F()
+            Hs = self._hessian_at_F(gh=gh)
         self._H_free = self._to_free(Hs)
         self._H_version += 1
 
@@ -638,12 +652,15 @@ class ReducedSolver:
 
     def _newton_matrix(self, ctx):
         """Free-coordinate Newton matrix (3r,3r) of every term but the floor: the kinetic and
-        fixed-penalty quadratic ctx["A"] projected, plus (1 + gamma/h) x the lagged (warped)
-        elastic Hessian, the damping's Hessian approximated by gamma/h x the elastic one (equal at
-        rest; the line search checks the exact energy)."""
+        fixed-penalty quadratic ctx["A"] projected, plus the lagged (warped) material Hessian
+        (elastic + the damping's Gauss-Newton part; the line search checks the exact energy).
+        A matrix assembled for another gamma/h (calibration changes the damping between
+        rollouts) is reassembled at its own Z first."""
+        if self._H_gh != ctx["gh"]:
+            self._assemble_hessian(self._H_Z, ctx["gh"])
         if self._A_free is None or self._A_free_key != self._quad_key:
             self._A_free, self._A_free_key = self._to_free(ctx["A"]), self._quad_key
-        return self._A_free + (1.0 + ctx["gh"]) * self._H_free
+        return self._A_free + self._H_free
 
     def _newton_inverse(self, v, ctx, Z):
         """A^-1 v for the Newton matrix A (every Hessian term, the elastic one lagged) in the free
@@ -740,9 +757,10 @@ class ReducedSolver:
 
         Z = self._project(self._initial_guess(Zn, Vn, ctx["Zpred"]))
         reuse = bool(cfg.hessian_reuse)
-        fresh = not reuse or self._H_free is None  # Newton matrix assembled at the current Z
+        # Newton matrix assembled at the current Z (also when the damping changed since the last one)
+        fresh = not reuse or self._H_free is None or self._H_gh != ctx["gh"]
         if fresh:
-            self._assemble_hessian(Z)
+            self._assemble_hessian(Z, ctx["gh"])
         e, g, _ = self.step_energy(Z, ctx, order=1)
         if not fresh and self.n_clusters:
             self._warp_lagged_hessian()  # to the rotations at the Newton start (F of Z is in _F3)
@@ -803,7 +821,7 @@ class ReducedSolver:
                     break
             if alpha < 1e-10:
                 if not fresh:  # the lagged direction failed: retry with the Hessian at Z
-                    self._assemble_hessian(Z)
+                    self._assemble_hessian(Z, ctx["gh"])
                     fresh = True
                     continue
                 converged = step_m2 < 1e6 * tol2  # no decrease possible: at the minimum up to round-off
@@ -823,7 +841,7 @@ class ReducedSolver:
             # reassemble here when an iteration made the gradient norm grow by refresh_ratio, or once
             # a step has taken refresh_iter iterations (the quasi-Newton model is not catching up)
             if not reuse or gn > cfg.refresh_ratio * gnorm or it % cfg.refresh_iter == 0:
-                self._assemble_hessian(Z)
+                self._assemble_hessian(Z, ctx["gh"])
                 fresh = True
             gnorm = gn
             if trace is not None:

@@ -468,9 +468,11 @@ def test_lagged_matrix_does_not_stop_early_on_a_rotating_body():
 
 def test_cached_newton_inverse_follows_a_changed_damping():
     """Calibration changes ``cfg.damping`` between rollouts of one solver: the cached inverse of
-    the Newton matrix A + (1 + gamma/h) H_lag (free directions, H_lag the lagged and possibly
-    rotation-warped elastic Hessian) must follow it, not keep the
-    previous gamma's (a stale one would be off by the factor (1 + gamma/h) in its elastic part)."""
+    the Newton matrix A + H_el + gamma/h H_gn (free directions; H_el the lagged elastic Hessian,
+    H_gn the Gauss-Newton Hessian of the strain-rate dissipation, both at the assembly state)
+    must follow it, not keep the previous gamma's (a stale one is off by O(gamma/h) = O(1))."""
+    from gdgen.sim.kernels import damping_gn_numpy
+
     model, fixed = _cantilever()
     s = ReducedSolver(model, 1 / 30, fixed=fixed)
     Fext = s.external_load(G)
@@ -481,16 +483,50 @@ def test_cached_newton_inverse_follows_a_changed_damping():
     for gamma in (0.0, 0.3, 0.0):
         s.cfg.damping = gamma
         ctx = s.make_context(Z, V, Fext)
-        Ar = Q.T @ ctx["A"] @ Q + (1 + gamma / s.h) * s._H_free
-        n = len(Ar)
-        Ar += 1e-12 * np.trace(Ar) / n * np.eye(n)  # the solver's regularising shift
         inv = np.tril(s._newton_inverse_matrix(ctx))
         inv = inv + np.tril(inv, -1).T
+        ZH = s._H_Z
+        F = s.deformation_gradients(ZH)
+        M = damping_gn_numpy(F, s._visc, s.axes).reshape(-1, 3, 3, 3, 3)
+        H_gn = np.einsum("n,npb,nabcd,nqd->apcq", s.cvol, s.G, M, s.G).reshape(3 * s.K, 3 * s.K)
+        Ar = Q.T @ (ctx["A"] + s.elastic_hessian(ZH) + gamma / s.h * H_gn) @ Q
+        n = len(Ar)
+        Ar += 1e-12 * np.trace(Ar) / n * np.eye(n)  # the solver's regularising shift
         ref = np.linalg.inv(Ar)
-        # two inverses of an SPD matrix: relative difference ~ n cond(Ar) eps; a stale gamma is
-        # off by O(gamma / h) = O(1)
+        # two inverses of an SPD matrix: relative difference ~ n cond(Ar) eps
         err = np.abs(inv - ref).max() / np.abs(ref).max()
         assert err < n * np.linalg.cond(Ar) * np.finfo(float).eps
+
+
+def test_damping_gauss_newton_hessian_matches_the_exact_one_at_the_step_start_and_is_psd():
+    """The Newton matrix's damping part: the Gauss-Newton Hessian of Q(S), S = (F^T F - C_n)/2,
+    equals the exact Hessian of the dissipation (``damping_numpy``, itself FD-checked) where
+    S = 0 (F = F_n: the S : d2S term vanishes), is PSD for any F, and the Taichi kernel adds
+    gamma/h x it to the per-point blocks (assembly against the NumPy reference contraction)."""
+    from gdgen.sim.kernels import damping_gn_numpy, damping_numpy, eval_points
+
+    rng = np.random.default_rng(21)
+    n = 12
+    F = np.eye(3)[None] + 0.3 * rng.standard_normal((n, 3, 3))
+    visc = np.abs(rng.standard_normal((n, 5))) * 1e4
+    axes = _rot_xyz(rng)
+    M = damping_gn_numpy(F, visc, axes)
+    _, _, H_exact = damping_numpy(F, F, visc, axes)
+    # damping_numpy's H is of sum_c D'_c (the dissipation without the 1/2): twice M
+    np.testing.assert_allclose(H_exact, 2 * M, rtol=1e-10, atol=1e-10 * np.abs(M).max())
+    assert np.linalg.eigvalsh(M).min() > -1e-9 * np.abs(M).max()
+    model = _bar(E=(3e4, 1e4, 2e4, 5e4))
+    s = ReducedSolver(model, 1 / 30, config=SolverConfig(n_cubature=120, warp_clusters=0))
+    Z = 0.1 * rng.standard_normal((3, s.K))
+    gh = 4.0
+    s._fill_F(Z)
+    Hs = s._hessian_at_F(project=0, gh=gh)
+    Fz = s.deformation_gradients(Z)
+    _, _, He = eval_points(Fz, s.mu, s.lam, s.alpha, s.axes, True, 1)
+    H5 = (He + gh * damping_gn_numpy(Fz, s._visc, s.axes)).reshape(-1, 3, 3, 3, 3)
+    ref = np.einsum("n,npb,nabcd,nqd->apcq", s.cvol, s.G, H5, s.G).reshape(3 * s.K, 3 * s.K)
+    np.testing.assert_allclose(Hs, ref, rtol=0, atol=1e-10 * np.abs(ref).max())
+    assert np.abs(Hs - s._hessian_at_F(project=0)).max() > 1e-2 * np.abs(ref).max()  # the damping part matters
 
 
 @pytest.mark.parametrize("bad", [{"quasi_newton": "newton"}, {"refresh_iter": 0}, {"refresh_ratio": 0.0},
