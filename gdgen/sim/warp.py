@@ -47,9 +47,9 @@ def spatial_clusters(points: np.ndarray, n: int, iters: int = 25) -> np.ndarray:
         d = np.minimum(d, np.linalg.norm(X - X[idx[-1]], axis=1))
     C = X[idx].copy()
     lab = np.zeros(c, np.int64)
-    for _ in range(iters):
+    for it in range(iters):
         lab_new = np.argmin(((X[:, None, :] - C[None]) ** 2).sum(-1), 1)
-        if np.array_equal(lab_new, lab) and _ > 0:
+        if it > 0 and np.array_equal(lab_new, lab):  # Lloyd's fixed point
             break
         lab = lab_new
         for k in range(n):
