@@ -81,39 +81,52 @@ def _energy_stress(Fm, m, l, al0, al1, al2, axes: ti.template(), stable):
 def _energy_stress_visc(Fm, m, l, al0, al1, al2, axes: ti.template(), stable, damped: ti.template(),
                         ref, v0, v1, v2, v3, v4, gh):
     """:func:`_energy_stress`, with ``damped`` (compile-time) plus the step's strain-rate
-    dissipation gh/2 D' and its gradient (see :func:`stress_eval_damped`), sharing F a_k and
-    I4_k with the anisotropic term. ref: (C_n00, C_n11, C_n22, C_n01, C_n02, C_n12, I4n_0..2)
+    dissipation gh/2 D' and its gradient (see :func:`stress_eval_damped`), sharing C = F^T F and
+    I4_k with the elastic terms. ref: (C_n00, C_n11, C_n22, C_n01, C_n02, C_n12, I4n_0..2)
     of the step's start F_n (C_n = F_n^T F_n, I4n_k = a_k . C_n a_k); v0..v4 (2 mu, lam,
     4 alpha_1..3) Pa; gh = gamma / h. Per unit volume, like the elastic terms."""
     J = Fm.determinant()
     g = _cof(Fm)
-    trC = 0.0
-    for a, b in ti.static(ti.ndrange(3, 3)):
-        trC += Fm[a, b] * Fm[a, b]
-    e = 0.5 * m * (trC - 3.0) + 0.5 * l * (J - 1.0) ** 2 - stable * m * (J - 1.0)
     dpsi = l * (J - 1.0) - stable * m
-    Pm = m * Fm + dpsi * g
+    e = 0.0
+    Pm = ti.Matrix.zero(ti.f64, 3, 3)
+    al = ti.Vector([al0, al1, al2], ti.f64)
     if ti.static(damped):
-        # S = (C - C_n) / 2; D'_iso = v0 |S|^2 + v1 tr(S)^2, dD'_iso/dF = 2 F (v0 S + v1 tr(S) I)
+        # P = F T + psi'(J) cof F with the symmetric T = mu I + gh (v0 S + v1 tr(S) I)
+        # + sum_k c_k a_k a_k^T: one 3x3 product instead of F S, tr(S) F and three (F a) a^T
+        # outer products (~10 % of the kernel); S = (C - C_n) / 2,
+        # dD'_iso/dF = 2 F (v0 S + v1 tr(S) I), d(a.Sa)^2/dF = 2 (a.Sa) F a a^T
         C = Fm.transpose() @ Fm
+        trC = C[0, 0] + C[1, 1] + C[2, 2]
+        e = 0.5 * m * (trC - 3.0) + 0.5 * l * (J - 1.0) ** 2 - stable * m * (J - 1.0)
         S = 0.5 * (C - ti.Matrix([[ref[0], ref[3], ref[4]], [ref[3], ref[1], ref[5]], [ref[4], ref[5], ref[2]]],
                                  ti.f64))
-        trS = S.trace()
+        trS = S[0, 0] + S[1, 1] + S[2, 2]
         e += 0.5 * gh * (v0 * S.norm_sqr() + v1 * trS * trS)
-        Pm += gh * (v0 * (Fm @ S) + v1 * trS * Fm)
-    al = ti.Vector([al0, al1, al2], ti.f64)
-    vk = ti.Vector([v2, v3, v4], ti.f64)
-    for k in ti.static(range(3)):
-        ak = ti.Vector([axes[k, 0], axes[k, 1], axes[k, 2]], ti.f64)
-        Fa = Fm @ ak
-        I4 = Fa.dot(Fa)
-        e += 0.5 * al[k] * (I4 - 1.0) ** 2
-        ck = 2.0 * al[k] * (I4 - 1.0)
-        if ti.static(damped):
+        T = (gh * v0) * S
+        dT = m + gh * v1 * trS
+        for i in ti.static(range(3)):
+            T[i, i] += dT
+        vk = ti.Vector([v2, v3, v4], ti.f64)
+        for k in ti.static(range(3)):
+            ak = ti.Vector([axes[k, 0], axes[k, 1], axes[k, 2]], ti.f64)
+            I4 = ak.dot(C @ ak)
             q = 0.5 * (I4 - ref[6 + k])            # a_k . S a_k
-            e += 0.5 * gh * vk[k] * q * q
-            ck += gh * vk[k] * q                   # 2 F (v q a a^T) x gh / 2
-        Pm += ck * Fa.outer_product(ak)
+            e += 0.5 * al[k] * (I4 - 1.0) ** 2 + 0.5 * gh * vk[k] * q * q
+            T += (2.0 * al[k] * (I4 - 1.0) + gh * vk[k] * q) * ak.outer_product(ak)
+        Pm = Fm @ T + dpsi * g
+    else:
+        trC = 0.0
+        for a, b in ti.static(ti.ndrange(3, 3)):
+            trC += Fm[a, b] * Fm[a, b]
+        e = 0.5 * m * (trC - 3.0) + 0.5 * l * (J - 1.0) ** 2 - stable * m * (J - 1.0)
+        Pm = m * Fm + dpsi * g
+        for k in ti.static(range(3)):
+            ak = ti.Vector([axes[k, 0], axes[k, 1], axes[k, 2]], ti.f64)
+            Fa = Fm @ ak
+            I4 = Fa.dot(Fa)
+            e += 0.5 * al[k] * (I4 - 1.0) ** 2
+            Pm += 2.0 * al[k] * (I4 - 1.0) * Fa.outer_product(ak)
     return e, Pm, g, dpsi
 
 
