@@ -306,7 +306,7 @@ class ReducedSolver:
         self.floor = floor
         self._H_free = None  # lagged elastic Hessian in the free coordinates (3r,3r) for hessian_reuse
         self._H_gh, self._H_Z = 0.0, None  # the gamma / h and Z it was assembled with
-        self._A_free = self._A_free_key = None  # the quadratic terms' matrix in free coordinates, keyed on _quad_key
+        self._A_free = None  # _quad in the free coordinates, rebuilt with it (make_context)
         self.warps = 0  # re-warps of the lagged Hessian (SolverConfig.warp_clusters)
         self._H_version = 0  # bumped at every assembly: key of the cached Newton factor
         self._newton_inv_key = self._newton_fac_key = None
@@ -593,6 +593,7 @@ class ReducedSolver:
         if self._quad_key != key:
             kin, fix, _ = self._kron_blocks()
             self._quad, self._quad_key = (kin + fix if self.has_pins else kin.copy()), key
+            self._A_free = self._to_free(self._quad)
         A = self._quad
         zp = Zpred.ravel()
         r = -np.asarray(Fext, np.float64).ravel()
@@ -658,8 +659,6 @@ class ReducedSolver:
         rollouts) is reassembled at its own Z first."""
         if self._H_gh != ctx["gh"]:
             self._assemble_hessian(self._H_Z, ctx["gh"])
-        if self._A_free is None or self._A_free_key != self._quad_key:
-            self._A_free, self._A_free_key = self._to_free(ctx["A"]), self._quad_key
         return self._A_free + self._H_free
 
     def _newton_inverse(self, v, ctx, Z):
