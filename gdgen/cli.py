@@ -5,7 +5,7 @@ Each subcommand lives with its concept and registers itself here:
 Bad input (``ValueError`` incl. :class:`scenes.errors.SceneError`, ``FileNotFoundError``,
 ``KeyError``) prints one line ``error: FILE: FIELD: expected ...`` and exits 2; any other
 exception is one line too, exit 1 (``error: the simulation diverged: ...`` for
-:class:`gdgen.methods.Diverged`, ``error: internal error ...`` otherwise). ``--debug`` shows
+:class:`gdcore.methods.Diverged`, ``error: internal error ...`` otherwise). ``--debug`` shows
 the traceback.
 """
 from __future__ import annotations
@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:  # not bad input: still one line, the traceback with --debug
         if args.debug:
             raise
-        from gdgen.methods import Diverged
+        from gdcore.methods import Diverged
 
         if isinstance(e, Diverged):  # a numerical failure that was detected: say so
             print(f"error: the simulation diverged: {_one_line(e)}", file=sys.stderr)

@@ -1,4 +1,4 @@
-"""GDGen as a :mod:`gdgen.methods` method: fit (``gdgen.fit.fit_gdgen``), calibrate, simulate.
+"""GDGen as a :mod:`gdcore.methods` method: fit (``gdgen.fit.fit_gdgen``), calibrate, simulate.
 
 fit: observation-driven eigenmodes + anisotropic material field (Torch, :mod:`gdgen.fit`),
 then the global stiffness scale and strain-rate damping calibrated on the observed window
@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 
-from gdgen.methods import Fitted, check_rollout
+from gdcore.methods import Fitted, check_rollout
 
 
 @dataclass

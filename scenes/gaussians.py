@@ -350,7 +350,7 @@ def write_gs_ply(path: str | os.PathLike, g: Gaussians) -> None:
     :func:`read_gs_ply`). Scales/rotations are re-derived from the covariances when they
     disagree (e.g. a hand-edited covariance). Without ``sh_rest`` 45 zero f_rest columns
     are written (degree 3, what the INRIA viewer expects)."""
-    from scenes.observation import atomic_path
+    from gdcore.io import atomic_path
 
     path = str(path)
     G = _check_gaussians(path, g)

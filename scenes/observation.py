@@ -21,11 +21,11 @@ from the point spacing (:func:`scenes.scene.estimate_point_volume`).
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from gdcore.io import atomic_path
 from scenes.errors import SceneError
 from scenes.scene import DEFAULT_DENSITY, Floor, MeshData, Scene, Segment, estimate_point_volume
 
@@ -243,24 +243,6 @@ def _write_segment(f, key: str, seg: Segment, compression) -> None:
         g.create_dataset("force_mask", data=np.asarray(seg.force_mask, bool))
     if seg.description:
         g.attrs["force_desc"] = seg.description
-
-
-def atomic_path(path: str | os.PathLike) -> tuple[str, callable]:
-    """(temporary path beside ``path``, commit()) : write to the temp path, then commit()
-    renames it over ``path`` so a crash never leaves a half-written file."""
-    path = str(path)
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.splitext(path)[1], dir=d)
-    os.close(fd)
-
-    def commit():
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual mode
-        os.replace(tmp, path)
-
-    return tmp, commit
 
 
 def write_observation(path: str | os.PathLike, scene: Scene, *, segments: dict[str, Segment] | None = None,

@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Run time against error: sweep each method's budget on a scene and chart (wall time, error).
 
-For every method with a ``budget_sweep()`` (see ``gdgen/methods.py``) each budget runs in its own
+For every method with a ``budget_sweep()`` (see ``gdcore/methods.py``) each budget runs in its own
 worker (cached like compare.py runs). Time = fit + all rollouts (s, this machine); error = the
 chosen segment's Chamfer (rest-bbox-normalised). Writes DIR/sweep.csv and DIR/time_vs_error.png
 (log time axis).
@@ -18,8 +18,8 @@ os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
 
 
 def main(argv=None) -> int:
-    from gdgen.comparison import load_scene, run_method
-    from gdgen.methods import get_method, method_names
+    from gdcore.comparison import load_scene, run_method
+    from gdcore.methods import get_method, method_names
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scene", required=True, help="registry name or observation .h5 path")

@@ -1,7 +1,7 @@
 """Benchmark the GDGen fit on the built-in scenes (numbers for the issue-3 closing note).
 
 For each scene: fit wall time, kinematic (handle-fit) Chamfer and L2 on the observed window
-(gdgen.metrics, normalised by the rest bbox diagonal), and how the learned w aligns with the
+(gdcore.metrics, normalised by the rest bbox diagonal), and how the learned w aligns with the
 ground-truth parts (``rest/part``): argmax-handle -> majority part, fraction of agreeing points.
 
     python scripts/benchmark_fit.py [--scenes cabinet rope ...] [--preset default|quick]
@@ -60,7 +60,7 @@ def main(argv=None) -> int:
     import ast
 
     from gdgen.fit import fit_gdgen
-    from scenes.observation import atomic_path
+    from gdcore.io import atomic_path
     from scenes.registry import load_scene, scene_names
 
     overrides = {}

@@ -42,7 +42,7 @@ OURS_RUNNER = r"""
 import json, sys, time
 import numpy as np
 n_grid = int(sys.argv[1]); steps = int(sys.argv[2]); arch = sys.argv[3]; model = sys.argv[4]
-from gdgen.ti_runtime import ensure_init
+from gdcore.runtime import ensure_init
 ti = ensure_init(arch)
 from baselines.mpm.mls_mpm import MPMModel, MPMSolver, MPMControl
 N = n_grid**3 // 4  # mpm3d's particle count

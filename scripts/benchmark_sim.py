@@ -109,7 +109,7 @@ def main(argv=None) -> int:
         kw["warp_clusters"] = args.warp_clusters
     if args.warp_angle is not None:
         kw["warp_angle"] = args.warp_angle
-    from gdgen.ti_runtime import ensure_init
+    from gdcore.runtime import ensure_init
 
     ensure_init()
     print(f"# reduced solver benchmark, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}, project={args.project}, "

@@ -87,7 +87,7 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="write the table as JSON here")
     a = ap.parse_args(argv)
-    from gdgen.ti_runtime import ensure_init
+    from gdcore.runtime import ensure_init
 
     ensure_init(a.arch)
     rows = []
@@ -102,7 +102,7 @@ def main(argv=None):
               + (f"  autodiff f+b {r['autodiff_fwd_bwd_substeps_per_s']:7.0f}/s" if "autodiff_fwd_bwd_substeps_per_s" in r
                  else ""), flush=True)
     if a.out:
-        from scenes.observation import atomic_path
+        from gdcore.io import atomic_path
 
         tmp, commit = atomic_path(a.out)
         with open(tmp, "w") as fh:

@@ -9,7 +9,7 @@ import sys
 os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
 os.environ.setdefault("EGL_PLATFORM", "surfaceless")
 
-from gdgen.comparison import main  # noqa: E402
+from gdcore.comparison import main  # noqa: E402
 
 if __name__ == "__main__":
     sys.exit(main())

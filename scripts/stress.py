@@ -34,7 +34,7 @@ Each run simulates ``--frames`` frames and is classified:
                    oscillate by O(h)); from rest, max singular value of F <= 1 + max(1,
                    20 rho a L / E) (the static strain of the load is ~ rho a L / E, dynamics
                    at most double it, so a stiff body stretched 2x is a silent blow-up)
-``diverged``       the solver raised :class:`gdgen.methods.Diverged` (detected: fine)
+``diverged``       the solver raised :class:`gdcore.methods.Diverged` (detected: fine)
 ``rejected``       the solver refused the input up front with ValueError (detected: fine)
 ``SILENT_NAN``     non-finite output returned without an error (a bug)
 ``large``          finite, past that bound, but the load is extreme for the material: body
@@ -331,7 +331,7 @@ def plan(blocks, solvers) -> list[Run]:
 
 def execute(run: Run, n_frames: int) -> Run:
     """Run one configuration and classify it (never raises)."""
-    from gdgen.methods import Diverged
+    from gdcore.methods import Diverged
 
     t0 = time.perf_counter()
     try:
@@ -430,7 +430,7 @@ def markdown(runs: list[Run], blocks, n_frames: int, total_s: float) -> str:
 
 
 def _write_atomic(path: str, text: str) -> None:
-    from scenes.observation import atomic_path
+    from gdcore.io import atomic_path
 
     tmp, commit = atomic_path(path)
     with open(tmp, "w") as f:
@@ -457,7 +457,7 @@ def main(argv=None) -> int:
         return 2
     from tqdm import tqdm
 
-    from gdgen.ti_runtime import ensure_init
+    from gdcore.runtime import ensure_init
 
     ensure_init(args.arch)
     blocks = QUICK_BLOCKS if args.quick else FULL_BLOCKS

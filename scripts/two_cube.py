@@ -62,9 +62,9 @@ def with_gravity(scene, g, n_frames):
 
 
 def run(method_name: str, frames: int, seed: int, preset: str) -> dict:
-    from gdgen.comparison import load_scene
-    from gdgen.methods import get_method
-    from gdgen.ti_runtime import ensure_init
+    from gdcore.comparison import load_scene
+    from gdcore.methods import get_method
+    from gdcore.runtime import ensure_init
 
     ensure_init()
     out = {}
@@ -108,7 +108,7 @@ def main(argv=None) -> int:
         {s: {k: {kk: vv for kk, vv in v.items() if kk != "frames"} for k, v in r["rollouts"].items()} for s, r in res.items()},
         indent=2))
     try:
-        from gdgen.snapshots import snapshot_grid
+        from gdcore.snapshots import snapshot_grid
 
         rows = {}
         ids = list(np.linspace(0, a.frames - 1, 5).round().astype(int))

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from gdgen.metrics import chamfer, chamfer_sequence, tracked_l2
+from gdcore.metrics import chamfer, chamfer_sequence, tracked_l2
 
 
 def _chamfer_brute(p, q):

@@ -6,7 +6,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from gdgen.snapshots import Camera, SnapshotError, camera_for, frame_strip, render_mesh, render_points, snapshot_grid
+from gdcore.snapshots import Camera, SnapshotError, camera_for, frame_strip, render_mesh, render_points, snapshot_grid
 
 W, H = 320, 240
 # camera on -y looking at the origin: image right = +x, image up = +z
@@ -111,9 +111,9 @@ def test_render_after_torch_and_taichi_in_fresh_process():
     """Import order that failing GL stacks are sensitive to: torch + taichi (own LLVM) first."""
     code = textwrap.dedent("""
         import numpy as np, torch, taichi as ti
-        from gdgen.ti_runtime import ensure_init
+        from gdcore.runtime import ensure_init
         ensure_init()
-        from gdgen.snapshots import render_points
+        from gdcore.snapshots import render_points
         pts = np.random.default_rng(0).uniform(-0.1, 0.1, (300, 3))
         img = render_points(pts, (1, 0, 0))
         red = (img[..., 0] > 120) & (img[..., 1] < 60) & (img[..., 2] < 60)
@@ -132,7 +132,7 @@ def test_render_in_process_after_torch_and_taichi():
     import taichi  # noqa: F401
     import torch  # noqa: F401
 
-    from gdgen.ti_runtime import ensure_init
+    from gdcore.runtime import ensure_init
 
     ensure_init()
     img = render_points(_blob([0, 0, 0]), (0, 1, 0), camera=CAM)
@@ -143,7 +143,7 @@ def test_render_in_process_after_torch_and_taichi():
 def test_scene_grid_uses_splat_colours(tmp_path):
     from PIL import Image
 
-    from gdgen.snapshots import scene_colours, scene_grid
+    from gdcore.snapshots import scene_colours, scene_grid
     from scenes.gaussians import gaussians_from_points
     from scenes.scene import Segment, make_scene
 
@@ -173,7 +173,7 @@ def test_floor_grid_drawn_below_points():
 
 def test_renderer_crash_becomes_snapshot_error(monkeypatch):
     """A broken GL stack segfaults inside Open3D; the child-process probe turns that into an error."""
-    import gdgen.snapshots as snap
+    import gdcore.snapshots as snap
 
     monkeypatch.setattr(snap, "_PROBE", {})
     monkeypatch.setattr(snap, "_PROBE_CODE", "import ctypes; ctypes.string_at(0)")  # SIGSEGV like eglInitialize

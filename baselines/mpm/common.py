@@ -1,6 +1,6 @@
 """Scene -> MPM glue shared by the PhysGaussian and DiffMPM baselines.
 
-Segment semantics follow :mod:`gdgen.methods`. For ``future`` the start state is taken from
+Segment semantics follow :mod:`gdcore.methods`. For ``future`` the start state is taken from
 the tracked observation (``future_start="observed"``): positions = last observed frame,
 velocity = second-order backward difference (3 x_T - 4 x_{T-1} + x_{T-2}) / (2 dt), and the
 deformation gradient F (and APIC C = velocity gradient) from a weighted least-squares fit
@@ -19,7 +19,7 @@ import numpy as np
 
 from baselines.mpm.config import MPMConfig
 from baselines.mpm.mls_mpm import MPMControl, MPMModel, MPMSolver, build_model, run_frames
-from gdgen.methods import NotApplicable
+from gdcore.methods import NotApplicable
 
 
 def scene_mass(scene, density: float | None) -> np.ndarray:

@@ -36,7 +36,7 @@ from baselines.mpm.common import model_for_scene
 from baselines.mpm.config import DiffMPMConfig, config_dict, resolve_config
 from baselines.mpm.mls_mpm import MPMControl, MPMModel, MPMSolver
 from baselines.mpm.physgaussian import MPMMethodBase, model_info, skipped_work
-from gdgen.methods import Diverged, Fitted, NotApplicable
+from gdcore.methods import Diverged, Fitted, NotApplicable
 
 BYTES_PER_PARTICLE_STEP = 2 * 24 * 8
 

@@ -29,7 +29,7 @@ stencil base index, so no write can leave the grid even for NaN or huge position
 """
 
 
-from gdgen.ti_runtime import ensure_init
+from gdcore.runtime import ensure_init
 
 ti = ensure_init()
 

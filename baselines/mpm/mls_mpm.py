@@ -16,8 +16,8 @@ import numpy as np
 
 from baselines.mpm import kernels as K
 from baselines.mpm.config import MPMConfig
-from gdgen.methods import Diverged
-from gdgen.ti_runtime import current_arch, ensure_init
+from gdcore.methods import Diverged
+from gdcore.runtime import current_arch, ensure_init
 
 ti = ensure_init()
 

@@ -29,7 +29,7 @@ import numpy as np
 
 from baselines.mpm.common import model_for_scene, rollout_segment
 from baselines.mpm.config import PhysGaussianConfig, config_dict, resolve_config
-from gdgen.methods import Fitted, NotApplicable, check_rollout
+from gdcore.methods import Fitted, NotApplicable, check_rollout
 
 
 def model_info(model) -> dict:

@@ -51,8 +51,8 @@ import numpy as np
 
 import taichi as ti
 
-from gdgen.methods import Diverged
-from gdgen.ti_runtime import current_arch, ensure_init
+from gdcore.methods import Diverged
+from gdcore.runtime import current_arch, ensure_init
 
 vec3 = ti.types.vector(3, ti.f64)
 

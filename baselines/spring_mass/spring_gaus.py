@@ -49,7 +49,7 @@ from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 
-from gdgen.methods import Diverged, Fitted, NotApplicable, check_rollout
+from gdcore.methods import Diverged, Fitted, NotApplicable, check_rollout
 
 from .binding import Binding, make_anchors, make_binding, make_springs
 

@@ -31,7 +31,7 @@ def plot_losses(losses: dict, path) -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from scenes.observation import atomic_path
+    from gdcore.io import atomic_path
 
     fig, ax = plt.subplots(figsize=(7, 4))
     for k, v in losses.items():

@@ -39,7 +39,7 @@ def _plain(v):
 def save_model(path, result, scene=None) -> None:
     """Write ``result`` (a :class:`~gdgen.fit.train.FitResult`) to ``path`` atomically.
     ``scene`` (optional) supplies the fingerprint/name/source if the result lacks them."""
-    from scenes.observation import atomic_path
+    from gdcore.io import atomic_path
 
     d = {
         "format": FORMAT, "version": FORMAT_VERSION,

@@ -51,7 +51,7 @@ class FitResult:
     handles: per trajectory (T_o, J+1, 7) world handles [quaternion wxyz, b (m)], stacked to
     (O,T,J+1,7) when all trajectories have the same length (frame 0 = identity);
     losses: {term: [value per step]}; info: fit time, final losses, skipped work, ...;
-    kinematic_fit: {"chamfer", "l2"?} of the handle fit on the observed window (gdgen.metrics).
+    kinematic_fit: {"chamfer", "l2"?} of the handle fit on the observed window (gdcore.metrics).
     rest_points (N,3) m, volume (N,) m^3, mass (N,) kg: copied from the scene.
     """
 
@@ -162,9 +162,9 @@ def _chamfer_torch(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def _check_finite(loss: torch.Tensor, stage: str, step: int, **terms) -> None:
-    """Raise gdgen.methods.Diverged (never continue silently) on a non-finite loss."""
+    """Raise gdcore.methods.Diverged (never continue silently) on a non-finite loss."""
     if not torch.isfinite(loss):
-        from gdgen.methods import Diverged
+        from gdcore.methods import Diverged
 
         vals = ", ".join(f"{k}={v.item():.3g}" for k, v in terms.items())
         raise Diverged(f"gdgen fit diverged in {stage} at step {step}: {vals}")
@@ -595,9 +595,9 @@ def _material_all(material, xn, feat, nbr, anchors, chunk: int = 4096) -> torch.
 
 
 def kinematic_fit(result: FitResult, scene, segments=None) -> dict:
-    """Per-frame handle fit on the observed window(s), scored with :func:`gdgen.metrics.score_segment`
+    """Per-frame handle fit on the observed window(s), scored with :func:`gdcore.metrics.score_segment`
     (averaged over trajectories): this is the appendix's handle-table number, not a simulation error."""
-    from gdgen.metrics import score_segment
+    from gdcore.metrics import score_segment
 
     segments = segments or [scene.observed]
     scores = []

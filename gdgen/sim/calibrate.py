@@ -26,8 +26,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from gdgen.methods import Diverged
-from gdgen.metrics import score_segment
+from gdcore.methods import Diverged
+from gdcore.metrics import score_segment
 from gdgen.sim.reduced_solver import ReducedSolver, SolverConfig
 
 

@@ -100,7 +100,7 @@ def run(args) -> int:
                "force": None if args.force is None else list(args.force), "on": args.on,
                "stiffness_scale": cal["stiffness_scale"], "damping_s": cal["damping"],
                "newton": solver.newton_summary(), "time_s": time.perf_counter() - t0, "outputs": written}
-    from scenes.observation import atomic_path
+    from gdcore.io import atomic_path
 
     tmp, commit = atomic_path(str(out / "summary.json"))
     with open(tmp, "w") as f:

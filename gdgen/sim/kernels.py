@@ -37,7 +37,7 @@ Hessian (used by the FD tests); the solver's ``project = 3`` clamps the full 9x9
 
 import numpy as np
 
-from gdgen.ti_runtime import current_arch, ensure_init
+from gdcore.runtime import current_arch, ensure_init
 
 
 ti = ensure_init()

@@ -13,7 +13,7 @@ from gdgen.sim.reduced_solver import ReducedSolver, gradient_basis, point_basis
 
 
 def _save_npy(path: Path, arr: np.ndarray) -> None:
-    from scenes.observation import atomic_path
+    from gdcore.io import atomic_path
 
     tmp, commit = atomic_path(str(path))
     with open(tmp, "wb") as f:
@@ -75,7 +75,7 @@ def write_outputs(out_dir, scene, solver: ReducedSolver, Zs: np.ndarray, *, fit=
             written["gaussians"] = f"{len(paths)} PLYs in {out / 'splats'}"
     if snapshot:
         try:
-            from gdgen.snapshots import snapshot_grid
+            from gdcore.snapshots import snapshot_grid
 
             ids = np.unique(np.linspace(0, len(pts) - 1, min(6, len(pts))).astype(int))
             snapshot_grid({label: [pts[i] for i in ids]}, out / "snapshot.png", frame_ids=list(ids))

@@ -41,7 +41,7 @@ minimiser, |d|_M / (1 - rho) with d the update computed there and rho = |d| / |s
 contraction (capped at 0.95; |d|_M alone at the first iterate), has a mass-weighted RMS below
 ``tol`` (x bbox diagonal, m), or at the cap ``max_iter``; that iterate is returned (every returned
 iterate has had its energy checked). Per-step iterations/convergence are recorded in ``stats``.
-NaN or unbounded states raise :class:`gdgen.methods.Diverged`. With ``hessian_reuse`` (default)
+NaN or unbounded states raise :class:`gdcore.methods.Diverged`. With ``hessian_reuse`` (default)
 the elastic Hessian is lagged (modified Newton): kept across iterations and steps, reassembled
 when an iteration makes the gradient norm grow by ``refresh_ratio`` (2 by default) or a step
 reaches ``refresh_iter`` iterations; the damping's Hessian enters as its Gauss-Newton part
@@ -83,14 +83,14 @@ from scipy.linalg.blas import dsymv
 from scipy.linalg.lapack import dpotrf, dpotri, dpotrs
 from threadpoolctl import threadpool_limits
 
-from gdgen.methods import Diverged
+from gdcore.methods import Diverged
 from gdgen.reduced_model import ReducedModel
 from gdgen.sim.lbfgs import InverseBFGS, SecantHistory
 from gdgen.sim.kernels import (HESSIAN_BLOCKS, cluster_rotations, damping_gn_numpy, damping_numpy,
                                damping_reference_eval, eval_points, hessian_blocks, lame, stress_eval,
                                stress_eval_damped)
 from gdgen.sim.warp import free_cluster_blocks, rotation_angles, spatial_clusters, warp_matrix
-from gdgen.ti_runtime import PreparedLaunch
+from gdcore.runtime import PreparedLaunch
 
 
 @dataclass

@@ -7,7 +7,7 @@ import pytest
 from baselines.mpm import kernels as K
 from baselines.mpm.config import MPMConfig
 from baselines.mpm.mls_mpm import (MPMControl, MPMModel, MPMSolver, build_model, run_frames, total_energy)
-from gdgen.methods import Diverged
+from gdcore.methods import Diverged
 
 
 def cube(n=5, side=0.1, lo=(0.0, 0.0, 0.0)):

@@ -9,7 +9,7 @@ from baselines.mpm.config import DiffMPMConfig, PhysGaussianConfig, resolve_conf
 from baselines.mpm.diffmpm import DiffMPMMethod, DiffMPMObjective
 from baselines.mpm.mls_mpm import MPMControl
 from baselines.mpm.physgaussian import PhysGaussianMethod
-from gdgen.methods import check_rollout, get_method
+from gdcore.methods import check_rollout, get_method
 from scenes.scene import Floor, Gaussians, Segment, make_scene
 
 

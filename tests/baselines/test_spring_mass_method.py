@@ -1,12 +1,12 @@
-"""SpringGausMethod through the shared method interface (gdgen/methods.py)."""
+"""SpringGausMethod through the shared method interface (gdcore/methods.py)."""
 import numpy as np
 import pytest
 
 from baselines.spring_mass import SpringGausMethod
 from baselines.spring_mass.spring_gaus import _chamfer_and_grad, build_system, make_config
 from baselines.spring_mass.solver import SpringMassSolver
-from gdgen.methods import Fitted, NotApplicable, get_method
-from gdgen.metrics import chamfer, tracked_l2
+from gdcore.methods import Fitted, NotApplicable, get_method
+from gdcore.metrics import chamfer, tracked_l2
 from scenes.scene import Floor, Segment, make_scene
 
 G = np.array([0.0, 0.0, -9.81])

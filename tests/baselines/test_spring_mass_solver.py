@@ -4,7 +4,7 @@ import pytest
 
 from baselines.spring_mass.binding import make_anchors, make_binding, make_springs
 from baselines.spring_mass.solver import Contact, SpringMassSolver, SpringSystem
-from gdgen.methods import Diverged
+from gdcore.methods import Diverged
 
 G = np.array([0.0, 0.0, -9.81])
 

@@ -7,8 +7,8 @@ import sys
 import numpy as np
 import pytest
 
-from gdgen.comparison import results_markdown, trivial_predictions
-from gdgen.metrics import chamfer_sequence
+from gdcore.comparison import results_markdown, trivial_predictions
+from gdcore.metrics import chamfer_sequence
 from scenes.observation import read_observation, write_observation
 from scenes.scene import Segment, make_scene
 

@@ -1,5 +1,5 @@
 """A toy method for testing the comparison runner: ballistic free fall of the rest points."""
-from gdgen.methods import Fitted, NotApplicable
+from gdcore.methods import Fitted, NotApplicable
 from tests.reliability.toy_methods import FreeFall as _Ballistic
 
 

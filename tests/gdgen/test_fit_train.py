@@ -80,7 +80,7 @@ def test_untracked_chamfer_reconstruction():
     seg = Segment(time=np.arange(T) / 30.0, gravity=np.array([0.0, 0.0, -9.81]), frames=frames)
     sc = make_scene("hinge_untracked", "points", pts, part=part, observed=seg)
     res = fit_gdgen(sc, _cfg(steps_stage2=0), seed=1, progress=False)
-    from gdgen.metrics import chamfer_sequence
+    from gdcore.metrics import chamfer_sequence
 
     still = chamfer_sequence([pts] * T, frames, sc.bbox_diag)
     # the exact motion still scores > 0: the frames hold only 80% of the points
@@ -152,7 +152,7 @@ def test_bad_config_and_missing_observation_fallback():
 
 def test_non_finite_loss_raises_diverged():
     """A NaN in the observation must stop the fit with Diverged, not return garbage."""
-    from gdgen.methods import Diverged
+    from gdcore.methods import Diverged
 
     pts, part = _two_boxes(3)
     T = 4

@@ -95,8 +95,8 @@ def test_fitted_two_cube_hinge_turns_under_lateral_gravity_and_holds_under_verti
     20 frames: 5.1 / 4.4 deg lateral, 0.16 deg vertical; asserted with a 2x margin each way."""
     from dataclasses import replace
 
-    from gdgen.comparison import load_scene
-    from gdgen.methods import get_method
+    from gdcore.comparison import load_scene
+    from gdcore.methods import get_method
     from scenes.scene import Segment
 
     scene = load_scene("two_cube_articulated")
@@ -122,7 +122,7 @@ def test_joint_selection_keeps_the_better_calibrated_model_on_a_clamped_rod():
     """A stiff rod clamped at one end (simulated by the reduced solver itself): its still points
     by the clamp lie on a line, so a "hinge" is detected although nothing is jointed. GDGen then
     also fits without joint anchors and keeps the model with the lower calibrated observed loss."""
-    from gdgen.methods import get_method
+    from gdcore.methods import get_method
     from gdgen.sim.synthetic import smooth_model, synthetic_scene
 
     X, v = lattice_box([0.3, 0.012, 0.012], [30, 2, 2])

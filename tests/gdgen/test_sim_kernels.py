@@ -199,7 +199,7 @@ def test_stress_eval_damped_matches_numpy_reference_and_ignores_rigid_motion():
 
 # ---------------------------------------------------------------- per-point eigen / SVD helpers
 from gdgen.sim import kernels as _k  # noqa: E402
-from gdgen.ti_runtime import ensure_init  # noqa: E402
+from gdcore.runtime import ensure_init  # noqa: E402
 
 _ti = ensure_init()
 _nd2 = _ti.types.ndarray(dtype=_ti.f64, ndim=2)

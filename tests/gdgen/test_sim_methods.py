@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from gdgen.methods import Fitted, get_method
+from gdcore.methods import Fitted, get_method
 from gdgen.sim.synthetic import lattice_box, smooth_model, synthetic_scene
 
 pytestmark = pytest.mark.filterwarnings("ignore::SyntaxWarning")

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from gdgen.methods import Diverged
+from gdcore.methods import Diverged
 from gdgen.reduced_model import ReducedModel
 from gdgen.sim.reduced_solver import ReducedSolver, SolverConfig, handle_index, handle_unindex
 from gdgen.sim.synthetic import lattice_box, smooth_model, two_cube_model

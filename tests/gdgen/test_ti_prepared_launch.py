@@ -1,8 +1,8 @@
-"""gdgen.ti_runtime.PreparedLaunch: a relaunched bound kernel equals the ordinary call."""
+"""gdcore.runtime.PreparedLaunch: a relaunched bound kernel equals the ordinary call."""
 import numpy as np
 import pytest
 
-from gdgen.ti_runtime import PreparedLaunch, ensure_init
+from gdcore.runtime import PreparedLaunch, ensure_init
 
 ti = ensure_init()
 

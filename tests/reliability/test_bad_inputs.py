@@ -245,7 +245,7 @@ def _SLOW_FAILURE(method, config) -> bool:
                  marks=[pytest.mark.xfail(strict=True, reason=why, run=not _SLOW_FAILURE(m, c))] if why else [])
     for m, c, w, why in _CONFIG_CASES])
 def test_method_rejects_nonsense_config(method, config, word):
-    from gdgen.methods import get_method
+    from gdcore.methods import get_method
 
     with pytest.raises(ValueError) as ei:
         get_method(method).fit(base_scene(), {"preset": "quick", **config}, 0)
@@ -258,7 +258,7 @@ def test_method_rejects_nonsense_config(method, config, word):
                                            ("physgaussian", {"n_grid": -3}), ("spring_gaus", {"iters": -1}),
                                            ("spring_gaus", {"n_anchors": 0})])
 def test_method_rejects_nonsense_budgets(method, config):
-    from gdgen.methods import get_method
+    from gdcore.methods import get_method
 
     with pytest.raises(ValueError):
         get_method(method).fit(base_scene(), {"preset": "quick", **config}, 0)

@@ -21,7 +21,7 @@ def stress():
     mod = importlib.util.module_from_spec(spec)
     sys.modules["stress"] = mod  # dataclasses resolve their module through sys.modules
     spec.loader.exec_module(mod)
-    from gdgen.ti_runtime import ensure_init
+    from gdcore.runtime import ensure_init
 
     ensure_init()
     return mod

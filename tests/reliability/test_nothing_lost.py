@@ -71,7 +71,7 @@ def test_save_model_failing_midway_keeps_previous_model(tmp_path, monkeypatch, f
 
 
 def test_comparison_json_write_is_atomic(tmp_path):
-    from gdgen.comparison import _write_json_atomic
+    from gdcore.comparison import _write_json_atomic
 
     p = tmp_path / "results.json"
     _write_json_atomic(p, {"a": 1})
@@ -189,7 +189,7 @@ def test_model_refuses_wrong_scene(tmp_path, fitted_model):
 
 
 def test_fitted_baseline_refuses_wrong_scene():
-    from gdgen.methods import get_method
+    from gdcore.methods import get_method
 
     m = get_method("physgaussian")
     fitted = m.fit(base_scene(), {"preset": "quick"}, 0)

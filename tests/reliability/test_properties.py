@@ -134,7 +134,7 @@ point_sets = st.integers(1, 30).flatmap(
 def test_chamfer_properties(p, q, scale):
     """CD >= 0, CD(p,p) = 0, symmetric, and invariant to a common scaling of points and diag
     (the metric is on coordinates / diag)."""
-    from gdgen.metrics import chamfer
+    from gdcore.metrics import chamfer
 
     c = chamfer(p, q, 1.0)
     assert np.isfinite(c) and c >= 0
@@ -146,7 +146,7 @@ def test_chamfer_properties(p, q, scale):
 @SETTINGS
 @given(p=point_sets, poison=st.sampled_from([np.nan, np.inf, -np.inf]))
 def test_chamfer_rejects_non_finite_points(p, poison):
-    from gdgen.metrics import chamfer
+    from gdcore.metrics import chamfer
 
     bad = p.copy()
     bad[0, 0] = poison
@@ -156,7 +156,7 @@ def test_chamfer_rejects_non_finite_points(p, poison):
 
 @pytest.mark.parametrize("diag", [0.0, np.nan, -1.0, np.inf])
 def test_chamfer_rejects_bad_diag(diag):
-    from gdgen.metrics import chamfer
+    from gdcore.metrics import chamfer
 
     p = np.eye(3)
     with pytest.raises(ValueError):

@@ -4,7 +4,7 @@ import signal
 
 import numpy as np
 
-from gdgen.methods import Fitted
+from gdcore.methods import Fitted
 
 
 class FreeFall:

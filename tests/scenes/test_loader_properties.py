@@ -8,7 +8,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from gdgen.metrics import chamfer, chamfer_sequence, tracked_l2
+from gdcore.metrics import chamfer, chamfer_sequence, tracked_l2
 from scenes.errors import SceneError
 from scenes.gaussians import gaussians_from_points, read_gs_ply, write_gs_ply
 from scenes.loaders import load_geometry, load_scene_file

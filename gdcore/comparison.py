@@ -1,6 +1,6 @@
 """The comparison runner behind ``scripts/compare.py``: every method, one scene, one metric, timed.
 
-Each method runs in its own worker process (``python -m gdgen.comparison worker ...``) so that
+Each method runs in its own worker process (``python -m gdcore.comparison worker ...``) so that
 
 - its peak memory is its own (the table's "peak RSS" is the worker's ``ru_maxrss``: Python,
   Torch and Taichi allocations together),
@@ -8,10 +8,10 @@ Each method runs in its own worker process (``python -m gdgen.comparison worker 
 - a finished method's result is on disk (``DIR/methods/<method>/result.json`` plus its
   predictions) before the next one starts, so an interrupted run loses nothing.
 
-Scoring (``gdgen.metrics``): Chamfer on coordinates divided by the rest bounding-box diagonal
+Scoring (``gdcore.metrics``): Chamfer on coordinates divided by the rest bounding-box diagonal
 (sum of the two mean squared NN distances), averaged over frames, and the tracked L2 where
 the segment is tracked. Every rollout is a physics rollout of the fitted system from its initial
-state (``gdgen.methods``). The kinematic fit of per-frame free handles (GDGen's eigenmodes) is
+state (``gdcore.methods``). The kinematic fit of per-frame free handles (GDGen's eigenmodes) is
 reported in its own column, never as reconstruction.
 """
 from __future__ import annotations
@@ -29,8 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gdgen.methods import method_names
-from gdgen.metrics import score_segment
+from gdcore.methods import method_names
+from gdcore.metrics import score_segment
 
 SEGMENTS = ("observed", "future", "novel")
 CACHE_VERSION = 1
@@ -132,8 +132,8 @@ def run_worker(method: str, scene_spec: str, out_dir: str, seed: int, arch: str,
                overrides: dict | None = None, tag: str | None = None) -> dict:
     """Fit one method and roll out every segment; returns (and writes) its result record.
     ``tag`` names the output folder (several configs of one method in a sweep)."""
-    from gdgen.methods import NotApplicable, check_rollout, get_method
-    from gdgen.ti_runtime import ensure_init
+    from gdcore.methods import NotApplicable, check_rollout, get_method
+    from gdcore.runtime import ensure_init
 
     ensure_init(arch)
     scene = load_scene(scene_spec)
@@ -246,7 +246,7 @@ def run_method(scene, scene_spec: str, method: str, out: Path, *, seed: int, arc
         except (OSError, json.JSONDecodeError):
             pass
     t0 = time.perf_counter()
-    cmd = [sys.executable, "-m", "gdgen.comparison", "worker", "--method", method, "--scene", scene_spec,
+    cmd = [sys.executable, "-m", "gdcore.comparison", "worker", "--method", method, "--scene", scene_spec,
            "--out", str(out), "--seed", str(seed), "--arch", arch, "--preset", preset, "--tag", tag,
            "--config", json.dumps(overrides or {})]
     proc = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=None, text=True)
@@ -329,7 +329,7 @@ def run_comparison(scene_spec: str, methods: list[str], out_dir: str | os.PathLi
 def render_snapshots(scene, out: Path, methods: list[str], n_cols: int = 5) -> None:
     """DIR/snapshots.png: rows = ground truth + each method, columns = frames of the observed
     rollout followed by the future and novel ones (shared camera)."""
-    from gdgen.snapshots import snapshot_grid
+    from gdcore.snapshots import snapshot_grid
 
     segs = [n for n in SEGMENTS if scene.segment(n) is not None and scene.segment(n).tracked]
     if not segs:
@@ -475,7 +475,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv and argv[0] == "worker":
-        wp = argparse.ArgumentParser(prog="gdgen.comparison worker")
+        wp = argparse.ArgumentParser(prog="gdcore.comparison worker")
         for a in ("--method", "--scene", "--out", "--arch", "--preset", "--tag"):
             wp.add_argument(a, required=True)
         wp.add_argument("--seed", type=int, required=True)

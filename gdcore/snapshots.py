@@ -321,7 +321,7 @@ def snapshot_grid(rows: dict, path, *, frame_ids=None, labels: bool = True, colo
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from scenes.observation import atomic_path
+    from gdcore.io import atomic_path
 
     if not rows:
         raise ValueError("snapshot_grid: no rows")
@@ -426,11 +426,11 @@ def _bench(n_frames: int = 20) -> dict:
 
 
 def main(argv=None) -> int:
-    """``python -m gdgen.snapshots SCENE_OR_FILE [--out PNG]`` renders a scene's segments;
+    """``python -m gdcore.snapshots SCENE_OR_FILE [--out PNG]`` renders a scene's segments;
     ``--bench`` prints milliseconds per frame (320x240, warm renderer)."""
     import argparse
 
-    p = argparse.ArgumentParser(prog="python -m gdgen.snapshots", description=main.__doc__)
+    p = argparse.ArgumentParser(prog="python -m gdcore.snapshots", description=main.__doc__)
     p.add_argument("scene", nargs="?", help="observation .h5, geometry file or built-in scene name")
     p.add_argument("--out", default=None, help="PNG path (default: SCENE.png in the current directory)")
     p.add_argument("--bench", action="store_true", help="time rendering instead")
