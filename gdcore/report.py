@@ -26,11 +26,11 @@ from pathlib import Path
 
 from gdcore.comparison import paper_tables, results_markdown
 from gdcore.io import atomic_path
+from gdcore.methods import method_names
 
 BEGIN = "<!-- results:begin -->"
 END = "<!-- results:end -->"
 _REQUIRED = ("scene", "representation", "n_points", "frames", "seed", "preset", "trivial", "methods")
-_DEFAULT_METHODS = ("gdgen", "simplicits", "physgaussian", "diffmpm", "spring_gaus")
 
 
 class ReportError(ValueError):
@@ -92,7 +92,7 @@ def _reconstructed_command(results: dict) -> str:
     cmd = ["python", "scripts/compare.py", "--scene", str(results.get("scene_spec") or results["scene"])]
     rows = results["methods"]
     plain = [m for m, r in rows.items() if not r.get("variant_of")]
-    if plain and tuple(plain) != _DEFAULT_METHODS:
+    if plain and plain != list(method_names()):  # compare.py's default --methods
         cmd += ["--methods", ",".join(plain)]
     if results.get("seed", 0) != 0:
         cmd += ["--seed", str(results["seed"])]

@@ -160,3 +160,12 @@ def test_cli_writes_the_report_and_the_readme_section(tmp_path, capsys):
     assert main([str(tmp_path / "broken.json")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "broken.json" in err[0]
+
+
+def test_reconstructed_command_omits_the_default_method_list():
+    from gdcore.methods import method_names
+
+    r = _results()
+    row = r["methods"]["gdgen"]
+    r["methods"] = {m: dict(row, method=m) for m in method_names()}  # every built-in method, no variant
+    assert provenance(r)["command"] == "python scripts/compare.py --scene toy --quick"
