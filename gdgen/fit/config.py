@@ -12,6 +12,7 @@ from typing import Literal
 
 MaterialInputs = Literal["full", "no_w", "no_g", "no_Wprev", "none"]
 Mode = Literal["trajectory", "no_trajectory"]
+ENERGY_TRAINS = ("all", "positive", "field", "field_contrast", "none")
 
 
 @dataclass
@@ -33,7 +34,7 @@ class FitConfig:
     # --- material field f(x, w, g, W_prev; theta_E) -> E in R^4_+
     material_inputs: MaterialInputs = "full"  # appendix ablation switches
     # "network": the paper's material attention field; "closed_form": per-point E that exactly
-    # minimises the same energy + 1/E terms for the fitted motion (gdgen.fit.train._closed_form_moduli)
+    # minimises the same energy + 1/E terms for the fitted motion (gdgen.fit.losses.closed_form_moduli)
     material_mode: str = "network"
     closed_form_power: float = 0.5  # E ~ psi^-p; 1/2 is the minimiser of the paper's terms
     knn: int = 20  # K of the least-squares gradient and of the local attention
@@ -58,7 +59,7 @@ class FitConfig:
     # worsened the kinematic fit (Chamfer 1.4e-4 -> 2.4e-4), so it stays 0 for now.
     w_fixed: float = 0.0
     # Dirichlet gate: learned modes exactly 0 on the scene's fixed points (EigenmodeField.set_dirichlet),
-    # so the pin removes only the constant handle's DOFs. Off by default: measured 2026-12-14
+    # so the pin removes only the constant handle's DOFs. Off by default: measured
     # (default preset, seed 0; calibrated observed-window L2 / diagonal, static rest in brackets):
     # cabinet off 0.0572, hard gate 0.0568 (kinematic L2 0.0068 -> 0.00046: the door is cut
     # free and sags), ramp 1.5 0.0534 [0.0573]; robot_arm off 0.0451, ramp 1.5 0.0867 [0.1045];
@@ -77,7 +78,8 @@ class FitConfig:
     joint_anchors: bool = True
     anchor_still: float = 0.02
     # which energy terms also train theta_w and T: "all" (the paper: every term trains
-    # everything), "positive" (W(T_pos) only; 1/W(T_neg) trains theta_E only) or "none" (energy
+    # everything), "positive" (W(T_pos) only; 1/W(T_neg) trains theta_E only), "field" (W(T_pos)
+    # trains theta_w, not T), "field_contrast" (both terms train theta_w, not T) or "none" (energy
     # terms train theta_E only; theta_w, T keep training on recon + ortho). Default "none": at the
     # appendix weights and our normalised units, "all" lets W(T_pos) pull the articulated fit
     # towards a rigid one (two-part test: recon 2e-4 -> 1.8e-3 over stage 2, "none": -> 2.3e-4).
@@ -133,6 +135,10 @@ class FitConfig:
             v = getattr(self, name, 1.0)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 bad(name, "a finite number > 0")
+        if self.energy_trains_field not in ENERGY_TRAINS:
+            bad("energy_trains_field", " / ".join(map(repr, ENERGY_TRAINS)))
+        if self.contrast_form not in ("reciprocal", "ratio"):
+            bad("contrast_form", "'reciprocal' or 'ratio'")
         if self.material_mode not in ("network", "closed_form"):
             bad("material_mode", "'network' or 'closed_form'")
         if not (isinstance(self.closed_form_power, (int, float)) and 0 < self.closed_form_power <= 4):

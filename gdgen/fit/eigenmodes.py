@@ -167,14 +167,6 @@ class EigenmodeField(nn.Module):
         return w, g
 
 
-def ortho_loss(w: torch.Tensor) -> torch.Tensor:
-    """Simplicits/paper orthogonality (1/J^2) sum_jj' (w_j . w_j' / N - delta_jj')^2 over the
-    J *learned* columns w (N,J) (the constant handle is not included)."""
-    N, J = w.shape
-    G = w.T @ w / N
-    return ((G - torch.eye(J, dtype=w.dtype, device=w.device)) ** 2).sum() / J**2
-
-
 @torch.no_grad()
 def evaluate(field: EigenmodeField, points: np.ndarray, chunk: int = 8192,
              dtype=torch.float64) -> tuple[np.ndarray, np.ndarray]:

@@ -1,4 +1,5 @@
-"""GDGen fitting (paper section 4, algorithm 1, appendix A) in Torch.
+"""GDGen fitting (paper section 4, algorithm 1, appendix A) in Torch: the orchestration of the
+two training stages; every loss term is in :mod:`gdgen.fit.losses`.
 
 Stage 1 trains the eigenmode field theta_w and the handles T with
     L1 = w_recon L_recon + w_ortho L_ortho;
@@ -32,10 +33,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
+from gdgen.fit.anchors import anchor_weights, detect_joint
 from gdgen.fit.config import FitConfig
-from gdgen.fit.eigenmodes import EigenmodeField, evaluate, ortho_loss
+from gdgen.fit.eigenmodes import EigenmodeField, evaluate
 from gdgen.fit.energy import energy_terms
-from gdgen.fit.handles import deform, deform_with_F, quat_to_matrix, to_world
+from gdgen.fit.handles import deform, deform_with_F, handles_to_z, quat_to_matrix, to_world
+from gdgen.fit.losses import (ContrastiveSchedule, ObservedFrames, closed_form_moduli, contrast_loss,
+                              cubature_weights, fixed_loss, inv_E_loss, mean_energy, ortho_loss, recon_loss)
 from gdgen.fit.material_field import (MaterialField, knn_indices, local_variance, lsq_gradient,
                                       lsq_gradient_operator)
 
@@ -92,8 +96,6 @@ class FitResult:
 
     def predict(self, handles: np.ndarray, points: np.ndarray | None = None) -> np.ndarray:
         """phi(x) (T,M,3) m for world handles (T,J+1,7) at points (default rest points)."""
-        from gdgen.fit.handles import handles_to_z
-
         x = self.rest_points if points is None else np.asarray(points, float)
         w, _ = self.eigenmodes(x)
         z = handles_to_z(handles)  # (T,H,3,4)
@@ -115,52 +117,67 @@ class FitResult:
                             {"points": np.array(self.joint_anchors["points"], float), "w": np.array(self.joint_anchors["w"], float)})
 
 
-# ---------------------------------------------------------------------------------- helpers
+# ---------------------------------------------------------------------------------- setup
+@dataclass(frozen=True)
+class FitSetup:
+    """What both fits start from: the seeded generator and the scene's rest samples as tensors
+    of the training dtype (built by :func:`make_setup`).
+
+    rest (N,3) m and xw (N,3) m: rest sample points (NumPy float64 / tensor; the eigenmode
+    field normalises world points internally); xn (N,3): the same in normalised coordinates
+    (x - centre) / scale; centre (3,) m and scale (m, > 0): the rest bounding-box centre and
+    half diagonal; vol (N,) m^3; axes (3,3): unit anisotropy axes a_k (rows); n_handles: J
+    learned handles; gen: the generator every per-step random draw uses."""
+
+    dtype: torch.dtype
+    gen: torch.Generator
+    rest: np.ndarray
+    centre: np.ndarray
+    scale: float
+    n_handles: int
+    xw: torch.Tensor
+    xn: torch.Tensor
+    vol: torch.Tensor
+    axes: torch.Tensor
+
+    @property
+    def n_points(self) -> int:
+        """N, the number of rest sample points."""
+        return len(self.rest)
+
+    @property
+    def H(self) -> int:
+        """J + 1 handles (with the constant handle 0)."""
+        return self.n_handles + 1
+
+
 def _normalisation(rest: np.ndarray) -> tuple[np.ndarray, float]:
+    """(centre (3,) m, half diagonal (m)) of the rest bounding box."""
     lo, hi = rest.min(0), rest.max(0)
     centre = 0.5 * (lo + hi)
     scale = 0.5 * float(np.linalg.norm(hi - lo))
     return centre, max(scale, 1e-12)
 
 
-class _Trajectories:
-    """All observed frames t >= 1 of O trajectories, flattened, in normalised coordinates."""
-
-    def __init__(self, segments, centre, scale, n_points, dtype):
-        self.seg_frames = []  # per trajectory: number of frames T_o
-        self.tracked_ids, self.untracked_ids = [], []
-        tracked, untracked = [], []
-        k = 0
-        for o, seg in enumerate(segments):
-            T = seg.n_frames
-            self.seg_frames.append(T)
-            for t in range(1, T):
-                pts = (np.asarray(seg.frame(t), float) - centre) / scale
-                if seg.tracked:
-                    if pts.shape != (n_points, 3):
-                        raise ValueError(f"observed trajectory {o} frame {t}: shape {pts.shape}, expected ({n_points},3)")
-                    tracked.append(pts)
-                    self.tracked_ids.append(k)
-                else:
-                    untracked.append(torch.as_tensor(pts, dtype=dtype))
-                    self.untracked_ids.append(k)
-                k += 1
-        self.n = k
-        self.is_tracked = np.zeros(k, bool)
-        self.is_tracked[self.tracked_ids] = True
-        self.row = np.full(k, -1)
-        self.row[self.tracked_ids] = np.arange(len(self.tracked_ids))
-        self.row[self.untracked_ids] = np.arange(len(self.untracked_ids))
-        self.tracked = torch.as_tensor(np.stack(tracked), dtype=dtype) if tracked else None
-        self.untracked = untracked
+def make_setup(scene, cfg: FitConfig, seed: int) -> FitSetup:
+    """Set torch's threads and seeds (the global seed drives the network inits, the returned
+    generator every per-step draw) and convert the scene's rest samples to ``cfg.dtype``."""
+    torch.set_num_threads(max(1, cfg.threads))
+    dtype = getattr(torch, cfg.dtype)
+    gen = torch.Generator().manual_seed(int(seed))
+    torch.manual_seed(int(seed))
+    rest = np.asarray(scene.rest_points, float)
+    centre, scale = _normalisation(rest)
+    xw = torch.as_tensor(rest, dtype=dtype)
+    xn = (xw - torch.as_tensor(centre, dtype=dtype)) / scale
+    vol = torch.as_tensor(np.asarray(scene.volume, float), dtype=dtype)
+    axes = torch.as_tensor(np.asarray(cfg.axes, float), dtype=dtype)
+    axes = axes / axes.norm(dim=-1, keepdim=True)
+    return FitSetup(dtype=dtype, gen=gen, rest=rest, centre=centre, scale=scale, n_handles=cfg.n_handles,
+                    xw=xw, xn=xn, vol=vol, axes=axes)
 
 
-def _chamfer_torch(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Chamfer (metrics convention, squared distances, mean both ways) of (M,3), (K,3)."""
-    d = torch.cdist(a, b) ** 2
-    return d.min(1).values.mean() + d.min(0).values.mean()
-
-
+# ---------------------------------------------------------------------------------- helpers
 def _check_finite(loss: torch.Tensor, stage: str, step: int, **terms) -> None:
     """Raise gdcore.methods.Diverged (never continue silently) on a non-finite loss."""
     if not torch.isfinite(loss):
@@ -183,6 +200,7 @@ class _f32_init:
 
 
 def _cosine(step: int, total: int, decay: float) -> float:
+    """Cosine learning-rate factor from 1 at step 0 to ``decay`` at step ``total``."""
     return decay + (1 - decay) * 0.5 * (1 + math.cos(math.pi * min(step, total) / max(total, 1)))
 
 
@@ -193,27 +211,9 @@ def _progress(total, enabled, desc):
     return tqdm(total=total, disable=not (enabled and sys.stderr.isatty()), desc=desc, leave=False)
 
 
-def _setup(scene, cfg: FitConfig, seed: int):
-    """Shared start of both fits: torch threads and seeds, the rest points in world (xw) and
-    normalised (xn) coordinates, volumes and unit anisotropy axes, as tensors of cfg.dtype.
-    Returns (dtype, gen, rest, N, centre, scale, J, H, xw, xn, vol, axes)."""
-    torch.set_num_threads(max(1, cfg.threads))
-    dtype = getattr(torch, cfg.dtype)
-    gen = torch.Generator().manual_seed(int(seed))
-    torch.manual_seed(int(seed))  # network inits
-    rest = np.asarray(scene.rest_points, float)
-    centre, scale = _normalisation(rest)
-    xw = torch.as_tensor(rest, dtype=dtype)  # world (the field normalises internally)
-    xn = (xw - torch.as_tensor(centre, dtype=dtype)) / scale
-    vol = torch.as_tensor(np.asarray(scene.volume, float), dtype=dtype)
-    axes = torch.as_tensor(np.asarray(cfg.axes, float), dtype=dtype)
-    axes = axes / axes.norm(dim=-1, keepdim=True)
-    J = cfg.n_handles
-    return dtype, gen, rest, len(rest), centre, scale, J, J + 1, xw, xn, vol, axes
-
-
 def _fixed_sampler(scene, xw, gen, n: int):
-    """Returns f() -> world points of up to n random fixed points per call (None: no fixed)."""
+    """f() -> world points (<= n, 3) m of random fixed sample points per call, or None when the
+    scene has no fixed points."""
     fixed = np.nonzero(np.asarray(scene.fixed, bool))[0]
     if len(fixed) == 0:
         return None
@@ -232,8 +232,6 @@ def _detect_joint(scene, cfg: FitConfig):
     obs = scene.observed
     if obs is None or not obs.tracked:
         return None, "observation is not tracked"
-    from gdgen.fit.anchors import detect_joint
-
     return detect_joint(scene.rest_points, obs.points, scene.fixed, scene.bbox_diag, cfg.anchor_still)
 
 
@@ -251,13 +249,6 @@ def _apply_dirichlet(field_net, scene, cfg: FitConfig) -> None:
         field_net.set_dirichlet(rest, fixed, ramp)
 
 
-def _fixed_loss(field_net, sample) -> torch.Tensor:
-    """Mean squared learned weight (columns 1..J) on sampled fixed points (0 without any)."""
-    if sample is None:
-        return torch.zeros(())
-    return field_net(sample()).pow(2).mean()
-
-
 def _check_handles(scene, cfg: FitConfig) -> None:
     """J must not exceed the number of sample points (the eigenmode fit is rank-deficient)."""
     n = int(scene.n_points)
@@ -266,6 +257,141 @@ def _check_handles(scene, cfg: FitConfig) -> None:
 
         raise SceneError(scene.source or scene.name, "n_handles", f"J <= N = {n} sample points",
                          f"J = {cfg.n_handles}")
+
+
+class _Handles:
+    """The handle parameters of the n observed frames t >= 1 (frame 0 is the identity, not a
+    parameter), in normalised coordinates: q (n,H,4) quaternions wxyz (normalised where used),
+    t (n,H,3) translations."""
+
+    def __init__(self, n_frames: int, H: int, dtype: torch.dtype):
+        self.q = torch.zeros(n_frames, H, 4, dtype=dtype)
+        self.q[..., 0] = 1.0
+        self.q.requires_grad_(True)
+        self.t = torch.zeros(n_frames, H, 3, dtype=dtype, requires_grad=True)
+
+    def of(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(R (B,H,3,3), t (B,H,3)) of the frames (B,)."""
+        return quat_to_matrix(self.q[frames]), self.t[frames]
+
+    @torch.no_grad()
+    def world(self, seg_frames: list, centre: np.ndarray, scale: float) -> list:
+        """Per trajectory of T_o frames: world handles (T_o, H, 7) [quaternion, b (m)], frame 0
+        the identity."""
+        qn = (self.q / self.q.norm(dim=-1, keepdim=True)).double().numpy()
+        tn = self.t.double().numpy()
+        H = qn.shape[1]
+        ident = np.zeros((1, H, 7))
+        ident[..., 0] = 1.0
+        out, k = [], 0
+        for T in seg_frames:
+            out.append(np.concatenate([ident, to_world(qn[k:k + T - 1], tn[k:k + T - 1], centre, scale)], 0))
+            k += T - 1
+        return out
+
+
+class _Sampler:
+    """Per-step random sub-sets (all from the setup's generator): frames of the observation
+    and points, the first ``n_grad`` of which also get d w / d x (the cubature subset)."""
+
+    def __init__(self, setup: FitSetup, cfg: FitConfig, field_net, n_frames: int):
+        self.s, self.field, self.n_frames = setup, field_net, n_frames
+        self.n_batch = min(cfg.batch_points, setup.n_points)
+        self.n_frames_step = min(cfg.batch_frames, n_frames)
+
+    def frames(self) -> torch.Tensor:
+        """(B,) random distinct frame indices."""
+        return torch.randperm(self.n_frames, generator=self.s.gen)[:self.n_frames_step]
+
+    def points(self, n_grad: int):
+        """(pid (P,), w (P,H), gw (n_grad,H,3) d w / d x~ in normalised units or None): pid =
+        [cubature ids (n_grad) | further recon ids]."""
+        s = self.s
+        pid = torch.randperm(s.n_points, generator=s.gen)[:max(self.n_batch, n_grad)]
+        if n_grad == 0:
+            return pid, self.field.weights(s.xw[pid]), None
+        w_c, gw_c = self.field.weights(s.xw[pid[:n_grad]], with_grad=True)
+        if len(pid) > n_grad:
+            w = torch.cat([w_c, self.field.weights(s.xw[pid[n_grad:]])], 0)
+        else:
+            w = w_c
+        return pid, w, gw_c * s.scale
+
+
+class _MaterialInputs:
+    """The material net's per-epoch inputs: kNN graph, least-squares gradient operator, global
+    attention anchors, and the features (w, d w / d x~, local variance, W_prev) refreshed each
+    epoch from the current field and moduli (detached)."""
+
+    def __init__(self, setup: FitSetup, cfg: FitConfig, field_net, handles: _Handles, n_frames: int):
+        s = setup
+        self.s, self.cfg, self.field, self.handles, self.n_frames = s, cfg, field_net, handles, n_frames
+        knn = knn_indices(s.rest, cfg.knn)
+        self.nbr = torch.as_tensor(knn)
+        self.Lop = torch.as_tensor(lsq_gradient_operator(s.xn.double().numpy(), knn), dtype=s.dtype)
+        self.anchors = torch.randperm(s.n_points, generator=s.gen)[:min(cfg.n_global_anchors, s.n_points)]
+        self.Wprev = torch.zeros(s.n_points, 5, dtype=s.dtype)  # log-scaled per-term energy: uniform at start
+        self.feat = None
+
+    @torch.no_grad()
+    def refresh(self, material, E_all: torch.Tensor | None) -> None:
+        """Recompute the features; with moduli E_all (N,4) also W_prev = log(1 + W_k / mean W_k)
+        of the frame-mean per-term energy on up to 16 evenly spaced frames."""
+        s, cfg = self.s, self.cfg
+        w_l = self.field(s.xw)
+        g = lsq_gradient(w_l, self.nbr, self.Lop)  # d w / d x~ (normalised units)
+        var = local_variance(w_l, self.nbr)
+        if E_all is not None:
+            fr = torch.arange(self.n_frames)[:: max(1, self.n_frames // 16)]
+            R, t = self.handles.of(fr)
+            w, gw = self.field.weights(s.xw, with_grad=True)
+            _, F = deform_with_F(s.xn, w, gw * s.scale, R, t)
+            Wt = energy_terms(F, E_all[None], cfg.nu, s.axes, cfg.stable).mean(0)  # (N,5)
+            Wt = Wt.clamp_min(0.0)  # the paper's mu term can be < 0 under compression
+            self.Wprev = torch.log1p(Wt / Wt.mean(0).clamp_min(1e-12))
+        self.feat = material.features(w_l, g, var, self.Wprev)
+
+    def moduli(self, material, ids: torch.Tensor) -> torch.Tensor:
+        """E~ (len(ids),4) at the sample points ``ids``."""
+        return material(self.s.xn[ids], self.feat, self.nbr[ids], self.anchors)
+
+    def moduli_all(self, material, chunk: int = 4096) -> torch.Tensor:
+        """E~ (N,4) at every sample point, in chunks."""
+        xn = self.s.xn
+        out = [material(xn[s:s + chunk], self.feat, self.nbr[s:s + chunk], self.anchors)
+               for s in range(0, len(xn), chunk)]
+        return torch.cat(out)
+
+
+def _energy_inputs(mode: str, w, gw, q, R, t):
+    """Route the energy terms' gradients (``FitConfig.energy_trains_field``): returns the
+    positive inputs (w, gw, q, R, t) and the negative ones (w, gw, q, t), detached where a term
+    must not train theta_w / the handles."""
+    if mode == "none":
+        w, gw, q, R, t = w.detach(), gw.detach(), q.detach(), R.detach(), t.detach()
+    elif mode in ("field", "field_contrast"):
+        # the energy terms shape theta_w (and theta_E); the handles follow recon only
+        q, R, t = q.detach(), R.detach(), t.detach()
+    if mode in ("positive", "field"):
+        neg = (w.detach(), gw.detach(), q.detach(), t.detach())
+    else:
+        neg = (w, gw, q, t)
+    return (w, gw, q, R, t), neg
+
+
+class _LossLog:
+    """{term: [value per step]}; a term absent from a step is recorded as NaN."""
+
+    def __init__(self, keys):
+        self.v = {k: [] for k in keys}
+        self.nan = torch.tensor(float("nan"))
+
+    def record(self, **terms):
+        for k in self.v:
+            self.v[k].append(terms.get(k, self.nan).detach())
+
+    def lists(self) -> dict:
+        return {k: torch.stack(v).tolist() if v else [] for k, v in self.v.items()}
 
 
 # ---------------------------------------------------------------------------------- fit
@@ -290,259 +416,155 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
         res.info["skipped"].insert(0, "no observed trajectory: geometry-only eigenmodes (mode no_trajectory)")
         return res
     t_start = time.perf_counter()
-    dtype, gen, rest, N, centre, scale, J, H, xw, xn, vol, axes = _setup(scene, cfg, seed)
+    s = make_setup(scene, cfg, seed)
 
     joint, joint_why = _detect_joint(scene, cfg)
     with _f32_init():
-        field_net = EigenmodeField(J, cfg.mlp_layers, cfg.mlp_width, centre, scale / cfg.input_gain)
+        field_net = EigenmodeField(s.n_handles, cfg.mlp_layers, cfg.mlp_width, s.centre, s.scale / cfg.input_gain)
     # a joint to the fixed body: gate the modes there (the anchors, not the modes, hold the part)
     _apply_dirichlet(field_net, scene, cfg if joint is None or cfg.dirichlet_gate else replace(
         cfg, dirichlet_gate=True, dirichlet_ramp=0.0))
-    field_net = field_net.to(dtype)
-    field_net.data_init(xw, cfg.init_w_std)
-    traj = _Trajectories(segments, centre, scale, N, dtype)
-    n_fr = traj.n
-    # handle parameters of frames t >= 1 (frame 0 is the identity, not a parameter)
-    q_par = torch.zeros(n_fr, H, 4, dtype=dtype)
-    q_par[..., 0] = 1.0
-    q_par.requires_grad_(True)
-    t_par = torch.zeros(n_fr, H, 3, dtype=dtype, requires_grad=True)
+    field_net = field_net.to(s.dtype)
+    field_net.data_init(s.xw, cfg.init_w_std)
+    obs = ObservedFrames(segments, s.centre, s.scale, s.n_points, s.dtype)
+    handles = _Handles(obs.n, s.H, s.dtype)
 
     skipped = []
     if joint is None and cfg.joint_anchors:
         skipped.append(f"no joint anchors ({joint_why})")
-    if not traj.tracked_ids:
+    if not obs.tracked_ids:
         skipped.append("no tracked-point L2 (observations are untracked: Chamfer recon)")
-    if not traj.untracked_ids:
+    if not obs.untracked_ids:
         skipped.append("no Chamfer recon (observations are tracked: L2 recon)")
-    if extra_observations:
-        pass
-    else:
+    if not extra_observations:
         skipped.append("no multi-trajectory voting (one observed trajectory)")
 
-    losses: dict[str, list] = {k: [] for k in ("total", "recon", "ortho", "energy", "contrast", "inv_E", "fixed")}
-    nb = min(cfg.batch_points, N)
-    fixed_sample = _fixed_sampler(scene, xw, gen, nb)
+    log = _LossLog(("total", "recon", "ortho", "energy", "contrast", "inv_E", "fixed"))
+    sampler = _Sampler(s, cfg, field_net, obs.n)
+    fixed_sample = _fixed_sampler(scene, s.xw, s.gen, sampler.n_batch)
     if fixed_sample is None:
         skipped.append("no fixed-point (Dirichlet) term (no fixed points)")
-    nc = min(cfg.cubature_points, N)
+    sample_fixed = (lambda: None) if fixed_sample is None else fixed_sample
+    bar = _progress(cfg.steps_stage1 + cfg.steps_stage2, progress, f"gdgen fit {scene.name}")
 
-    def sample_frames():
-        k = min(cfg.batch_frames, n_fr)
-        return torch.randperm(n_fr, generator=gen)[:k]
+    def recon(fr, R, t, pid, w):
+        return recon_loss(deform(s.xn[pid], w, R, t), fr, pid, obs, s.gen, cfg.chamfer_points)
 
-    def handles_of(fr):
-        return quat_to_matrix(q_par[fr]), t_par[fr]
-
-    def recon_loss(fr, R, t, pid, w):
-        """Mean recon over the sampled frames: squared L2 (tracked) or Chamfer (untracked),
-        in normalised units, on the sampled points pid with weights w (len(pid),H)."""
-        fr_np = fr.numpy()
-        tr = traj.is_tracked[fr_np]
-        loss = torch.zeros((), dtype=dtype)
-        pred = deform(xn[pid], w, R, t)  # (B,P,3)
-        if tr.all():
-            tgt = traj.tracked[torch.as_tensor(traj.row[fr_np])][:, pid]
-            return ((pred - tgt) ** 2).sum(-1).mean()
-        if tr.any():
-            sel = torch.as_tensor(np.nonzero(tr)[0])
-            tgt = traj.tracked[torch.as_tensor(traj.row[fr_np[tr]])][:, pid]
-            loss = loss + ((pred[sel] - tgt) ** 2).sum(-1).mean() * int(tr.sum())
-        for b in np.nonzero(~tr)[0]:
-            obs = traj.untracked[traj.row[fr_np[b]]]
-            oid = torch.randperm(len(obs), generator=gen)[:cfg.chamfer_points]
-            loss = loss + _chamfer_torch(pred[b], obs[oid])
-        return loss / len(fr_np)
-
-    def sample_points(n_grad: int):
-        """pid = [cubature ids (n_grad, with d w/d x) | further recon ids]; returns pid, w, gw."""
-        pid = torch.randperm(N, generator=gen)[:max(nb, n_grad)]
-        if n_grad == 0:
-            return pid, field_net.weights(xw[pid]), None
-        w_c, gw_c = field_net.weights(xw[pid[:n_grad]], with_grad=True)
-        if len(pid) > n_grad:
-            w_r = field_net.weights(xw[pid[n_grad:]])
-            w = torch.cat([w_c, w_r], 0)
-        else:
-            w = w_c
-        return pid, w, gw_c * scale  # d w / d x~ (normalised units)
-
-    total_steps = cfg.steps_stage1 + cfg.steps_stage2
-    bar = _progress(total_steps, progress, f"gdgen fit {scene.name}")
-    nan = torch.tensor(float("nan"))
-
-    def record(**terms):
-        for k in losses:
-            losses[k].append(terms.get(k, nan).detach())
-
-    # -------------------------------------------------------------- stage 1
+    # -------------------------------------------------------------- stage 1: recon + ortho
     opt = torch.optim.Adam([{"params": field_net.parameters(), "lr": cfg.lr},
-                            {"params": [q_par, t_par], "lr": cfg.lr_handles}])
+                            {"params": [handles.q, handles.t], "lr": cfg.lr_handles}])
     base_lrs = [g["lr"] for g in opt.param_groups]
     for step in range(cfg.steps_stage1):
         for g, lr0 in zip(opt.param_groups, base_lrs):
             g["lr"] = lr0 * _cosine(step, cfg.steps_stage1, cfg.lr_decay)
-        fr = sample_frames()
-        R, t = handles_of(fr)
-        pid, w, _ = sample_points(0)
-        l_rec = recon_loss(fr, R, t, pid, w)
+        fr = sampler.frames()
+        R, t = handles.of(fr)
+        pid, w, _ = sampler.points(0)
+        l_rec = recon(fr, R, t, pid, w)
         l_orth = ortho_loss(w[:, 1:])
-        l_fix = _fixed_loss(field_net, fixed_sample).to(dtype)
+        l_fix = fixed_loss(field_net, sample_fixed(), s.dtype)
         loss = cfg.w_recon * l_rec + cfg.w_ortho * l_orth + cfg.w_fixed * l_fix
         _check_finite(loss, "stage 1", step, recon=l_rec, ortho=l_orth, fixed=l_fix)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        record(total=loss, recon=l_rec, ortho=l_orth, fixed=l_fix)
+        log.record(total=loss, recon=l_rec, ortho=l_orth, fixed=l_fix)
         if step % 20 == 0:
             bar.set_postfix(stage=1, recon=f"{l_rec.item():.2e}", ortho=f"{l_orth.item():.2e}")
         bar.update(1)
 
-    # -------------------------------------------------------------- stage 2
-    knn = knn_indices(rest, cfg.knn)
-    nbr = torch.as_tensor(knn)
-    Lop = torch.as_tensor(lsq_gradient_operator(xn.double().numpy(), knn), dtype=dtype)
-    anchors = torch.randperm(N, generator=gen)[:min(cfg.n_global_anchors, N)]
+    # -------------------------------------------------------------- stage 2: full loss
+    mat_in = _MaterialInputs(s, cfg, field_net, handles, obs.n)
     with _f32_init():
-        material = MaterialField(J, cfg.material_inputs, cfg.attn_dim, cfg.attn_layers, cfg.isotropic)
-    material = material.to(dtype)
-    Wprev = torch.zeros(N, 5, dtype=dtype)  # log-scaled per-term energy: uniform at start
-    feat = None
+        material = MaterialField(s.n_handles, cfg.material_inputs, cfg.attn_dim, cfg.attn_layers, cfg.isotropic)
+    material = material.to(s.dtype)
     n_E = 1 if cfg.isotropic else 4
-    n_epochs = max(1, math.ceil(cfg.steps_stage2 / cfg.wprev_every))
-
-    @torch.no_grad()
-    def refresh_features(E_all: torch.Tensor | None):
-        """Per-epoch features for the material net (detached) and W_prev."""
-        nonlocal Wprev
-        w_l = field_net(xw)
-        g = lsq_gradient(w_l, nbr, Lop)  # d w / d x~ (normalised units)
-        var = local_variance(w_l, nbr)
-        if E_all is not None:
-            fr = torch.arange(n_fr)[:: max(1, n_fr // 16)]
-            R, t = handles_of(fr)
-            w, gw = field_net.weights(xw, with_grad=True)
-            _, F = deform_with_F(xn, w, gw * scale, R, t)
-            Wt = energy_terms(F, E_all[None], cfg.nu, axes, cfg.stable).mean(0)  # (N,5)
-            Wt = Wt.clamp_min(0.0)  # the paper's mu term can be < 0 under compression
-            Wprev = torch.log1p(Wt / Wt.mean(0).clamp_min(1e-12))
-        return material.features(w_l, g, var, Wprev)
+    nc = min(cfg.cubature_points, s.n_points)
+    schedule = ContrastiveSchedule.for_steps(cfg.contrast_gamma, cfg.contrast_sigma, cfg.steps_stage2,
+                                             cfg.wprev_every)
 
     # continue stage 1's Adam (a fresh Adam moves every field weight by ~lr on its first
     # steps whatever the gradient, which undoes the reconstruction) and add the material net
-    opt2 = opt
-    for g, lr0 in zip(opt2.param_groups, base_lrs):
+    for g, lr0 in zip(opt.param_groups, base_lrs):
         g["lr"] = lr0 * cfg.stage2_field_lr
-    opt2.add_param_group({"params": list(material.parameters()), "lr": cfg.lr})
-    base2 = [g["lr"] for g in opt2.param_groups]
+    opt.add_param_group({"params": list(material.parameters()), "lr": cfg.lr})
+    base2 = [g["lr"] for g in opt.param_groups]
     E_all = None
     for step in range(cfg.steps_stage2):
         epoch = step // cfg.wprev_every + 1
         if step % cfg.wprev_every == 0:
-            feat = refresh_features(E_all)
-        for g, lr0 in zip(opt2.param_groups, base2):
+            mat_in.refresh(material, E_all)
+        for g, lr0 in zip(opt.param_groups, base2):
             g["lr"] = lr0 * _cosine(step, cfg.steps_stage2, cfg.lr_decay)
-        fr = sample_frames()
-        R, t = handles_of(fr)
-        pid, w, gw_c = sample_points(nc)
-        l_rec = recon_loss(fr, R, t, pid, w)
+        fr = sampler.frames()
+        R, t = handles.of(fr)
+        pid, w, gw_c = sampler.points(nc)
+        l_rec = recon(fr, R, t, pid, w)
         l_orth = ortho_loss(w[:, 1:])
-        # energy terms on the cubature subset (first nc sampled points)
+        # energy terms on the cubature subset (the first nc sampled points) and on the first
+        # energy_frames of the step's frames (already a random subset)
         cid = pid[:nc]
-        w_c = w[:nc]
-        ef = slice(0, min(cfg.energy_frames, len(fr)))  # frames are already a random subset
-        qe, Re, te = q_par[fr[ef]], R[ef], t[ef]
-        if cfg.energy_trains_field not in ("all", "positive", "field", "field_contrast", "none"):
-            raise ValueError("energy_trains_field must be all/positive/field/field_contrast/none, "
-                             f"got {cfg.energy_trains_field!r}")
-        if cfg.energy_trains_field == "none":
-            w_c, gw_c, qe, Re, te = w_c.detach(), gw_c.detach(), qe.detach(), Re.detach(), te.detach()
-        elif cfg.energy_trains_field in ("field", "field_contrast"):
-            # the energy terms shape theta_w (and theta_E); the handles follow recon only
-            qe, Re, te = qe.detach(), Re.detach(), te.detach()
-        E_c = material(xn[cid], feat, nbr[cid], anchors)
-        vc = vol[cid] / vol[cid].sum()
-        _, F_pos = deform_with_F(xn[cid], w_c, gw_c, Re, te)
-        W_pos = (energy_terms(F_pos, E_c[None], cfg.nu, axes, cfg.stable).sum(-1) * vc).sum(-1).mean()
-        alpha_e = 1.0 - cfg.contrast_gamma ** (epoch / n_epochs)
-        eps_q = torch.randn(qe.shape, generator=gen, dtype=dtype) * cfg.contrast_sigma
-        eps_t = torch.randn(te.shape, generator=gen, dtype=dtype) * cfg.contrast_sigma
-        if cfg.energy_trains_field in ("positive", "field"):
-            w_n, gw_n, qn_, tn_ = w_c.detach(), gw_c.detach(), qe.detach(), te.detach()
-        else:
-            w_n, gw_n, qn_, tn_ = w_c, gw_c, qe, te
-        R_neg = quat_to_matrix(qn_ + alpha_e * eps_q)
-        _, F_neg = deform_with_F(xn[cid], w_n, gw_n, R_neg, tn_ + alpha_e * eps_t)
-        W_neg = (energy_terms(F_neg, E_c[None], cfg.nu, axes, cfg.stable).sum(-1) * vc).sum(-1).mean()
-        if cfg.contrast_form == "reciprocal":
-            l_con = 1.0 / (W_neg.clamp_min(0.0) + cfg.contrast_floor)
-        elif cfg.contrast_form == "ratio":
-            l_con = W_pos.detach() / (W_neg.clamp_min(0.0) + cfg.contrast_floor)
-        else:
-            raise ValueError(f"contrast_form must be reciprocal/ratio, got {cfg.contrast_form!r}")
-        l_invE = (1.0 / E_c[:, :n_E]).mean()
-        l_fix = _fixed_loss(field_net, fixed_sample).to(dtype)
+        ef = slice(0, min(cfg.energy_frames, len(fr)))
+        (w_p, gw_p, _, R_p, t_p), (w_n, gw_n, q_n, t_n) = _energy_inputs(
+            cfg.energy_trains_field, w[:nc], gw_c, handles.q[fr[ef]], R[ef], t[ef])
+        E_c = mat_in.moduli(material, cid)
+        vc = cubature_weights(s.vol[cid])
+        _, F_pos = deform_with_F(s.xn[cid], w_p, gw_p, R_p, t_p)
+        W_pos = mean_energy(F_pos, E_c, vc, cfg.nu, s.axes, cfg.stable)
+        R_neg, t_neg = schedule.negatives(q_n, t_n, epoch, s.gen)
+        _, F_neg = deform_with_F(s.xn[cid], w_n, gw_n, R_neg, t_neg)
+        W_neg = mean_energy(F_neg, E_c, vc, cfg.nu, s.axes, cfg.stable)
+        l_con = contrast_loss(W_neg, W_pos, cfg.contrast_form, cfg.contrast_floor)
+        l_invE = inv_E_loss(E_c, n_E)
+        l_fix = fixed_loss(field_net, sample_fixed(), s.dtype)
         loss = (cfg.w_recon * l_rec + cfg.w_ortho * l_orth + cfg.w_energy * W_pos
                 + cfg.w_contrast * l_con + cfg.w_inv_E * l_invE + cfg.w_fixed * l_fix)
         _check_finite(loss, "stage 2", step, recon=l_rec, ortho=l_orth, energy=W_pos, contrast=l_con, inv_E=l_invE)
-        opt2.zero_grad(set_to_none=True)
+        opt.zero_grad(set_to_none=True)
         loss.backward()
-        opt2.step()
-        record(total=loss, recon=l_rec, ortho=l_orth, energy=W_pos, contrast=l_con, inv_E=l_invE, fixed=l_fix)
+        opt.step()
+        log.record(total=loss, recon=l_rec, ortho=l_orth, energy=W_pos, contrast=l_con, inv_E=l_invE, fixed=l_fix)
         if step % 20 == 0:
             bar.set_postfix(stage=2, recon=f"{l_rec.item():.2e}", W=f"{W_pos.item():.2e}",
                             invE=f"{l_invE.item():.2e}")
         bar.update(1)
         if (step + 1) % cfg.wprev_every == 0 or step == cfg.steps_stage2 - 1:
             with torch.no_grad():
-                E_all = _material_all(material, xn, feat, nbr, anchors)
+                E_all = mat_in.moduli_all(material)
     bar.close()
-    losses = {k: torch.stack(v).tolist() if v else [] for k, v in losses.items()}
+    losses = log.lists()
 
     with torch.no_grad():
         if E_all is None:
-            E_tilde = torch.zeros(N, 4, dtype=torch.float64)
+            E_tilde = torch.zeros(s.n_points, 4, dtype=torch.float64)
             E_tilde[:, 0] = 1.0
             skipped.append("no material field (stage 2 has 0 steps): uniform E = E_scale")
             material_out = None
         else:
-            feat = refresh_features(E_all)
-            E_tilde = _material_all(material, xn, feat, nbr, anchors).double()
+            mat_in.refresh(material, E_all)
+            E_tilde = mat_in.moduli_all(material).double()
             material_out = material
         if cfg.material_mode == "closed_form":
-            E_tilde = _closed_form_moduli(cfg, field_net, xw, xn, scale, vol, axes, handles_of, n_fr, n_E)
+            psi = _unit_energy_densities(cfg, s, field_net, handles, obs.n)
+            E_tilde = closed_form_moduli(psi, s.vol, cfg.w_energy, cfg.w_inv_E, n_E, cfg.closed_form_power)
             material_out = None
             skipped.append(f"no material network (closed-form E, power {cfg.closed_form_power:g})")
         E = (E_tilde * cfg.E_scale).numpy()
-        # world handles, frame 0 = identity, per trajectory
-        qn = (q_par / q_par.norm(dim=-1, keepdim=True)).double().numpy()
-        tn = t_par.double().numpy()
-    handles = []
-    k = 0
-    ident = np.zeros((1, H, 7))
-    ident[..., 0] = 1.0
-    for T in traj.seg_frames:
-        hw = to_world(qn[k:k + T - 1], tn[k:k + T - 1], centre, scale)
-        handles.append(np.concatenate([ident, hw], 0))
-        k += T - 1
 
     result = FitResult(
         config=cfg, field=field_net, material=material_out, E=E, nu=cfg.nu,
-        axes=np.asarray(axes.double().numpy()), handles=handles, losses=losses, info={},
-        kinematic_fit={}, rest_points=rest.copy(), volume=np.asarray(scene.volume, float).copy(),
-        mass=np.asarray(scene.mass, float).copy(), fingerprint=scene.fingerprint(),
-        scene_name=scene.name, scene_source=getattr(scene, "source", ""),
+        axes=np.asarray(s.axes.double().numpy()), handles=handles.world(obs.seg_frames, s.centre, s.scale),
+        losses=losses, info={}, kinematic_fit={}, rest_points=s.rest.copy(),
+        volume=np.asarray(scene.volume, float).copy(), mass=np.asarray(scene.mass, float).copy(),
+        fingerprint=scene.fingerprint(), scene_name=scene.name, scene_source=getattr(scene, "source", ""),
     )
     result.kinematic_fit = kinematic_fit(result, scene, segments)
     if joint is not None:
-        from gdgen.fit.anchors import anchor_weights
-
-        w_rest, _ = result.eigenmodes(rest)
-        result.joint_anchors = {"points": joint["points"], "w": anchor_weights(joint, rest, w_rest)}
-    fit_time = time.perf_counter() - t_start
+        w_rest, _ = result.eigenmodes(s.rest)
+        result.joint_anchors = {"points": joint["points"], "w": anchor_weights(joint, s.rest, w_rest)}
     result.info = {
-        "fit_time_s": fit_time, "n_points": N, "J": J, "n_trajectories": len(segments),
-        "steps": [cfg.steps_stage1, cfg.steps_stage2], "seed": int(seed),
+        "fit_time_s": time.perf_counter() - t_start, "n_points": s.n_points, "J": s.n_handles,
+        "n_trajectories": len(segments), "steps": [cfg.steps_stage1, cfg.steps_stage2], "seed": int(seed),
         "final_losses": {k: (float(np.nanmean(v[-20:])) if len(v) and not np.all(np.isnan(v[-20:])) else None)
                          for k, v in losses.items()},
         "E_median_Pa": np.median(E, 0).tolist(), "kinematic_fit": dict(result.kinematic_fit),
@@ -552,46 +574,24 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
 
 
 @torch.no_grad()
-def _closed_form_moduli(cfg: FitConfig, field_net, xw, xn, scale, vol, axes, handles_of, n_fr: int,
-                        n_E: int) -> torch.Tensor:
-    """Per-point moduli E~ (N,4) that minimise the paper's material terms for the fitted motion.
-
-    Per point i and term k the stage-2 loss has w_energy v_i E_ik psi_ik + w_inv_E / (N n_E E_ik)
-    (v_i = vol_i / sum vol, psi_ik the frame-mean energy density of term k at unit modulus
-    under the fitted handles: iso = mu + lambda terms per unit E_iso, aniso per unit E_k),
-    minimised at E_ik = sqrt(w_inv_E / (N n_E w_energy v_i psi_ik)) (power 1/2; the contrastive
-    term is left out). ``closed_form_power`` p != 1/2 uses (that)^(2p) rescaled to the same
-    median. psi is floored at 1e-4 of its maximum over points (a dynamic range of 1e2 at p = 1/2)
-    so unstrained points get a finite stiffness."""
-    N = len(xw)
-    fr = torch.arange(n_fr)
-    R, t = handles_of(fr)
-    w, gw = field_net.weights(xw, with_grad=True)
-    unit = torch.ones(4, dtype=xw.dtype)
-    psi = torch.zeros(N, 4, dtype=torch.float64)
-    for s0 in range(0, n_fr, 8):
-        _, F = deform_with_F(xn, w, gw * scale, R[s0:s0 + 8], t[s0:s0 + 8])
-        terms = energy_terms(F, unit, cfg.nu, axes, cfg.stable).double()  # (b,N,5)
+def _unit_energy_densities(cfg: FitConfig, s: FitSetup, field_net, handles: _Handles, n_frames: int) -> torch.Tensor:
+    """psi (N,4) float64: the frame-mean energy density per unit modulus of the fitted motion
+    on every sample point ([iso = mu + lambda terms per unit E_iso, aniso_k per unit E_k],
+    negative parts clamped to 0), floored at 1e-4 of its maximum over points (a dynamic range
+    of 1e2 in :func:`~gdgen.fit.losses.closed_form_moduli` at power 1/2) so unstrained points
+    get a finite stiffness."""
+    R, t = handles.of(torch.arange(n_frames))
+    w, gw = field_net.weights(s.xw, with_grad=True)
+    unit = torch.ones(4, dtype=s.xw.dtype)
+    psi = torch.zeros(s.n_points, 4, dtype=torch.float64)
+    for s0 in range(0, n_frames, 8):
+        _, F = deform_with_F(s.xn, w, gw * s.scale, R[s0:s0 + 8], t[s0:s0 + 8])
+        terms = energy_terms(F, unit, cfg.nu, s.axes, cfg.stable).double()  # (b,N,5)
         iso = (terms[..., 0] + terms[..., 1]).clamp_min(0.0)
         psi[:, 0] += iso.sum(0)
         psi[:, 1:] += terms[..., 2:].clamp_min(0.0).sum(0)
-    psi = psi / n_fr
-    psi = torch.maximum(psi, 1e-4 * psi.max(0).values.clamp_min(1e-300))
-    v = (vol / vol.sum()).double()[:, None]
-    E = torch.sqrt(cfg.w_inv_E / (N * n_E * cfg.w_energy * v * psi))
-    p = float(cfg.closed_form_power)
-    if p != 0.5:
-        med = E.median(0).values
-        E = E ** (2 * p)
-        E = E * med / E.median(0).values
-    if n_E == 1:
-        E[:, 1:] = 0.0
-    return E
-
-
-def _material_all(material, xn, feat, nbr, anchors, chunk: int = 4096) -> torch.Tensor:
-    out = [material(xn[s:s + chunk], feat, nbr[s:s + chunk], anchors) for s in range(0, len(xn), chunk)]
-    return torch.cat(out)
+    psi = psi / n_frames
+    return torch.maximum(psi, 1e-4 * psi.max(0).values.clamp_min(1e-300))
 
 
 def kinematic_fit(result: FitResult, scene, segments=None) -> dict:
@@ -626,9 +626,10 @@ def fit_eigenmodes_geometry_only(scene, config: FitConfig | dict | None = None, 
     cfg = FitConfig.coerce(config)
     _check_handles(scene, cfg)
     t_start = time.perf_counter()
-    dtype, gen, rest, N, centre, scale, J, H, xw, xn, vol, axes = _setup(scene, cfg, seed)
+    s = make_setup(scene, cfg, seed)
+    dtype, gen, N, H, xw, xn, vol, axes = s.dtype, s.gen, s.n_points, s.H, s.xw, s.xn, s.vol, s.axes
     with _f32_init():
-        field_net = EigenmodeField(J, cfg.mlp_layers, cfg.mlp_width, centre, scale / cfg.notraj_input_gain)
+        field_net = EigenmodeField(s.n_handles, cfg.mlp_layers, cfg.mlp_width, s.centre, s.scale / cfg.notraj_input_gain)
     _apply_dirichlet(field_net, scene, cfg)
     field_net = field_net.to(dtype)
     # unit-std columns: the ortho term starts near its optimum (no recon term to grow them)
@@ -642,6 +643,7 @@ def fit_eigenmodes_geometry_only(scene, config: FitConfig | dict | None = None, 
     B = cfg.notraj_samples
     losses = {"total": [], "energy": [], "ortho": [], "fixed": []}
     fixed_sample = _fixed_sampler(scene, xw, gen, nc)
+    sample_fixed = (lambda: None) if fixed_sample is None else fixed_sample
     bar = _progress(cfg.steps_notraj, progress, f"gdgen eigenmodes {scene.name}")
     eye = torch.eye(3, dtype=dtype)
     for step in range(cfg.steps_notraj):
@@ -655,11 +657,10 @@ def fit_eigenmodes_geometry_only(scene, config: FitConfig | dict | None = None, 
         # its size (else the energy alone is minimised by shrinking every column to 0)
         rms = torch.cat([torch.ones(1, dtype=dtype), w[:, 1:].pow(2).mean(0).sqrt().clamp_min(1e-6)])
         z = z / rms[None, :, None, None]
-        _, F = deform_with_F(xn[cid], w, gw * scale, eye + z[..., :3], z[..., 3])
-        vc = vol[cid] / vol[cid].sum()
-        W = (energy_terms(F, E_t, cfg.nu, axes, cfg.stable).sum(-1) * vc).sum(-1).mean()
+        _, F = deform_with_F(xn[cid], w, gw * s.scale, eye + z[..., :3], z[..., 3])
+        W = mean_energy(F, E_t, cubature_weights(vol[cid]), cfg.nu, axes, cfg.stable)
         l_orth = ortho_loss(field_net(xw[cid]))
-        l_fix = _fixed_loss(field_net, fixed_sample).to(dtype)
+        l_fix = fixed_loss(field_net, sample_fixed(), dtype)
         loss = cfg.w_energy * W + cfg.notraj_w_ortho * l_orth + cfg.w_fixed * l_fix
         _check_finite(loss, "geometry-only", step, energy=W, ortho=l_orth, fixed=l_fix)
         opt.zero_grad(set_to_none=True)
@@ -677,12 +678,12 @@ def fit_eigenmodes_geometry_only(scene, config: FitConfig | dict | None = None, 
     cfg_out = cfg.update({"mode": "no_trajectory"})
     result = FitResult(
         config=cfg_out, field=field_net, material=None, E=E, nu=cfg.nu, axes=axes.double().numpy(),
-        handles=[], losses=losses, info={}, kinematic_fit={}, rest_points=rest.copy(),
+        handles=[], losses=losses, info={}, kinematic_fit={}, rest_points=s.rest.copy(),
         volume=np.asarray(scene.volume, float).copy(), mass=np.asarray(scene.mass, float).copy(),
         fingerprint=scene.fingerprint(), scene_name=scene.name, scene_source=getattr(scene, "source", ""),
     )
     result.info = {
-        "fit_time_s": time.perf_counter() - t_start, "n_points": N, "J": J, "n_trajectories": 0,
+        "fit_time_s": time.perf_counter() - t_start, "n_points": N, "J": s.n_handles, "n_trajectories": 0,
         "steps": [cfg.steps_notraj], "seed": int(seed),
         "final_losses": {k: float(np.mean(v[-20:])) for k, v in losses.items() if v},
         "skipped": ["no reconstruction (no observed trajectory used)",

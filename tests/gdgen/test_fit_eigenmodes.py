@@ -2,7 +2,8 @@
 import numpy as np
 import torch
 
-from gdgen.fit.eigenmodes import EigenmodeField, ortho_loss
+from gdgen.fit.eigenmodes import EigenmodeField
+from gdgen.fit.losses import ortho_loss
 from gdgen.fit.handles import deform, deform_with_F, quat_to_matrix
 from gdgen.fit.material_field import knn_indices, lsq_gradient, lsq_gradient_operator, local_variance
 
