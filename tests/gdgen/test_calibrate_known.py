@@ -1,0 +1,103 @@
+"""gdgen.sim.calibrate.calibrate against a known answer.
+
+The "observation" is simulated by the reduced solver itself from a hand-made model whose
+moduli are multiplied by a known stiffness scale s* and damped with a known strain-rate damping
+time gamma*; the calibration starts from the unscaled model and must find s* and gamma*.
+
+Tolerances, from how :func:`calibrate` searches (default :class:`CalibConfig`):
+
+* stiffness: a grid of n_grid = 9 values of log10 s, evenly spaced over +-3 decades around the
+  reference scale s0 (spacing D = 6/8 = 0.75 decades), then golden-section search inside the
+  bracket [x_(i-1), x_(i+1)] (width 2D = 1.5 decades) of the best grid point: the first of
+  n_golden = 5 iterations places two interior points, each further one shrinks the bracket by
+  r = (sqrt 5 - 1)/2, so the bracket that holds the minimiser (the loss is unimodal there) ends
+  2D r^(n_golden-1) = 0.219 decades wide, and the reported scale is one of its two interior
+  points: |log10(s / s*)| <= 0.219. s* is placed between grid points (log10(s*/s0) = 0.4, 1.1)
+  so the golden-section search, not the grid, has to find it.
+* damping: gamma is picked from the discrete candidates damping_grid x dt = {0, 0.03, 0.1, 0.3,
+  1} dt, consecutive ones a factor >= 3 apart; gamma* is one of them, so recovering it means
+  returning exactly that candidate.
+
+Where the search cannot recover a known answer, the case is an xfail(strict) with the measured
+numbers: gamma is searched after s, at the s of the undamped search, and only on the grid;
+whenever the golden-section residual in s costs more loss than the damping term changes, a
+neighbouring gamma compensates it. The observation itself is reproduced exactly by the
+calibration's scorer at (s*, gamma*) (loss 0), so these are failures of the search, not of the
+model class.
+"""
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from gdgen.sim.calibrate import CalibConfig, calibrate, make_solver, observed_loss, reference_scale
+from gdgen.sim.reduced_solver import SolverConfig
+from gdgen.sim.synthetic import lattice_box, smooth_model, synthetic_scene
+
+DT = 1 / 30  # s, frame step of the observation
+N_OBS = 20  # observed frames (0.63 s)
+SOLVER = SolverConfig(n_cubature=10**9)  # every sample point is a cubature point (90 < calib_cubature)
+
+
+def _cantilever():
+    """A 0.4 x 0.08 x 0.08 m bar of 10 x 3 x 3 lattice points (1000 kg/m^3, E_iso = 1e5 Pa, nu
+    0.3), 4 Gaussian-RBF handles, clamped over its first 0.04 m: it sags and swings under
+    gravity (-z)."""
+    pts, v = lattice_box([0.4, 0.08, 0.08], [10, 3, 3])
+    model = smooth_model(pts, v, n_handles=4, seed=0, E=(1e5, 0.0, 0.0, 0.0))
+    fixed = pts[:, 0] < -0.2 + 0.04 + 1e-9
+    return model, fixed
+
+
+def _observed(s_rel: float, gamma_dt: float):
+    """(unscaled model, scene observed with s* = s0 10^s_rel and gamma* = gamma_dt x DT, s*, gamma*)."""
+    model, fixed = _cantilever()
+    # s0 (the centre of the calibration's grid) depends on mass, gravity and size only, the
+    # same for every s*: read it off a two-frame scene of the same body
+    s0 = reference_scale(model, synthetic_scene(model, fixed, dt=DT, n_obs=2, n_future=1, n_novel=1))
+    s_star, gamma_star = s0 * 10.0**s_rel, gamma_dt * DT
+    truth = replace(model, E=model.E * s_star)
+    scene = synthetic_scene(truth, fixed, dt=DT, n_obs=N_OBS, n_future=1, n_novel=1, damping=gamma_star,
+                            n_cubature=SOLVER.n_cubature)
+    return model, scene, s_star, gamma_star
+
+
+def _stiffness_tolerance(c: CalibConfig) -> float:
+    """Width (decades) of the golden-section bracket after the search (module docstring)."""
+    r = (np.sqrt(5.0) - 1.0) / 2.0
+    spacing = 2.0 * c.decades / (c.n_grid - 1)
+    return 2.0 * spacing * r ** (c.n_golden - 1)
+
+
+CASES = [
+    pytest.param(0.4, 1.0, id="s0x10^0.4-gamma1dt"),
+    pytest.param(1.1, 0.3, id="s0x10^1.1-gamma0.3dt"),
+    pytest.param(1.1, 0.0, id="s0x10^1.1-undamped"),
+    pytest.param(0.4, 0.3, id="s0x10^0.4-gamma0.3dt", marks=pytest.mark.xfail(strict=True, reason=(
+        "damping not recovered: s is found at gamma = 0 with log10 error +0.038 (within the 0.219 "
+        "bound), and at that s gamma = 0.1 dt scores 3.5e-3 < 0.3 dt (the truth scores 0 at s*); "
+        "gamma is never refined jointly with s"))),
+    pytest.param(-0.6, 0.0, id="s0x10^-0.6-undamped", marks=pytest.mark.xfail(strict=True, reason=(
+        "spurious damping: an undamped observation calibrates to gamma = 0.3 dt (loss 6.5e-3) "
+        "because s is off by -0.025 decades after the golden section; gamma is never refined "
+        "jointly with s"))),
+]
+
+
+@pytest.mark.parametrize("s_rel,gamma_dt", CASES)
+def test_calibration_recovers_known_stiffness_and_damping(s_rel, gamma_dt):
+    model, scene, s_star, gamma_star = _observed(s_rel, gamma_dt)
+    # the answer is in the model class: the calibration's own scorer reproduces the observation
+    # at (s*, gamma*) (same solver, same inputs: the rollout is deterministic)
+    solver = make_solver(model, scene, SOLVER)
+    solver.set_stiffness_scale(s_star)
+    solver.cfg.damping = gamma_star
+    assert observed_loss(solver, scene) <= 1e-12
+    calib = CalibConfig()
+    cal = calibrate(model, scene, SOLVER, calib)
+    err = abs(np.log10(cal["stiffness_scale"] / s_star))
+    print(f"s*/s0 = 10^{s_rel}, gamma* = {gamma_dt} dt: log10 error {err:.4f} "
+          f"(bound {_stiffness_tolerance(calib):.3f}), gamma = {cal['damping'] / DT:.2f} dt, loss {cal['loss']:.2e}")
+    assert np.isfinite(cal["loss"])
+    assert err <= _stiffness_tolerance(calib)
+    assert cal["damping"] == pytest.approx(gamma_star, abs=1e-12 * DT)
