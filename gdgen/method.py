@@ -4,7 +4,7 @@ fit: observation-driven eigenmodes + anisotropic material field (Torch, :mod:`gd
 then the global stiffness scale and strain-rate damping calibrated on the observed window
 (:mod:`gdgen.sim.calibrate`: once for rollouts from rest, once more for continuations,
 which the ``future`` rollout uses). rollout: the reduced anisotropic backward-Euler Newton
-simulator (:mod:`gdgen.sim.reduced_solver`) on the scene's sample points; ``covariances``
+simulator (:class:`gdgen.sim.ReducedSolver`) on the scene's sample points; ``covariances``
 gives Sigma' = F Sigma F^T for splat scenes.
 """
 from __future__ import annotations
@@ -51,7 +51,7 @@ class ReducedMethodConfig:
         if cfg.preset not in ("default", "quick"):
             raise ValueError(f"unknown preset '{cfg.preset}' (use 'default' or 'quick')")
         from gdgen.sim.calibrate import CalibConfig
-        from gdgen.sim.reduced_solver import SolverConfig
+        from gdgen.sim.config import SolverConfig
 
         for key, klass in (("solver", SolverConfig), ("calib", CalibConfig)):
             sub = getattr(cfg, key)
@@ -78,7 +78,7 @@ class ReducedMethodConfig:
 
 def solver_and_calib_configs(cfg: ReducedMethodConfig):
     from gdgen.sim.calibrate import CalibConfig
-    from gdgen.sim.reduced_solver import SolverConfig
+    from gdgen.sim.config import SolverConfig
 
     if cfg.preset == "quick":
         sc = SolverConfig(n_cubature=200, max_iter=15)
@@ -146,11 +146,10 @@ def rollout_reduced(fitted: Fitted, scene, segment: str) -> np.ndarray:
     cfg = fitted.payload["solver_cfg"]
     if segment == "future":
         cfg = fitted.payload.get("future_cfg", cfg)
-    pts, solver = segment_rollout(fitted.payload["model"], scene, segment, cfg)
-    fitted.info.setdefault("newton", {})[segment] = dict(solver.newton_summary(),
-                                                         time_s=time.perf_counter() - t0)
-    fitted.payload.setdefault("Zs", {})[segment] = solver.last_Zs  # (T,3,K) for covariances()
-    return check_rollout(pts, scene, segment)
+    res = segment_rollout(fitted.payload["model"], scene, segment, cfg)
+    fitted.info.setdefault("newton", {})[segment] = dict(res.stats.summary(), time_s=time.perf_counter() - t0)
+    fitted.payload.setdefault("Zs", {})[segment] = res.Z  # (T,3,K) for covariances()
+    return check_rollout(res.points, scene, segment)
 
 
 def covariances_reduced(fitted: Fitted, scene, segment: str) -> np.ndarray:

@@ -41,25 +41,22 @@ def run(J: int, n_cub: int, steps: int, project: int, n_points: int, reuse: bool
     for _ in range(max(1, repeat)):
         s = ReducedSolver(model, 1 / 30, fixed=fixed, config=SolverConfig(
             n_cubature=n_cub, project=project, hessian_reuse=reuse, **solver_kw))
-        Fext = s.external_load([0.0, 0.0, -9.81])
-        Z = np.zeros((3, s.K))
-        V = np.zeros_like(Z)
-        Z, V = s.step(Z, V, Fext)  # warm-up (kernel compile / caches)
-        s.stats.clear()
-        s.hessian_assemblies = 0
-        s.warps = 0
+        control = s.control([0.0, 0.0, -9.81])
+        state = s.rest_state()
+        s.step(state, state, control)  # warm-up (kernel compile / caches)
+        s.stats.reset()
         with threadpool_limits(1, user_api="blas"):
             t0 = time.perf_counter()
             for _ in range(steps):
-                Z, V = s._step(Z, V, Fext)
+                s.integrator.step(state, state, control, s.h)
             elapsed = time.perf_counter() - t0
         rates.append(steps / elapsed)
-        its.append(np.mean([st.iterations for st in s.stats]))
-        hess.append(s.hessian_assemblies / steps)
-        warps.append(getattr(s, "warps", 0) / steps)  # (a solver from before warping has none)
-        conv.append(np.mean([st.converged for st in s.stats]))
+        its.append(float(s.stats.iterations.mean()))
+        hess.append(s.stats.hessian_assemblies / steps)
+        warps.append(s.stats.warps / steps)
+        conv.append(s.stats.converged_fraction)
     med = float(np.median(rates))
-    return {"J": J, "cubature": len(s.cub), "points": len(X), "K": s.K, "steps_per_s": med,
+    return {"J": J, "cubature": len(s.system.cub), "points": len(X), "K": s.K, "steps_per_s": med,
             "steps_per_s_min": float(min(rates)), "steps_per_s_max": float(max(rates)),
             "newton_per_step": float(np.mean(its)), "ms_per_newton_iter": 1e3 / (med * float(np.mean(its))),
             "hessians_per_step": float(np.mean(hess)), "warps_per_step": float(np.mean(warps)), "converged": float(np.mean(conv))}

@@ -9,7 +9,7 @@ What we changed, and why:
 - weights: :func:`gdgen.fit.fit_eigenmodes_geometry_only` (the shared geometry-only trainer:
   random affine perturbations, the paper's Neo-Hookean energy, ortho loss), so the only
   differences from GDGen are the observation-driven eigenmodes and the anisotropic field;
-- simulation: the shared reduced solver :mod:`gdgen.sim.reduced_solver` (same integrator,
+- simulation: the shared reduced solver :class:`gdgen.sim.ReducedSolver` (same integrator,
   contact, damping, fixed points), isotropic constant E, no anisotropic term;
 - material: the original takes E from the user; here its single global stiffness (and the
   strain-rate damping) are calibrated on the observed window exactly as GDGen's scalars are

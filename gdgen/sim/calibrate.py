@@ -28,7 +28,10 @@ import numpy as np
 
 from gdcore.methods import Diverged
 from gdcore.metrics import score_segment
-from gdgen.sim.reduced_solver import ReducedSolver, SolverConfig
+from gdgen.sim.config import SolverConfig
+from gdgen.sim.integrator import State
+from gdgen.sim.reduced_solver import ReducedSolver
+from gdgen.sim.rollout import RolloutResult
 
 
 @dataclass
@@ -61,22 +64,21 @@ def reference_scale(model, scene) -> float:
 def observed_loss(solver: ReducedSolver, scene, n_frames: int | None = None, start: int = 0) -> float:
     """Normalised error of a rollout against the observed window: from rest (``start`` = 0)
     or, for ``start`` > 0 (tracked only), from the projected state of frame ``start`` with the
-    finite-difference velocity of frames start-1, start (the continuation the future uses)."""
+    finite-difference velocity of frames start-1, start (the continuation the future uses).
+    A diverged rollout scores +inf."""
     seg = scene.observed
     T = seg.n_frames if n_frames is None else min(n_frames, seg.n_frames)
     g = seg.gravity if seg.gravity is not None else scene.gravity
-    Z0 = V0 = None
+    state0 = None
     if start > 0:
         Z1 = solver.project_points(seg.points[start])
-        V0 = (Z1 - solver.project_points(seg.points[start - 1])) / scene.dt
-        Z0 = Z1
-    try:
-        Zs, _ = solver.rollout(T - start, g, seg.external_force(scene.n_points), Z0=Z0, V0=V0)
-    except Diverged:
+        state0 = State(Z1, (Z1 - solver.project_points(seg.points[start - 1])) / scene.dt)
+    res = solver.simulate(T - start, solver.control(g, seg.external_force(scene.n_points)), state0,
+                          raise_diverged=False)
+    if res.diverged is not None:
         return float("inf")
-    pred = solver.frames_to_points(Zs)
     sub = _truncate(seg, T, start)
-    s = score_segment(pred, sub, scene.bbox_diag)
+    s = score_segment(res.points, sub, scene.bbox_diag)
     return float(s.get("l2", s["chamfer"]))
 
 
@@ -106,7 +108,7 @@ def calibrate(model, scene, solver_cfg: SolverConfig, calib: CalibConfig | None 
         key = (round(log_s, 9), gamma)
         if key not in cache:
             solver.set_stiffness_scale(10.0**log_s)
-            solver.cfg.damping = gamma
+            solver.set_damping(gamma)
             n = None if start > 0 else calib.calib_frames
             cache[key] = observed_loss(solver, scene, n, start)
         return cache[key]
@@ -169,32 +171,28 @@ def calibrate_continuation(model, scene, solver_cfg: SolverConfig, calib: CalibC
                      center_scale=None if main is None else main["stiffness_scale"])
 
 
-def segment_rollout(model, scene, segment: str, solver_cfg: SolverConfig, progress: bool = False):
-    """Physics rollout (T,N,3) of ``segment`` ('observed' | 'future' | 'novel') on the sample
-    points; returns (points, solver) so callers can read Newton stats and the DOFs."""
+def segment_rollout(model, scene, segment: str, solver_cfg: SolverConfig, progress: bool = False) -> RolloutResult:
+    """Physics rollout of ``segment`` ('observed' | 'future' | 'novel') on the sample points with
+    a fresh solver: a :class:`RolloutResult` (points (T,N,3) m, DOFs (T,3,K), Newton statistics).
+    observed / novel start from rest (frame 0 = rest); future continues from :func:`end_state`."""
     seg = scene.segment(segment)
     if seg is None:
         raise ValueError(f"scene '{scene.name}' has no '{segment}' segment")
     solver = make_solver(model, scene, solver_cfg)
     N = scene.n_points
     if segment in ("observed", "novel"):
-        Zs, _ = solver.rollout(seg.n_frames, seg.gravity, seg.external_force(N), progress=progress)
-    else:
-        obs = scene.observed
-        Z0, V0 = end_state(solver, scene)
-        g = seg.gravity if seg.gravity is not None else obs.gravity
-        Zs, _ = solver.rollout(seg.n_frames, g, seg.external_force(N), Z0=Z0, V0=V0, include_start=False,
-                               progress=progress)
-    solver.last_Zs = Zs
-    return solver.frames_to_points(Zs), solver
+        return solver.simulate(seg.n_frames, solver.control(seg.gravity, seg.external_force(N)), progress=progress)
+    g = seg.gravity if seg.gravity is not None else scene.observed.gravity
+    return solver.simulate(seg.n_frames, solver.control(g, seg.external_force(N)), end_state(solver, scene),
+                           include_start=False, progress=progress)
 
 
-def end_state(solver: ReducedSolver, scene):
-    """(Z_T, V_T) at the end of the observed window (see module docstring)."""
+def end_state(solver: ReducedSolver, scene) -> State:
+    """State (Z_T, V_T) at the end of the observed window (see module docstring)."""
     obs = scene.observed
     if obs.tracked and obs.n_frames >= 2:
         Z1 = solver.project_points(obs.points[-1])
         Z0 = solver.project_points(obs.points[-2])
-        return Z1, (Z1 - Z0) / scene.dt
-    Zs, Vs = solver.rollout(obs.n_frames, obs.gravity, obs.external_force(scene.n_points))
-    return Zs[-1], Vs[-1]
+        return State(Z1, (Z1 - Z0) / scene.dt)
+    res = solver.simulate(obs.n_frames, solver.control(obs.gravity, obs.external_force(scene.n_points)))
+    return State(res.Z[-1], res.V[-1])

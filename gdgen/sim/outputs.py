@@ -9,7 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gdgen.sim.reduced_solver import ReducedSolver, gradient_basis, point_basis
+from gdgen.sim.reduced_solver import ReducedSolver
+from gdgen.sim.system import gradient_basis, point_basis
 
 
 def _save_npy(path: Path, arr: np.ndarray) -> None:

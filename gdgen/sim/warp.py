@@ -1,6 +1,6 @@
 """Rotation-warped lagged stiffness for the reduced solver's Newton matrix.
 
-The reduced solver (:mod:`gdgen.sim.reduced_solver`) keeps the elastic Hessian of an earlier
+The reduced solver's Newton matrix (:mod:`gdgen.sim.newton_matrix`) keeps the elastic Hessian of an earlier
 configuration (a Hessian assembly costs ~20 energy evaluations) and corrects it with secant
 (BFGS) pairs. Most of what makes a lagged Hessian stale in the built-in scenes is *rotation*: a
 bending bar or a swinging link turns its stiffness with it. This module turns it back
@@ -28,6 +28,8 @@ energy, so warping changes the path to the step's minimiser, never the minimiser
 from __future__ import annotations
 
 import numpy as np
+
+from gdgen.sim.kernels import HESSIAN_BLOCKS
 
 
 def spatial_clusters(points: np.ndarray, n: int, iters: int = 25) -> np.ndarray:
@@ -80,8 +82,6 @@ def free_cluster_blocks(Bt: np.ndarray, B: np.ndarray) -> np.ndarray:
     Bt (k, K, 6K) (Bt[k][q, t K + p] = H_k[a, p, c, q] for the t-th pair (a, c), a <= c, of
     :data:`gdgen.sim.kernels.HESSIAN_BLOCKS`) and the free basis B (K, r). Diagonal blocks are
     symmetrised and the blocks c < a are the transposes, as in the full assembly."""
-    from gdgen.sim.kernels import HESSIAN_BLOCKS
-
     k, K, _ = Bt.shape
     r = B.shape[1]
     # T[k, t][r1, s1] = sum_{q,p} B[q, r1] Bt[k][q, t K + p] B[p, s1] = (B^T block_t B)[s1, r1]

@@ -57,8 +57,9 @@ def test_stretched_bar_static_elongation_matches_closed_form():
     forces[end, 0] = F_tot / end.sum()
     # one backward-Euler step with h = 1e4 s is the static solve: the kinetic term scales as 1/h^2
     s = ReducedSolver(model, 1e4, fixed=fixed, config=SolverConfig(n_cubature=10**6, tol=1e-9, max_iter=50))
-    Z, _ = s.step(np.zeros((3, s.K)), np.zeros((3, s.K)), s.external_load(np.zeros(3), forces))
-    x = s.positions(Z)
+    state = s.rest_state()
+    s.step(state, state, s.control(np.zeros(3), forces))
+    x = s.positions(state.Z)
     delta = float((x[end, 0] - X[end, 0]).mean())
     A, L = (n * h) ** 2, X[:, 0].max()
     closed = F_tot * L / (E * A)   # delta = F L / (E A), small strain (eps = 1e-3 here)
@@ -67,4 +68,4 @@ def test_stretched_bar_static_elongation_matches_closed_form():
     # reduced basis and the O(eps) geometric nonlinearity
     print(f"bar elongation {delta:.5g} m vs F L / (E A) = {closed:.5g} m")
     assert abs(delta / closed - 1) < 1.0 / nx + 0.02, (delta, closed)
-    assert s.stats[-1].converged
+    assert s.stats.steps[-1].converged

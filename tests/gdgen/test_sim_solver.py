@@ -36,7 +36,7 @@ def test_step_energy_gradient_and_hessian_match_finite_differences(aniso):
     Zn = 0.02 * rng.standard_normal((3, s.K))
     ctx = s.make_context(Zn, 0.1 * rng.standard_normal((3, s.K)), s.external_load(G, 0.1 * rng.standard_normal(X.shape)))
     Z = Zn + 0.05 * rng.standard_normal((3, s.K))
-    assert (ctx["lam_n"] > 0).any()  # some points in contact at the step start: friction is active
+    assert (ctx.lam_n > 0).any()  # some points in contact at the step start: friction is active
     e, g, H = s.step_energy(Z, ctx)
     h = 1e-6
     gfd = np.zeros(g.size)
@@ -62,16 +62,17 @@ def test_handle_layout_matches_reduced_model_positions_and_F():
     Z = handle_index(z)
     np.testing.assert_allclose(handle_unindex(Z), z)
     np.testing.assert_allclose(s.positions(Z), model.positions(z), atol=1e-14)
-    np.testing.assert_allclose(s.deformation_gradients(Z), model.deformation_gradient(z)[s.cub], atol=1e-13)
+    np.testing.assert_allclose(s.deformation_gradients(Z), model.deformation_gradient(z)[s.system.cub], atol=1e-13)
     # the evaluation's F: one GEMM [Z | I3] [G2; E] into the (3, C, 3) layout the kernels read
-    s._F3[:] = np.nan
-    s._fill_F(Z)
-    np.testing.assert_allclose(s._F3.transpose(1, 0, 2), s.deformation_gradients(Z), atol=1e-13)
+    el = s.elastic_term
+    el.F_scratch[:] = np.nan
+    el.fill_F(Z)
+    np.testing.assert_allclose(el.F_scratch.transpose(1, 0, 2), s.deformation_gradients(Z), atol=1e-13)
 
 
 @pytest.mark.parametrize("shape", [(7,), (3, 1000, 3), (39, 3000), (1, 1)])
 def test_aligned_empty_is_cache_line_aligned_c_contiguous(shape):
-    from gdgen.sim.reduced_solver import aligned_empty
+    from gdgen.sim.system import aligned_empty
 
     for _ in range(8):  # several allocations: NumPy's own start addresses vary (16-byte aligned)
         a = aligned_empty(shape)
@@ -128,14 +129,13 @@ def test_newton_decreases_energy_every_accepted_iteration():
     model = _bar(E=(3e4, 1e4, 1e4, 6e4))
     X = model.rest_points
     s = ReducedSolver(model, 1 / 30, fixed=X[:, 0] < X[:, 0].min() + 1e-9, config=SolverConfig(damping=0.005))
-    Fext = s.external_load(G)
-    Z = np.zeros((3, s.K))
-    V = np.zeros_like(Z)
+    state, control = s.rest_state(), s.control(G)
     for _ in range(6):
-        Z, V = s.step(Z, V, Fext, record_energy=True)
-    for tr in s.energy_trace:
+        s.step(state, state, control, record_energy=True)
+    assert len(s.stats.energy_traces) == 6
+    for tr in s.stats.energy_traces:
         assert np.all(np.diff(tr) <= 1e-12 * np.abs(tr).max())
-    assert all(st.converged for st in s.stats)
+    assert s.stats.all_converged
 
 
 @pytest.mark.parametrize("damping", [0.0, 0.02])
@@ -152,8 +152,8 @@ def test_hessian_reuse_solves_the_same_backward_euler_steps(damping):
     for reuse in (False, True):
         s = ReducedSolver(model, 1 / 30, fixed=fixed, config=SolverConfig(hessian_reuse=reuse, damping=damping))
         Zs, _ = s.rollout(13, G)
-        out[reuse] = (s.frames_to_points(Zs), s.hessian_assemblies, s)
-        assert all(st.converged for st in s.stats)
+        out[reuse] = (s.frames_to_points(Zs), s.stats.hessian_assemblies, s)
+        assert s.stats.all_converged
     (x0, n0, s0), (x1, n1, _) = out[False], out[True]
     L = s0.scale_len
     assert np.abs(x1 - x0).max() < 10 * 12 * 2 * 1e-5 * L
@@ -175,17 +175,15 @@ def test_lbfgs_on_the_lagged_matrix_solves_the_same_steps_with_decreasing_energy
                       ("lagged", SolverConfig(lbfgs=0, refresh_ratio=0.5, damping=0.02)),
                       ("lbfgs", SolverConfig(quasi_newton=quasi_newton, damping=0.02))):
         s = ReducedSolver(model, 1 / 30, fixed=fixed, config=cfg)
-        Fext = s.external_load(G)
-        Z = np.zeros((3, s.K))
-        V = np.zeros_like(Z)
-        Zs = [Z]
+        state, control = s.rest_state(), s.control(G)
+        Zs = [state.Z]
         for _ in range(12):
-            Z, V = s.step(Z, V, Fext, record_energy=True)
-            Zs.append(Z)
-        assert all(st.converged for st in s.stats)
-        for tr in s.energy_trace:
+            s.step(state, state, control, record_energy=True)
+            Zs.append(state.Z)
+        assert s.stats.all_converged
+        for tr in s.stats.energy_traces:
             assert all(b <= a + 1e-12 * abs(a) for a, b in zip(tr, tr[1:]))
-        G13[name] = (s.frames_to_points(np.array(Zs)), s.hessian_assemblies, s.scale_len)
+        G13[name] = (s.frames_to_points(np.array(Zs)), s.stats.hessian_assemblies, s.scale_len)
     x0, _, L = G13["fresh"]
     x2, n2, _ = G13["lbfgs"]
     assert np.abs(x2 - x0).max() < 10 * 12 * 2 * 1e-5 * L
@@ -212,15 +210,15 @@ def test_predictor_moves_the_newton_start_not_the_solution():
     (J = 8 / 1000 points, 30 steps: 6.2 against 6.6 iterations per step), not asserted here."""
     model, fixed = _cantilever()
     s = ReducedSolver(model, 1 / 30, fixed=fixed)
-    Fext = s.external_load(G)
-    Z = np.zeros((3, s.K))
-    V = np.zeros_like(Z)
+    state, control = s.rest_state(), s.control(G)
     for _ in range(5):
-        Z, V = s.step(Z, V, Fext)
-    Z_pred, _ = s.step(Z, V, Fext)          # continues the previous step: predictor used
-    s._last = None
-    Z_plain, _ = s.step(Z, V, Fext)         # same state, no history: starts at Z_n + h V_n
-    D = Z_pred - Z_plain
+        s.step(state, state, control)
+    assert state.V_prev is not None
+    Z, V = state.Z, state.V
+    cont, plain = state.copy(), s.state(Z, V)   # plain: same Z, V, no previous velocity
+    s.step(cont, cont, control)                 # continues the previous step: predictor used
+    s.step(plain, plain, control)               # starts at Z_n + h V_n
+    D = cont.Z - plain.Z
     rms = np.sqrt(np.sum((D @ s.M) * D) / s.mass.sum())
     assert rms < 3 * s.cfg.tol * s.scale_len
     assert np.sqrt(np.sum((V @ s.M) * V) / s.mass.sum()) * s.h > 100 * s.cfg.tol * s.scale_len  # it moves
@@ -315,26 +313,27 @@ def test_hessian_block_assembly_matches_a_slow_numpy_reference(project, chunk, m
     NaN-poisoned first, so an unwritten element fails."""
     from gdgen.sim.kernels import eval_points
 
-    import gdgen.sim.reduced_solver as reduced_solver
+    import gdgen.sim.elastic as elastic
 
-    monkeypatch.setattr(reduced_solver, "_HESSIAN_CHUNK", chunk)
+    monkeypatch.setattr(elastic, "HESSIAN_CHUNK", chunk)
     model = _bar(E=(3e4, 0.0, 0.0, 0.0))
     s = ReducedSolver(model, 1 / 30, config=SolverConfig(n_cubature=120))
-    assert len(s.cub) == 72
+    sy, el = s.system, s.elastic_term
+    assert len(sy.cub) == 72
     Z = 0.15 * np.random.default_rng(9).standard_normal((3, s.K))
     s.elastic_hessian(Z, project)  # allocates the scratch buffers, binds the kernel to them
-    s._Hb[:] = np.nan
-    if s._Y is not None:
-        s._Y[:] = np.nan
+    assert len(el.hessian_scratch) >= 1
+    for buf in el.hessian_scratch:
+        buf[:] = np.nan
     Hs = s.elastic_hessian(Z, project)
     F = s.deformation_gradients(Z)
-    _, _, H = eval_points(F, s.mu, s.lam, s.alpha, s.axes, True, 1)
+    _, _, H = eval_points(F, el.mu, el.lam, el.alpha, sy.axes, True, 1)
     if project == 2:
         lam_, V = np.linalg.eigh(H)
         assert lam_.min() < -1e-6 * np.abs(lam_).max()  # the clamp matters at this deformation
         H = (V * np.maximum(lam_, 0.0)[:, None, :]) @ np.transpose(V, (0, 2, 1))
     H5 = H.reshape(-1, 3, 3, 3, 3)  # [n, a, b, c, d]
-    ref = np.einsum("n,npb,nabcd,nqd->apcq", s.cvol, s.G, H5, s.G).reshape(3 * s.K, 3 * s.K)
+    ref = np.einsum("n,npb,nabcd,nqd->apcq", sy.cvol, sy.G, H5, sy.G).reshape(3 * s.K, 3 * s.K)
     np.testing.assert_allclose(Hs, ref, rtol=0, atol=1e-10 * np.abs(ref).max())
 
 
@@ -363,9 +362,9 @@ def _rotate(Z, R):
 def _damping_energy(s, Z, Zn, gamma):
     """gamma/(2h) sum_c D'_c at Z for a step from Zn: the damped minus the undamped step energy."""
     zeros = np.zeros_like(Zn)
-    s.cfg.damping = 0.0
+    s.set_damping(0.0)
     e0 = s.step_energy(Z, s.make_context(Zn, zeros, zeros), order=0)[0]
-    s.cfg.damping = gamma
+    s.set_damping(gamma)
     e1 = s.step_energy(Z, s.make_context(Zn, zeros, zeros), order=0)[0]
     return e1 - e0
 
@@ -459,8 +458,8 @@ def test_lagged_matrix_does_not_stop_early_on_a_rotating_body():
         V0[:, :3] = W
         V0[:, 3] = -W @ c
         Zs, _ = s.rollout(31, np.zeros(3), V0=V0)
-        out[reuse] = (s.frames_to_points(Zs), s.hessian_assemblies)
-        assert all(st.converged for st in s.stats)
+        out[reuse] = (s.frames_to_points(Zs), s.stats.hessian_assemblies)
+        assert s.stats.all_converged
     L = s.scale_len
     assert np.abs(out[True][0] - out[False][0]).max() < 10 * 30 * 2 * 1e-5 * L
     assert out[True][1] < 10  # it did run on lagged matrices (the fresh run assembles ~60)
@@ -475,21 +474,22 @@ def test_cached_newton_inverse_follows_a_changed_damping():
 
     model, fixed = _cantilever()
     s = ReducedSolver(model, 1 / 30, fixed=fixed)
+    sy = s.system
     Fext = s.external_load(G)
-    Z = np.zeros((3, s.K))
-    V = np.zeros_like(Z)
-    Z, V = s.step(Z, V, Fext)
+    state = s.rest_state()
+    s.step(state, state, s.control(G))
+    Z, V = state.Z, state.V
     Q = np.kron(np.eye(3), s.basis)
     for gamma in (0.0, 0.3, 0.0):
-        s.cfg.damping = gamma
+        s.set_damping(gamma)
         ctx = s.make_context(Z, V, Fext)
-        inv = np.tril(s._newton_inverse_matrix(ctx))
+        inv = np.tril(s.newton.inverse(ctx))
         inv = inv + np.tril(inv, -1).T
-        ZH = s._H_Z
+        ZH = s.newton.H_Z
         F = s.deformation_gradients(ZH)
-        M = damping_gn_numpy(F, s._visc, s.axes).reshape(-1, 3, 3, 3, 3)
-        H_gn = np.einsum("n,npb,nabcd,nqd->apcq", s.cvol, s.G, M, s.G).reshape(3 * s.K, 3 * s.K)
-        Ar = Q.T @ (ctx["A"] + s.elastic_hessian(ZH) + gamma / s.h * H_gn) @ Q
+        M = damping_gn_numpy(F, s.elastic_term.visc, sy.axes).reshape(-1, 3, 3, 3, 3)
+        H_gn = np.einsum("n,npb,nabcd,nqd->apcq", sy.cvol, sy.G, M, sy.G).reshape(3 * s.K, 3 * s.K)
+        Ar = Q.T @ (ctx.A + s.elastic_hessian(ZH) + gamma / s.h * H_gn) @ Q
         n = len(Ar)
         Ar += 1e-12 * np.trace(Ar) / n * np.eye(n)  # the solver's regularising shift
         ref = np.linalg.inv(Ar)
@@ -519,14 +519,15 @@ def test_damping_gauss_newton_hessian_matches_the_exact_one_at_the_step_start_an
     s = ReducedSolver(model, 1 / 30, config=SolverConfig(n_cubature=120, warp_clusters=0))
     Z = 0.1 * rng.standard_normal((3, s.K))
     gh = 4.0
-    s._fill_F(Z)
-    Hs = s._hessian_at_F(project=0, gh=gh)
+    sy, el = s.system, s.elastic_term
+    el.fill_F(Z)
+    Hs = el.hessian_at_F(project=0, gh=gh)
     Fz = s.deformation_gradients(Z)
-    _, _, He = eval_points(Fz, s.mu, s.lam, s.alpha, s.axes, True, 1)
-    H5 = (He + gh * damping_gn_numpy(Fz, s._visc, s.axes)).reshape(-1, 3, 3, 3, 3)
-    ref = np.einsum("n,npb,nabcd,nqd->apcq", s.cvol, s.G, H5, s.G).reshape(3 * s.K, 3 * s.K)
+    _, _, He = eval_points(Fz, el.mu, el.lam, el.alpha, sy.axes, True, 1)
+    H5 = (He + gh * damping_gn_numpy(Fz, el.visc, sy.axes)).reshape(-1, 3, 3, 3, 3)
+    ref = np.einsum("n,npb,nabcd,nqd->apcq", sy.cvol, sy.G, H5, sy.G).reshape(3 * s.K, 3 * s.K)
     np.testing.assert_allclose(Hs, ref, rtol=0, atol=1e-10 * np.abs(ref).max())
-    assert np.abs(Hs - s._hessian_at_F(project=0)).max() > 1e-2 * np.abs(ref).max()  # the damping part matters
+    assert np.abs(Hs - el.hessian_at_F(project=0)).max() > 1e-2 * np.abs(ref).max()  # the damping part matters
 
 
 @pytest.mark.parametrize("bad", [{"quasi_newton": "newton"}, {"refresh_iter": 0}, {"refresh_ratio": 0.0},
@@ -535,3 +536,37 @@ def test_invalid_solver_settings_are_rejected_by_name(bad):
     model = _bar()
     with pytest.raises(ValueError, match=next(iter(bad))):
         ReducedSolver(model, 1 / 30, config=SolverConfig(**bad))
+
+
+def test_state_control_stepping_reproduces_the_rollout_and_its_stats():
+    """The newton-style API (State, Control, step(state_in, state_out, control)) and simulate()
+    run the same steps: stepping by hand from rest gives the rollout's DOFs bit for bit (both
+    carry the previous velocity for the predictor), and the rollout's result carries its own
+    statistics (steps, assemblies) separately from the solver's running totals."""
+    model, fixed = _cantilever()
+    forces = np.zeros_like(model.rest_points)
+    forces[:, 1] = 1e-3
+    a = ReducedSolver(model, 1 / 30, fixed=fixed, config=SolverConfig(damping=0.01))
+    res = a.simulate(7, a.control(G, forces))
+    assert res.diverged is None and res.Z.shape == (7, 3, a.K) and res.points.shape == (7, len(a.X), 3)
+    np.testing.assert_array_equal(res.points, a.frames_to_points(res.Z))
+    assert res.stats.n_steps == 6 and res.stats.summary() == a.newton_summary()
+    b = ReducedSolver(model, 1 / 30, fixed=fixed, config=SolverConfig(damping=0.01))
+    state, control = b.rest_state(), b.control(G, forces)
+    Zs = [state.Z]
+    for _ in range(6):
+        rec = b.step(state, state, control)
+        assert rec is b.stats.steps[-1]
+        Zs.append(state.Z)
+    np.testing.assert_array_equal(np.array(Zs), res.Z)
+    np.testing.assert_array_equal(b.stats.iterations, res.stats.iterations)
+    again = a.simulate(3, a.control(G, forces))
+    assert again.stats.n_steps == 2 and a.stats.n_steps == 8
+
+
+def test_diverged_rollout_can_report_instead_of_raising():
+    model = _bar()
+    s = ReducedSolver(model, 1 / 30)
+    res = s.simulate(3, s.control(np.array([0.0, 0.0, np.nan])), raise_diverged=False)
+    assert res.diverged is not None and "non-finite" in res.diverged
+    assert len(res.Z) == 1  # only the start frame was completed

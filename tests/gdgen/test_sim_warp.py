@@ -100,14 +100,14 @@ def test_cluster_blocks_sum_to_the_free_hessian_with_fixed_points():
     model = _bar()
     X = model.rest_points
     s = ReducedSolver(model, 1 / 30, fixed=X[:, 0] < X[:, 0].min() + 1e-9, config=SolverConfig(warp_clusters=5))
-    assert s.n_removed > 0 and s.n_clusters == 5
-    Z = s._project(0.05 * np.random.default_rng(3).standard_normal((3, s.K)))
-    s._assemble_hessian(Z)
+    assert s.n_removed > 0 and s.system.n_clusters == 5
+    Z = s.system.project(0.05 * np.random.default_rng(3).standard_normal((3, s.K)))
+    s.newton.assemble(Z)
     Q = np.kron(np.eye(3), s.basis)
     ref = Q.T @ s.elastic_hessian(Z) @ Q
-    k = s.n_clusters
-    unwarped = warp_matrix(s._warp_blocks, np.broadcast_to(np.eye(3), (k, 3, 3)))
-    np.testing.assert_allclose(s._H_free, ref, rtol=0, atol=1e-11 * np.abs(ref).max())
+    k = s.system.n_clusters
+    unwarped = warp_matrix(s.newton.warp_blocks, np.broadcast_to(np.eye(3), (k, 3, 3)))
+    np.testing.assert_allclose(s.newton.H_free, ref, rtol=0, atol=1e-11 * np.abs(ref).max())
     np.testing.assert_allclose(unwarped, ref, rtol=0, atol=1e-11 * np.abs(ref).max())
     # free_cluster_blocks on hand-made buffers: symmetric diagonal blocks, (c, a) = (a, c)^T
     bl = free_cluster_blocks(np.random.default_rng(4).standard_normal((2, s.K, 6 * s.K)), s.basis)
@@ -124,19 +124,20 @@ def test_warp_is_exact_for_a_rigid_rotation_of_the_assembled_state():
     s = ReducedSolver(model, 1 / 30, config=SolverConfig(warp_clusters=6))
     rng = np.random.default_rng(5)
     Z = 0.08 * rng.standard_normal((3, s.K))
-    s._assemble_hessian(Z)
-    unwarped = s._H_free.copy()
+    nm = s.newton
+    nm.assemble(Z)
+    unwarped = nm.H_free.copy()
     R = _rot(rng)
     Zr = _rotate(Z, R)
-    s._fill_F(Zr)
-    assert s._warp_lagged_hessian()
+    s.elastic_term.fill_F(Zr)
+    assert nm.warp()
     fresh = s.elastic_hessian(Zr)
     scale = np.abs(fresh).max()
-    np.testing.assert_allclose(s._H_free, fresh, rtol=0, atol=1e-10 * scale)
+    np.testing.assert_allclose(nm.H_free, fresh, rtol=0, atol=1e-10 * scale)
     assert np.abs(unwarped - fresh).max() > 1e-2 * scale  # the rotation matters: the test has teeth
     # the same state again: no cluster has turned, nothing is re-warped (the secant pairs stay)
-    v = s._H_version
-    assert not s._warp_lagged_hessian() and s._H_version == v
+    v, w = nm.version, s.stats.warps
+    assert not nm.warp() and nm.version == v and s.stats.warps == w == 1
 
 
 @pytest.mark.parametrize("damping", [0.0, 0.02])
@@ -154,11 +155,11 @@ def test_warped_rollout_solves_the_same_steps(damping):
                       ("warped", SolverConfig(warp_clusters=8, warp_angle=0.0, damping=damping))):
         s = ReducedSolver(model, 1 / 30, fixed=fixed, config=cfg)
         Zs, _ = s.rollout(13, G)
-        assert all(st.converged for st in s.stats)
+        assert s.stats.all_converged
         out[name] = (s.frames_to_points(Zs), s)
     L = out["fresh"][1].scale_len
     for name in ("lagged", "warped"):
         assert np.abs(out[name][0] - out["fresh"][0]).max() < 10 * 12 * 2 * 1e-5 * L
-    assert out["warped"][1].warps >= 10  # re-warped (nearly) every step
-    assert out["lagged"][1].warps == 0
+    assert out["warped"][1].stats.warps >= 10  # re-warped (nearly) every step
+    assert out["lagged"][1].stats.warps == 0
     assert (X[:, 2] - out["fresh"][0][-1, :, 2]).max() > 100 * 12 * 2 * 1e-5 * L  # it did sag

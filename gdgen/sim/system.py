@@ -1,0 +1,250 @@
+"""The reduced solver's static model: DOF layout, skinning bases, cubature, masses, fixed DOFs.
+
+DOFs: Z (3,K), K = 4(J+1), Z[a, 4j+c] = z[j,a,c] with z (J+1,3,4) = [A_j - I | b_j] of
+:class:`gdgen.reduced_model.ReducedModel`. Every point moves linearly in Z:
+
+    x_i(Z) = X_i + Z h_i,        h_i[4j+c] = w_ij (X_i, 1)_c                (K,)
+    F_c(Z) = I + Z G_c,          G_c[4j+c', b] = w_cj d_c'b + (X_c, 1)_c' grad w_cj,b   (K,3)
+
+so h_i and G_c are computed once per model (dF/dZ is constant). Everything here is fixed for a
+solver's lifetime; the time step, state and loads live elsewhere (:mod:`gdgen.sim.integrator`).
+
+Two places hold the model's inertia and constraints, each one function:
+
+- :func:`reduced_mass_matrix`: M = sum_i m_i h_i h_i^T (K,K) over all sample points;
+- :func:`remove_fixed_dofs`: the pinned points (fixed sample points and joint anchors) as rows
+  sqrt(m_i) h_i; the directions of their span with singular values above ``fix_rtol`` of the
+  largest are eliminated exactly (the free basis B (K,r): Z = Y B^T), the remainder is
+  penalised through M_fix = sum_pinned m_i h_i h_i^T (:mod:`gdgen.sim.potential`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from gdgen.reduced_model import ReducedModel
+from gdgen.sim.config import SolverConfig
+from gdgen.sim.warp import spatial_clusters
+
+
+def handle_index(z: np.ndarray) -> np.ndarray:
+    """z (J+1,3,4) -> Z (3,4(J+1))."""
+    return np.ascontiguousarray(np.transpose(z, (1, 0, 2)).reshape(3, -1))
+
+
+def handle_unindex(Z: np.ndarray) -> np.ndarray:
+    """Z (3,4(J+1)) -> z (J+1,3,4)."""
+    return np.ascontiguousarray(np.transpose(Z.reshape(3, -1, 4), (1, 0, 2)))
+
+
+def point_basis(points: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """h (N,K): x(Z) = X + Z h for points X (N,3) m with weights w (N,J+1)."""
+    xh = np.concatenate([points, np.ones((len(points), 1))], 1)
+    return np.einsum("nj,nc->njc", w, xh).reshape(len(points), -1)
+
+
+def gradient_basis(points: np.ndarray, w: np.ndarray, grad_w: np.ndarray) -> np.ndarray:
+    """G (N,K,3): F = I + Z G_n, for points (N,3) m, w (N,J+1), grad_w (N,J+1,3) 1/m."""
+    n, J1 = w.shape
+    xh = np.concatenate([points, np.ones((n, 1))], 1)
+    G = np.einsum("nc,njb->njcb", xh, grad_w)
+    G[:, :, :3, :] += w[:, :, None, None] * np.eye(3)[None, None]
+    return np.ascontiguousarray(G.reshape(n, 4 * J1, 3))
+
+
+def aligned_empty(shape, align: int = 64) -> np.ndarray:
+    """Uninitialised float64 C-contiguous array whose first element is ``align``-byte aligned.
+
+    NumPy only guarantees 16 bytes. The reduced solver's skinny GEMMs (3 x 39 @ 39 x 3000 for F,
+    3 x 3000 @ 3000 x 36 for the gradient) stream a ~0.9 MB matrix per call; measured on this
+    project's machine (OpenBLAS, AVX-512) they take 16 / 20 us with that matrix on a cache-line
+    boundary and 28 / 32 us off it, so an unlucky allocation cost ~20 % of a whole evaluation
+    (and made runs of the same code differ by that much)."""
+    n = int(np.prod(shape))
+    buf = np.empty(n + align // 8)
+    k = (-buf.ctypes.data % align) // 8
+    return buf[k:k + n].reshape(shape)
+
+
+def reduced_mass_matrix(hbasis: np.ndarray, mass: np.ndarray) -> np.ndarray:
+    """M (K,K) kg = sum_i m_i h_i h_i^T for the point basis h (N,K) and masses m (N,) kg: the
+    kinetic energy of velocities V (3,K) is 1/2 sum_a V_a M V_a^T."""
+    return (hbasis * mass[:, None]).T @ hbasis
+
+
+@dataclass
+class FixedDOFs:
+    """Fixed-DOF removal of a reduced model.
+
+    basis (K,r): orthonormal free directions (Z = Y basis^T; identity when nothing is pinned);
+    n_removed: K - r eliminated directions; M_fix (K,K) kg: sum over pinned points of m_i h_i h_i^T
+    (the residual penalty's metric); has_pins: any pinned point or anchor; n_anchors: joint anchors."""
+
+    basis: np.ndarray
+    n_removed: int
+    M_fix: np.ndarray
+    has_pins: bool
+    n_anchors: int
+
+
+def remove_fixed_dofs(hbasis: np.ndarray, mass: np.ndarray, fixed: np.ndarray, anchors: dict | None,
+                      fix_rtol: float) -> FixedDOFs:
+    """Eliminate the directions pinned by ``fixed`` (N,) bool sample points and ``anchors``
+    ({"points": (P,3) m, "w": (P,J+1)} or None; each pins like a sample point of mean mass with
+    the moving part's w): SVD of the rows sqrt(m_i) h_i of every pinned point, the right singular
+    vectors with singular value > ``fix_rtol`` x the largest are removed. Anchors on a hinge line
+    leave the moving part only its rotation about that line."""
+    K = hbasis.shape[1]
+    basis = np.eye(K)
+    M_fix = np.zeros((K, K))
+    n_removed = 0
+    rows = []  # sqrt(m) h_i of every pinned point: fixed sample points, then joint anchors
+    if fixed.any():
+        rows.append(hbasis[fixed] * np.sqrt(mass[fixed])[:, None])
+    n_anchors = 0 if anchors is None else len(anchors["points"])
+    if n_anchors:
+        rows.append(point_basis(np.asarray(anchors["points"], float), np.asarray(anchors["w"], float))
+                    * np.sqrt(float(mass.mean())))
+    if rows:
+        Hf = np.concatenate(rows, 0)
+        _, sv, Vt = np.linalg.svd(Hf, full_matrices=True)
+        r = int(np.sum(sv > fix_rtol * sv.max()))
+        basis = np.ascontiguousarray(Vt[r:].T)
+        n_removed = r
+        M_fix = Hf.T @ Hf
+    return FixedDOFs(basis, n_removed, M_fix, bool(rows), n_anchors)
+
+
+class ReducedSystem:
+    """Static model of the reduced solver (newton-style Model): built once from a
+    :class:`ReducedModel`, the pinned sample points and the solver's cubature settings.
+
+    Attributes (N sample points, C cubature points, K = 4(J+1) DOFs per axis, r free ones):
+    X (N,3) m rest positions; hbasis (N,K) point basis; mass (N,) kg; M (K,K) kg reduced mass
+    matrix; scale_len (m) rest bounding-box diagonal; cub (C,) indices of the cubature points,
+    ordered by warp cluster; cvol (C,) m^3 their volumes rescaled to the total volume; G (C,K,3)
+    dF/dZ; Gv (C,3,K) volume-weighted dF/dZ; G2I (K+3, 3C) = [G2; E] with F = [Z | I3] G2I;
+    n_clusters and cluster_bounds (k+1,) of the warp clusters; E (C,4) Pa moduli rows (E_iso,
+    E_aniso_1..3) at the cubature points; axes (3,3) anisotropy axes (rows); nu Poisson ratio;
+    fixed (N,) bool; dofs (:class:`FixedDOFs`): basis (K,r), n_removed, M_fix, n_anchors;
+    M_free (r,r) kg = B^T M B; Q (3K,3r) = I3 x basis."""
+
+    def __init__(self, model: ReducedModel, fixed: np.ndarray | None, cfg: SolverConfig):
+        X = np.asarray(model.rest_points, np.float64)
+        n = len(X)
+        self.model = model
+        self.X = X
+        self.K = 4 * model.n_handles
+        self.hbasis = point_basis(X, model.w)                    # (N,K)
+        self.mass = np.asarray(model.mass, np.float64)
+        self.mtot = float(self.mass.sum())
+        self.M = reduced_mass_matrix(self.hbasis, self.mass)     # (K,K)
+        self.h_max = float(np.linalg.norm(self.hbasis, axis=1).max())
+        self.scale_len = float(np.linalg.norm(X.max(0) - X.min(0))) or 1.0
+        # cubature subset, volumes rescaled so the total volume is kept
+        rng = np.random.default_rng(cfg.seed)
+        nc = min(int(cfg.n_cubature), n)
+        idx = np.sort(rng.choice(n, nc, replace=False)) if nc < n else np.arange(n)
+        # spatial clusters of the cubature points for the warped lagged Hessian, each contiguous in
+        # the cubature order (so that its part of the Hessian is one range of the assembly)
+        self.n_clusters = 0
+        self.cluster_bounds = None
+        if int(cfg.warp_clusters) > 0:
+            lab = spatial_clusters(X[idx], int(cfg.warp_clusters))
+            order = np.argsort(lab, kind="stable")
+            idx, lab = idx[order], lab[order]
+            self.n_clusters = int(lab.max()) + 1
+            self.cluster_bounds = np.searchsorted(lab, np.arange(self.n_clusters + 1)).astype(np.int32)
+        self.cub = idx
+        vol = np.asarray(model.volume, np.float64)
+        self.cvol = vol[idx] * (vol.sum() / vol[idx].sum())
+        self.G = gradient_basis(X[idx], model.w[idx], model.grad_w[idx])  # (C,K,3)
+        self.Gv = aligned_empty((len(idx), 3, self.K))   # (C,3,K) volume-weighted dF/dZ
+        self.Gv[:] = (self.G * self.cvol[:, None, None]).transpose(0, 2, 1)
+        # [q, (n,d)]: F = I + Z G2; G2.T (a view) is dF/dZ in [(n,d), q] for the gradient. G2 is the
+        # top of G2I = [G2; E], E[b', (n,b)] = d_b'b, so that F = [Z | I3] G2I is one GEMM with the
+        # identity included (three strided += passes over F cost ~30 % of that GEMM)
+        nc_ = len(idx)
+        self.G2I = aligned_empty((self.K + 3, 3 * nc_))
+        self.G2I[:self.K] = self.G.transpose(1, 0, 2).reshape(self.K, -1)
+        self.G2I[self.K:] = np.tile(np.eye(3), (1, nc_))
+        self.G2 = self.G2I[:self.K]
+        E = np.asarray(model.E, np.float64)
+        if E.ndim == 1:
+            E = np.stack([E, np.zeros_like(E), np.zeros_like(E), np.zeros_like(E)], 1)
+        self.E = E[idx]
+        self.axes = np.ascontiguousarray(model.axes, np.float64)
+        self.nu = model.nu
+        # fixed points: eliminate dominant directions, penalise the rest
+        self.fixed = np.zeros(n, bool) if fixed is None else np.asarray(fixed, bool)
+        self.dofs = remove_fixed_dofs(self.hbasis, self.mass, self.fixed, getattr(model, "joint_anchors", None),
+                                      cfg.fix_rtol)
+        # the Newton loop works in the free coordinates d (3, r): Z = d B^T, gradient g B, and the
+        # update's mass norm |d B^T|_M = |d|_{B^T M B}
+        self.basis_t = np.ascontiguousarray(self.basis.T)
+        self.M_free = self.M if self.n_removed == 0 else self.basis.T @ self.M @ self.basis
+        self.Q = np.kron(np.eye(3), self.basis)          # (3K,3r) I3 x basis
+
+    # the fixed-DOF removal, read often
+    @property
+    def basis(self) -> np.ndarray:
+        """(K,r) free directions."""
+        return self.dofs.basis
+
+    @property
+    def n_removed(self) -> int:
+        return self.dofs.n_removed
+
+    @property
+    def has_pins(self) -> bool:
+        return self.dofs.has_pins
+
+    @property
+    def n_anchors(self) -> int:
+        return self.dofs.n_anchors
+
+    # ------------------------------------------------------------------ maps
+    def positions(self, Z: np.ndarray) -> np.ndarray:
+        """x (N,3) m of the sample points for DOFs Z (3,K)."""
+        return self.X + self.hbasis @ Z.T
+
+    def deformation_gradients(self, Z: np.ndarray) -> np.ndarray:
+        """F (C,3,3) at the cubature points for DOFs Z (3,K)."""
+        return np.eye(3)[None] + np.matmul(Z, self.G)
+
+    def project(self, Z: np.ndarray) -> np.ndarray:
+        """Z (3,K) -> its orthogonal projection onto the free directions (fixed DOFs zeroed)."""
+        return (Z @ self.basis) @ self.basis.T
+
+    def to_free(self, H: np.ndarray) -> np.ndarray:
+        """(3K,3K) -> (3r,3r): Q^T H Q with Q = I3 x basis (the free directions); H itself when
+        nothing is removed."""
+        if self.n_removed == 0:
+            return H
+        Q = self.Q
+        return Q.T @ H @ Q
+
+    def external_load(self, gravity, forces=None) -> np.ndarray:
+        """F_ext (3,K) N = sum_i (m_i g + f_i) h_i^T; gravity (3,) m/s^2, forces (N,3) N or None."""
+        f = self.mass[:, None] * np.asarray(gravity, np.float64)[None]
+        if forces is not None:
+            f = f + np.asarray(forces, np.float64)
+        return f.T @ self.hbasis
+
+    def frames_to_points(self, Zs: np.ndarray, points=None, w=None) -> np.ndarray:
+        """(T,3,K) -> (T,N,3) m positions of the sample points (or of ``points`` (M,3) m with
+        weights ``w`` (M,J+1))."""
+        if points is None:
+            return self.X[None] + np.einsum("np,tap->tna", self.hbasis, Zs)
+        hb = point_basis(points, w)
+        return np.asarray(points)[None] + np.einsum("np,tap->tna", hb, Zs)
+
+    def project_points(self, x: np.ndarray) -> np.ndarray:
+        """Z (3,K) = argmin_Z sum_i m_i |X_i + Z h_i - x_i|^2 within the free (non-fixed) space;
+        x (N,3) m."""
+        B = self.basis
+        R = ((x - self.X) * self.mass[:, None]).T @ self.hbasis  # (3,K)
+        Mr = B.T @ self.M @ B
+        Y = np.linalg.solve(Mr + 1e-12 * np.trace(Mr) * np.eye(len(Mr)), (R @ B).T).T
+        return Y @ B.T
