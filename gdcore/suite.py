@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import filecmp
 import importlib
 import json
 import os
@@ -152,19 +153,31 @@ def select_specs(specs: Sequence, families: Sequence[str] | None = None, limit: 
     return specs
 
 
+def _write_if_changed(path: Path, write: Callable[[Path], None]) -> None:
+    """``write(tmp)`` then move it over ``path`` unless ``path`` already holds the same bytes
+    (a resumed suite leaves its scene files untouched)."""
+    tmp = path.with_name(f".new-{path.name}")
+    write(tmp)
+    if path.exists() and filecmp.cmp(tmp, path, shallow=False):
+        os.remove(tmp)
+    else:
+        os.replace(tmp, path)
+
+
 def write_scene_input(scene, path: Path) -> Path:
     """Write ``scene`` as the observation file its workers read (a splat scene also gets its
     3DGS ``.ply`` beside it, referenced by the ``gs_ply`` attribute as the registry does)."""
     from scenes.observation import write_observation
 
+    path.parent.mkdir(parents=True, exist_ok=True)
     attrs = dict(scene.attrs)
     if scene.gaussians is not None:
         from scenes.gaussians import write_gs_ply
 
         ply = path.with_suffix(".ply")
-        write_gs_ply(ply, scene.gaussians)
+        _write_if_changed(ply, lambda p: write_gs_ply(p, scene.gaussians))
         attrs["gs_ply"] = ply.name
-    write_observation(path, dataclasses.replace(scene, attrs=attrs))
+    _write_if_changed(path, lambda p: write_observation(p, dataclasses.replace(scene, attrs=attrs)))
     return path
 
 
