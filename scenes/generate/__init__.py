@@ -49,8 +49,11 @@ def make_gaussians(points: np.ndarray, colour, rng: np.random.Generator, sh_degr
                      scales=scales, rotations=q, sh_rest=np.zeros((g, k)))
 
 
-def generate(spec, progress=None):
+def generate(spec, progress=None, builders=None):
     """Build ``spec`` (a :class:`scenes.registry.SceneSpec`) and simulate it with MuJoCo.
+
+    ``builders`` maps ``spec.kind`` to its builder (default
+    :data:`scenes.generate.builders.BUILDERS`; the scene zoo passes its own).
 
     Returns a :class:`Scene`; for ``representation == 'gaussians'`` its ``gaussians`` field
     holds the rest splats (centres = sample points, rounded to float32 like every file).
@@ -66,7 +69,7 @@ def generate(spec, progress=None):
     params = dict(spec.params)
     substeps = int(params.pop("substeps"))  # MuJoCo steps per recorded frame
     params["timestep"] = spec.dt / substeps
-    build = BUILDERS[spec.kind](params, spec.n_points, rng, np.asarray(spec.gravity, float))
+    build = (BUILDERS if builders is None else builders)[spec.kind](params, spec.n_points, rng, np.asarray(spec.gravity, float))
     # every file stores float32: round now so rest == file contents and the splats match
     rest = np.asarray(build.rest_points, np.float32).astype(np.float64)
     model = mujoco.MjModel.from_xml_string(build.xml)
