@@ -128,15 +128,25 @@ def check_zoo_scene(s, z):
     if s.floor is not None:
         for seg in (run, nov.points):
             assert seg[:, :, 2].min() > s.floor.z - FLOOR_TOL[z.family]
-    # no interpenetration of separate bodies at the end of the run (all convex here)
+    # no interpenetration of separate bodies at rest, the end of the run (every body here is
+    # convex; 2 mm is 4 % of the smallest body, the contacts' penetration is a fraction of that)
     if z.family == "pile-bullet":
         last = run[-1]
         for a in np.unique(s.part):
             for b in np.unique(s.part):
                 if a != b:
-                    assert _hull_depth(last[s.part == a], last[s.part == b]) < 3e-3
+                    assert _hull_depth(last[s.part == a], last[s.part == b]) < 2e-3
+    if z.family == "pile-bullet":
+        # the bodies tumble / roll and slide: some body turns > 30 deg, some moves > 2 cm sideways
+        turn, shift = [], []
+        for p in np.unique(s.part):
+            X, Y = s.rest_points[s.part == p], run[-1][s.part == p]
+            U, _, Vt = np.linalg.svd((X - X.mean(0)).T @ (Y - Y.mean(0)))
+            turn.append(np.arccos(np.clip((np.trace(U @ Vt) - 1) / 2, -1, 1)))
+            shift.append(np.linalg.norm((Y.mean(0) - X.mean(0))[:2]))
+        assert max(turn) > np.radians(30) and max(shift) > 0.02
     if z.family == "soft-on-rigid":
-        assert _hull_depth(run[-1][s.part == 1], run[-1][s.part == 0]) < 8e-3
+        assert _hull_depth(run[-1][s.part == 1], run[-1][s.part == 0]) < 2e-3
     # representation payloads
     if z.representation == "mesh":
         assert s.mesh is not None and s.mesh.observed_vertices.shape[0] == s.observed.n_frames
@@ -203,7 +213,7 @@ def test_deterministic_per_seed(family):
 @pytest.mark.parametrize("family", [f.name for f in FAMILIES])
 def test_family_scene_is_physical(cache, family):
     z = _first(family)
-    s = check_zoo_scene(load_zoo_scene(z.name), z)
+    check_family_physics(check_zoo_scene(load_zoo_scene(z.name), z), z)
     assert zoo_cache_path(z).parent == cache / "zoo"
 
 
@@ -219,46 +229,49 @@ def test_cache_reuse_and_force(cache):
 
 
 # ----------------------------------------------------------------------------- family physics
-def test_door_limits_are_hit(cache):
-    """Limited doors reach their joint limit and stay within it (MuJoCo's soft limit lets the
-    joint overshoot slightly); free doors swing past where the limit would be."""
-    for z in zoo_scenes():
-        if not z.family.startswith("door-hinge") or z.seed > 0:
-            continue
-        s = load_zoo_scene(z.name)
-        door = s.part == 1
-        p0, axis = np.asarray(s.attrs["gt_hinge_point"]), np.asarray(s.attrs["gt_hinge_axis"])
-        run = np.concatenate([s.observed.points, s.future.points])[:, door]
-        ang = _hinge_angle(run, s.rest_points[door], p0, axis)
-        far = np.linalg.norm(np.cross(s.rest_points[door] - p0, axis), axis=1) > 0.05
-        q = ang[:, far].mean(1)
-        assert np.ptp(ang[:, far], axis=1).max() < 1e-3  # one rigid rotation about the hinge axis
-        lo, hi = np.asarray(s.attrs["gt_limit"], float)
-        if "limit" in z.family:
-            # the limit is a soft constraint (MuJoCo's default solref time constant 0.02 s): it
-            # is overshot by at most the impact speed x 0.02 s
-            over = np.abs(np.diff(q)).max() / s.dt * SOLREF_TIME + 1e-3
-            assert q.min() > lo - over and q.max() < hi + over
-            reached = min(abs(q.min() - lo), abs(q.max() - hi))
-            assert reached < over, f"{z.name}: limit not reached ({q.min():.3f}, {q.max():.3f}) vs ({lo}, {hi})"
-        else:
-            assert np.isnan(lo) and np.abs(q).max() > 0.5
+def check_door(s, z):
+    """Limited doors reach their joint limit and stay within it; free doors swing past 0.5 rad.
+
+    The limit is a soft constraint (MuJoCo's default solref time constant 0.02 s): it is
+    overshot by at most the impact speed x 0.02 s."""
+    door = s.part == 1
+    p0, axis = np.asarray(s.attrs["gt_hinge_point"]), np.asarray(s.attrs["gt_hinge_axis"])
+    run = np.concatenate([s.observed.points, s.future.points])[:, door]
+    ang = _hinge_angle(run, s.rest_points[door], p0, axis)
+    far = np.linalg.norm(np.cross(s.rest_points[door] - p0, axis), axis=1) > 0.05
+    q = ang[:, far].mean(1)
+    assert np.ptp(ang[:, far], axis=1).max() < 1e-3  # one rigid rotation about the hinge axis
+    lo, hi = np.asarray(s.attrs["gt_limit"], float)
+    if "limit" in z.family:
+        over = np.abs(np.diff(q)).max() / s.dt * SOLREF_TIME + 1e-3
+        assert q.min() > lo - over and q.max() < hi + over
+        reached = min(abs(q.min() - lo), abs(q.max() - hi))
+        assert reached < over, f"{z.name}: limit not reached ({q.min():.3f}, {q.max():.3f}) vs ({lo}, {hi})"
+    else:
+        assert np.isnan(lo) and np.abs(q).max() > 0.5
 
 
-def test_drawer_hits_end_stop(cache):
-    z = _first("drawer-slide-limit")
-    s = load_zoo_scene(z.name)
+def check_drawer(s):
+    """The drawer slides to its end stop (soft, see :func:`check_door`) and rests there."""
     axis = np.asarray(s.attrs["gt_slide_axis"])
     travel = float(np.asarray(s.attrs["gt_limit"])[1])
     run = np.concatenate([s.observed.points, s.future.points])[:, s.part == 1]
     x = ((run - s.rest_points[s.part == 1]) @ axis).mean(1)
-    over = np.abs(np.diff(x)).max() / s.dt * SOLREF_TIME + 1e-4  # soft end stop, see test_door_limits_are_hit
+    over = np.abs(np.diff(x)).max() / s.dt * SOLREF_TIME + 1e-4
     assert travel <= x.max() < travel + over
     assert abs(x[-1] - travel) < 1e-3 * travel  # it comes to rest at the stop (gravity holds it there)
+
+
+def check_family_physics(s, z):
+    if z.family.startswith("door-hinge"):
+        check_door(s, z)
+    elif z.family == "drawer-slide-limit":
+        check_drawer(s)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", [z.name for z in zoo_scenes()])
 def test_every_zoo_scene(cache, name):
     z = next(z for z in zoo_scenes() if z.name == name)
-    check_zoo_scene(load_zoo_scene(name), z)
+    s = check_zoo_scene(load_zoo_scene(name), z)
+    check_family_physics(s, z)
