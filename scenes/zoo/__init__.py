@@ -81,10 +81,14 @@ class ZooPlan:
     push_dir: tuple
 
     def digest(self) -> str:
-        import pybullet  # noqa: F401  (its version string is not exposed; the API level is)
-
+        """Cache key: the spec's digest (parameters, generator and MuJoCo versions), the novel
+        plan, the zoo version and, for PyBullet scenes, PyBullet's API level."""
         blob = self.spec.digest() + json.dumps([self.novel, self.force_factor, list(self.push_dir)])
-        blob += f"|zoo{ZOO_VERSION}|bullet{pybullet.getAPIVersion()}"
+        blob += f"|zoo{ZOO_VERSION}"
+        if FAMILY[self.zoo.family].engine == "pybullet":
+            import pybullet
+
+            blob += f"|bullet{pybullet.getAPIVersion()}"
         return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
@@ -201,7 +205,8 @@ def _pile_scene(plan: ZooPlan, progress=None):
     scene = make_scene(
         spec.name, spec.representation, rest, mass=masses[build.part] / counts[build.part], volume=build.volume,
         fixed=np.zeros(len(rest), bool), gravity=g, dt=spec.dt, floor=Floor(z=0.0, friction=mu),
-        observed=Segment(time=t[:spec.n_observed], gravity=g, points=pts[:spec.n_observed], description="released from rest"),
+        observed=Segment(time=t[:spec.n_observed], gravity=g, points=pts[:spec.n_observed],
+                         description="released from rest"),
         future=Segment(time=t[spec.n_observed:], gravity=g, points=pts[spec.n_observed:],
                        description="observed run continued"),
         novel=Segment(time=spec.dt * np.arange(spec.n_novel), gravity=np.asarray(spec.novel_gravity, float), points=nov,

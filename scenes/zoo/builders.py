@@ -113,7 +113,8 @@ def slide(params: dict, n_points: int, rng, gravity) -> Build:
     if params["mode"] == "drawer":
         W, D, Hh, t = params["width"], params["depth"], params["height"], params["thickness"]
         R = _rot_x(params["tilt"])                  # front (-y) goes down
-        carcass = {"bottom": ([W + 2 * t, D, t], [0, 0, -t / 2]), "back": ([W + 2 * t, t, Hh + 2 * t], [0, D / 2 + t / 2, Hh / 2]),
+        carcass = {"bottom": ([W + 2 * t, D, t], [0, 0, -t / 2]),
+                   "back": ([W + 2 * t, t, Hh + 2 * t], [0, D / 2 + t / 2, Hh / 2]),
                    "left": ([t, D, Hh + t], [-W / 2 - t / 2, 0, Hh / 2 - t / 2]),
                    "right": ([t, D, Hh + t], [W / 2 + t / 2, 0, Hh / 2 - t / 2]),
                    "top": ([W + 2 * t, D, t], [0, 0, Hh + t / 2])}
@@ -161,10 +162,10 @@ def chain(params: dict, n_points: int, rng, gravity) -> Build:
     ``stiffness`` (N m/rad, spring about the rest pose)."""
     anchor = np.asarray(params["anchor"], float)
     rho = params["density"]
-    base = _box([0.06, 0.06, 0.03], anchor + [0, 0, 0.015 + params["radii"][0]])
-    parts = [Part("base", base, fixed=True)]
+    base_c = anchor + [0, 0, 0.015 + params["radii"][0]]   # a 6 x 6 x 3 cm block just above the first joint
+    parts = [Part("base", _box([0.06, 0.06, 0.03], base_c), fixed=True)]
     xml = (_header(params["timestep"], gravity) + "<worldbody>" +
-           f'<body name="base"><geom type="box" size="0.03 0.03 0.015" pos="{_f(anchor + [0, 0, 0.015 + params["radii"][0]])}" '
+           f'<body name="base"><geom type="box" size="0.03 0.03 0.015" pos="{_f(base_c)}" '
            f'density="{rho}" contype="0" conaffinity="0"/>')
     close = "</body>"
     p, prev = anchor.copy(), np.zeros(3)
@@ -181,7 +182,8 @@ def chain(params: dict, n_points: int, rng, gravity) -> Build:
         mesh = _capsule(p, q, r)
         if i == n - 1 and params.get("bob"):
             rb = params["bob"]
-            xml += f'<geom type="sphere" pos="{_f(d * (L + rb))}" size="{rb:.9g}" density="{rho}" contype="0" conaffinity="0"/>'
+            xml += (f'<geom type="sphere" pos="{_f(d * (L + rb))}" size="{rb:.9g}" density="{rho}" contype="0" '
+                    f'conaffinity="0"/>')
             parts.append(Part(f"link{i}", _sphere(q + d * rb, rb)))
         close += "</body>"
         parts.append(Part(f"link{i}", mesh))
@@ -253,7 +255,7 @@ def soft_solid(params: dict, n_points: int, rng, gravity) -> Build:
 
 class CompositeBinding:
     """Several bindings side by side: ``parts`` is a list of (binding, point indices (n_k,))
-    that together cover the N points once."""
+    that together cover the N points once. Builds using it give per-point masses explicitly."""
 
     def __init__(self, parts):
         self.parts = parts
@@ -275,14 +277,6 @@ class CompositeBinding:
         for bnd, idx in self.parts:
             if mask[idx].any():
                 out += bnd.force_targets(model, mask[idx])
-        return out
-
-    @property
-    def bid(self):  # body per point where rigid (flex points: -1)
-        out = np.full(self.n, -1)
-        for bnd, idx in self.parts:
-            if isinstance(bnd, RigidBinding):
-                out[idx] = bnd.bid
         return out
 
 

@@ -222,6 +222,18 @@ _PILE_SHAPES = ("box", "sphere", "cylinder", "capsule", "hull")
 _HULL_MESHES = ("duck.obj", "bunny.obj", "torus/torus_textured.obj")
 
 
+def _bounding_radius(shape: str, size) -> float:
+    """Radius (m) of a sphere about the body centre that holds the body (hull: the mesh's
+    largest extent is 2 size[0])."""
+    if shape == "box":
+        return float(np.linalg.norm(size))
+    if shape == "cylinder":
+        return float(np.hypot(size[0], size[1]))
+    if shape == "capsule":
+        return float(size[0] + size[1])
+    return float(size[0]) * (np.sqrt(3.0) if shape == "hull" else 1.0)
+
+
 def _pile(v, rng):
     """``bodies`` convex bodies stacked loosely in a column (no initial overlap: bounding
     spheres separated by >= 5 mm) over a small footprint, so they fall onto each other."""
@@ -238,8 +250,7 @@ def _pile(v, rng):
             size = [0.6 * r, float(rng.uniform(0.6, 1.2)) * r]
         else:
             size = [r]
-        bound = float(np.linalg.norm(size)) if shape == "box" else (
-            r if shape in ("sphere", "hull") else float(np.hypot(size[0], size[1]) + (size[0] if shape == "capsule" else 0)))
+        bound = _bounding_radius(shape, size)
         z = (bound + 0.01) if i == 0 else z + prev_r + bound + 0.005
         prev_r = bound
         bodies.append(dict(shape=shape, size=size, pos=[float(x) for x in rng.uniform(-0.6, 0.6, 2) * bound] + [z],
@@ -322,7 +333,8 @@ FAMILIES: tuple[Family, ...] = (
            description="3-6 convex bodies (boxes, spheres, cylinders, capsules, hulls of pybullet_data meshes) "
            "dropped in a loose column under slightly tilted gravity (PyBullet): they collide, slide, roll and settle"),
     Family("rest-hang", "chain", 2,
-           {"links": ("int", 1, 4), "length": ("u", 0.3, 0.6), "radius": ("u", 0.01, 0.02), "bob": ("choice", (0.0, 0.03, 0.05)),
+           {"links": ("int", 1, 4), "length": ("u", 0.3, 0.6), "radius": ("u", 0.01, 0.02),
+            "bob": ("choice", (0.0, 0.03, 0.05)),
             "damping": ("log", 1e-3, 3e-2), "density": ("u", 300.0, 1000.0), "force_factor": ("u", 0.3, 1.0),
             "tilt_gravity": ("u", 0.25, 0.6)},
            _hang, ("mesh", "points"), novel=("push", "tilt"), static=True,

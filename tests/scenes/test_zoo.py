@@ -17,9 +17,9 @@ from scenes.zoo import (FAMILIES, build_zoo_scene, generate_zoo_scene, load_zoo_
 from scenes.zoo.families import FAMILY
 
 FLEX = {"soft-solid", "soft-on-rigid"}
-#: floor penetration allowed (m): flex vertices are spheres of radius 4 mm on a soft contact
-#: and the sample points lie inside their lattice cells; PyBullet's hard contacts resolve
-#: penetration to about a millimetre
+#: floor penetration allowed at rest (m): flex vertices are spheres of radius 4 mm on a soft
+#: contact and the sample points lie inside their lattice cells; PyBullet's contacts resolve
+#: resting penetration to about a millimetre
 #: time constant (s) of MuJoCo's default soft constraints (joint limits): solref = (0.02, 1)
 SOLREF_TIME = 0.02
 FLOOR_TOL = {"pile-bullet": 2e-3, "soft-solid": 5e-3, "soft-on-rigid": 5e-3}
@@ -124,18 +124,26 @@ def check_zoo_scene(s, z):
     for p in rigid_parts:
         for seg in (run, nov.points):
             assert _rigid_within(seg, s.part == p) < 1e-4, f"{z.name}: part {p} is not rigid"
-    # floor: nothing sinks through it
+    # floor: nothing sinks through it; at rest (the end of the run) within FLOOR_TOL
     if s.floor is not None:
+        tol = FLOOR_TOL[z.family]
+        assert run[-1, :, 2].min() > s.floor.z - tol
         for seg in (run, nov.points):
-            assert seg[:, :, 2].min() > s.floor.z - FLOOR_TOL[z.family]
+            slack = tol
+            if z.family == "pile-bullet":
+                # an impact may carry a body one PyBullet step (speed x step) into the floor
+                # before the contact pushes it back
+                v = np.abs(np.diff(seg[:, :, 2], axis=0)).max() / s.dt
+                slack += v * float(s.attrs["bullet_timestep"])
+            assert seg[:, :, 2].min() > s.floor.z - slack
     # no interpenetration of separate bodies at rest, the end of the run (every body here is
     # convex; 2 mm is 4 % of the smallest body, the contacts' penetration is a fraction of that)
     if z.family == "pile-bullet":
-        last = run[-1]
-        for a in np.unique(s.part):
-            for b in np.unique(s.part):
-                if a != b:
-                    assert _hull_depth(last[s.part == a], last[s.part == b]) < 2e-3
+        for frame in (s.rest_points, run[-1]):  # released apart, settled in contact
+            for a in np.unique(s.part):
+                for b in np.unique(s.part):
+                    if a != b:
+                        assert _hull_depth(frame[s.part == a], frame[s.part == b]) < 2e-3
     if z.family == "pile-bullet":
         # the bodies tumble / roll and slide: some body turns > 30 deg, some moves > 2 cm sideways
         turn, shift = [], []
