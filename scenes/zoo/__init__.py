@@ -103,7 +103,7 @@ def plan_scene(z: ZooSpec) -> ZooPlan:
 
     fam = FAMILY[z.family]
     rng = np.random.default_rng([zlib.crc32(fam.name.encode()), z.seed])
-    v = sample(fam.ranges, rng)
+    v = sample(fam.ranges, rng, z.seed)
     sizes = sample(dict(DEFAULT_SIZES, **fam.sizes), rng)
     params = fam.compose(v, rng)
     params["substeps"] = int(params.pop("substeps", fam.substeps))
@@ -212,7 +212,7 @@ def _pile_scene(plan: ZooPlan, progress=None):
         novel=Segment(time=spec.dt * np.arange(spec.n_novel), gravity=np.asarray(spec.novel_gravity, float), points=nov,
                       force=force, force_mask=mask if force is not None else None, description=desc),
         normals=build.normals, part=build.part, kind=spec.kind, description=spec.description,
-        attrs={"generator": "scenes.zoo PyBullet pile", "bullet_timestep": spec.dt / substeps, "seed": int(spec.seed),
+        attrs={"generator": "scenes.zoo PyBullet pile", "contact_time": spec.dt / substeps, "seed": int(spec.seed),
                "gt_shapes": " ".join(b.shape for b in bodies)},
     )
     if spec.representation == "gaussians":

@@ -217,12 +217,17 @@ def solid_mesh(shape: str, size: float, aspect=(1.0, 1.0, 1.0)):
     return m
 
 
-def _flex(name, pts, pitch, mass, params, *, parent_pos=None) -> tuple[str, FlexBinding, int, int]:
+#: time constant (s) of the flex contacts (MuJoCo solref): an impact at speed v may press a
+#: vertex about v x this into what it hits before the soft contact pushes back
+_FLEX_CONTACT_TIME = 0.004
+
+
+def _flex(name, pts, pitch, mass, params) -> tuple[str, FlexBinding, int, int]:
     verts, tets, vid, w = geo.lattice_tets(pts, pitch)
     xml = (f'<flexcomp name="{name}" type="direct" dim="3" point="{_f(verts)}" element="{" ".join(map(str, tets.ravel()))}" '
            f'mass="{mass:.9g}" radius="{params["radius"]}">'
            f'<elasticity young="{params["young"]:.9g}" poisson="{params["poisson"]:.9g}" damping="{params["damping"]:.9g}"/>'
-           f'<contact condim="3" selfcollide="none" solref="{params.get("solref", "0.004 1")}"/></flexcomp>')
+           f'<contact condim="3" selfcollide="none" solref="{_FLEX_CONTACT_TIME:.9g} 1"/></flexcomp>')
     return xml, FlexBinding(name, vid, w), len(verts), len(tets)
 
 
@@ -249,7 +254,8 @@ def soft_solid(params: dict, n_points: int, rng, gravity) -> Build:
               floor=(0.0, params["friction"]), flex_mass=mass, gaussian_colour=tuple(params.get("colour", (0.8, 0.4, 0.3))))
     z = pts[:, 2]
     b.novel_mask = z > z.min() + 0.6 * (z.max() - z.min())   # the top 40 % of the body
-    b.attrs = {"gt_young": params["young"], "gt_poisson": params["poisson"], "gt_flex_vertices": nv, "gt_flex_tets": ne}
+    b.attrs = {"gt_young": params["young"], "gt_poisson": params["poisson"], "gt_flex_vertices": nv, "gt_flex_tets": ne,
+               "contact_time": _FLEX_CONTACT_TIME}
     return b
 
 
@@ -319,7 +325,7 @@ def soft_on_rigid(params: dict, n_points: int, rng, gravity) -> Build:
               gaussian_colour=tuple(params.get("colour", (0.3, 0.7, 0.4))))
     b.novel_mask = part == 1
     b.attrs = {"gt_young": params["young"], "gt_poisson": params["poisson"], "gt_flex_vertices": nv,
-               "gt_flex_tets": ne, "gt_base_extents": bx}
+               "gt_flex_tets": ne, "gt_base_extents": bx, "contact_time": _FLEX_CONTACT_TIME}
     return b
 
 

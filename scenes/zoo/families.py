@@ -3,7 +3,8 @@ ranges, count, representations, novel influences), and the seeded sampler that t
 and a seed into builder parameters.
 
 A range is ``("u", lo, hi)`` (uniform), ``("log", lo, hi)`` (log-uniform), ``("int", lo, hi)``
-(inclusive) or ``("choice", values)``; a row's ``compose`` turns the sampled values into the
+(inclusive), ``("choice", values)`` (random) or ``("cycle", values)`` (values[seed % len]: every
+value appears across the family's seeds); a row's ``compose`` turns the sampled values into the
 builder's parameters (derived quantities such as link directions, spring stiffness or the
 explicit-integration substeps of a flex). Units SI, angles in radians.
 """
@@ -50,7 +51,7 @@ class Family:
     description: str = ""
 
 
-def sample(ranges: dict, rng: np.random.Generator) -> dict:
+def sample(ranges: dict, rng: np.random.Generator, seed: int = 0) -> dict:
     """Draw every entry of ``ranges`` (in sorted key order, so the draw is reproducible)."""
     out = {}
     for k in sorted(ranges):
@@ -63,6 +64,8 @@ def sample(ranges: dict, rng: np.random.Generator) -> dict:
             out[k] = int(rng.integers(r[1], r[2] + 1))
         elif r[0] == "choice":
             out[k] = r[1][int(rng.integers(len(r[1])))]
+        elif r[0] == "cycle":
+            out[k] = r[1][seed % len(r[1])]
         else:
             raise ValueError(f"unknown range kind {r[0]!r} for {k!r}")
     return out
@@ -313,13 +316,13 @@ FAMILIES: tuple[Family, ...] = (
            description="rope of cylinder segments on ball joints with joint stiffness and damping (floppy to stiff), "
            "first segment fixed, released straight below the horizontal"),
     Family("soft-solid", "soft_solid", 4,
-           dict(_FLEX, shape=("choice", ("box", "sphere", "cylinder", "duck.obj", "torus/torus_textured.obj", "bunny.obj")),
+           dict(_FLEX, shape=("cycle", ("box", "duck.obj", "sphere", "torus/torus_textured.obj", "cylinder", "bunny.obj")),
                 size=("u", 0.12, 0.25), drop=("u", 0.02, 0.08)),
            _soft, ("gaussians", "points"), sizes=_SOFT_SIZES,
            description="soft elastic solid (MuJoCo flex, E 1e3-1e6 Pa, nu 0-0.49) of a random shape and pose dropped "
                        "onto a floor"),
     Family("soft-on-rigid", "soft_on_rigid", 2,
-           dict(_FLEX, young=("log", 1e3, 1e5), shape=("choice", ("box", "sphere", "cylinder")), size=("u", 0.1, 0.16),
+           dict(_FLEX, young=("log", 1e3, 1e5), shape=("cycle", ("box", "sphere", "cylinder")), size=("u", 0.1, 0.16),
                 drop=("u", 0.02, 0.05),
                 base_x=("u", 0.2, 0.32), base_y=("u", 0.2, 0.32), base_z=("u", 0.04, 0.1), base_density=("u", 200.0, 800.0)),
            _soft_rigid, ("gaussians", "points"), sizes=_SOFT_SIZES,

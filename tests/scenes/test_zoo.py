@@ -129,12 +129,11 @@ def check_zoo_scene(s, z):
         tol = FLOOR_TOL[z.family]
         assert run[-1, :, 2].min() > s.floor.z - tol
         for seg in (run, nov.points):
-            slack = tol
-            if z.family == "pile-bullet":
-                # an impact may carry a body one PyBullet step (speed x step) into the floor
-                # before the contact pushes it back
-                v = np.abs(np.diff(seg[:, :, 2], axis=0)).max() / s.dt
-                slack += v * float(s.attrs["bullet_timestep"])
+            # during an impact a body may go speed x contact_time into the floor before the
+            # contact pushes it back (MuJoCo flex: the soft contact's time constant; PyBullet:
+            # one step)
+            v = np.abs(np.diff(seg[:, :, 2], axis=0)).max() / s.dt
+            slack = tol + v * float(s.attrs["contact_time"])
             assert seg[:, :, 2].min() > s.floor.z - slack
     # no interpenetration of separate bodies at rest, the end of the run (every body here is
     # convex; 2 mm is 4 % of the smallest body, the contacts' penetration is a fraction of that)
