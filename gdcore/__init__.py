@@ -5,3 +5,9 @@
 
 ``gdgen`` (the GDGen method) and ``baselines`` (the other methods) both depend on it; it names
 them only as strings in the method registry."""
+
+import os as _os
+
+# Taichi prints a version banner on import unless told otherwise; the project's modules import
+# taichi to define kernels, which must stay silent (the runtime starts in gdcore.runtime)
+_os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")

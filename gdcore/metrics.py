@@ -11,7 +11,6 @@ averaged over frames (needs correspondence).
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 
 def _check_diag(diag: float, who: str) -> float:
@@ -30,6 +29,8 @@ def chamfer(p: np.ndarray, q: np.ndarray, diag: float = 1.0) -> float:
         raise ValueError("chamfer: both point sets need at least one point")
     if not (np.isfinite(p).all() and np.isfinite(q).all()):
         raise ValueError("chamfer: point sets must be finite")
+    from scipy.spatial import cKDTree  # SciPy's import (~1 s) only when a distance is computed
+
     d_pq, _ = cKDTree(q).query(p, k=1)
     d_qp, _ = cKDTree(p).query(q, k=1)
     return float(np.mean(d_pq**2) + np.mean(d_qp**2))

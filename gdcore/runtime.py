@@ -1,7 +1,9 @@
-"""One Taichi runtime per process.
+"""One Taichi runtime per process, started explicitly and late.
 
-``ti.init`` resets every field, so no module calls it directly: solvers call
-:func:`ensure_init` (idempotent) and allocate their own fields/ndarrays afterwards.
+``ti.init`` resets every field, so no module calls it directly, and importing a module
+(kernel definitions included: ``@ti.kernel`` needs no runtime) never starts Taichi. Solvers
+call :func:`ensure_init` (idempotent) when they are built, and allocate their own
+fields/ndarrays afterwards; :class:`PreparedLaunch` joins the runtime the same way.
 Default float precision is f64 (gradient checks, stiff Newton solves); kernels that want
 f32 for speed declare it on their fields explicitly.
 """
@@ -14,15 +16,22 @@ os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
 _ARCH: str | None = None
 
 
+def planned_arch() -> str:
+    """The arch Taichi runs (or will run) on: the initialised one, else ``$GDGEN_ARCH``, else 'cpu'.
+    Lets kernel modules choose compile-time options at import without starting Taichi."""
+    return _ARCH or os.environ.get("GDGEN_ARCH", "cpu")
+
+
 def ensure_init(arch: str | None = None):
-    """Initialise Taichi once on ``arch`` ('cpu' default, 'cuda', 'vulkan', ...).
+    """Initialise Taichi once on ``arch`` (default :func:`planned_arch`: 'cpu' unless
+    ``$GDGEN_ARCH``; or 'cuda', 'vulkan', ...).
 
     Returns the taichi module. Asking for a different arch after init raises.
     """
     global _ARCH
     import taichi as ti
 
-    arch = arch or os.environ.get("GDGEN_ARCH", "cpu")
+    arch = arch or planned_arch()
     if _ARCH is None:
         kwargs = {}
         if os.environ.get("GDGEN_TI_THREADS"):
@@ -35,6 +44,7 @@ def ensure_init(arch: str | None = None):
 
 
 def current_arch() -> str | None:
+    """The initialised arch, or None before :func:`ensure_init`."""
     return _ARCH
 
 
@@ -56,6 +66,7 @@ class PreparedLaunch:
     ordinary call ``kernel(*args)`` with the same buffers (``self.fast`` says which path)."""
 
     def __init__(self, kernel, *args):
+        ensure_init(current_arch())  # binding needs the runtime: join the process's (default: start it)
         self.kernel = kernel
         self.args = args  # keeps the buffers alive: the launch context holds raw addresses
         self.fast = False

@@ -7,16 +7,18 @@ from __future__ import annotations
 
 import sys
 
-import numpy as np
-
 
 def _vec(v) -> str:
+    import numpy as np
+
     return "(" + ", ".join(f"{float(x):.4g}" for x in np.asarray(v).reshape(-1)) + ")"
 
 
 def summarize(scene) -> str:
     """One paragraph describing a Scene (N, representation, segments, dt, gravity, floor,
     fixed count, mass, bbox)."""
+    import numpy as np  # the CLI modules import nothing heavy at module level (``gdgen --help``)
+
     lo, hi = scene.rest_points.min(0), scene.rest_points.max(0)
     parts = [f"{scene.source or scene.name}: scene '{scene.name}'", f"representation {scene.representation}",
              f"N={scene.n_points} points"]

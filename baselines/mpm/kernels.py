@@ -29,9 +29,7 @@ stencil base index, so no write can leave the grid even for NaN or huge position
 """
 
 
-from gdcore.runtime import ensure_init
-
-ti = ensure_init()
+import taichi as ti  # kernels are defined here; Taichi is initialised by gdcore.runtime.ensure_init
 
 FIXED_COROTATED = 0
 NEO_HOOKEAN = 1

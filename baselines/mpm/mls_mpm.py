@@ -13,13 +13,12 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import taichi as ti
 
 from baselines.mpm import kernels as K
 from baselines.mpm.config import MPMConfig
 from gdcore.methods import Diverged
 from gdcore.runtime import current_arch, ensure_init
-
-ti = ensure_init()
 
 
 @dataclass
@@ -168,6 +167,7 @@ class MPMSolver:
     """
 
     def __init__(self, model: MPMModel, n_slots: int = 2, needs_grad: bool = False):
+        ensure_init(current_arch())  # join the process's Taichi runtime (default: start it on cpu)
         if model.model not in K.MODELS:
             raise ValueError(f"unknown constitutive model '{model.model}' (choose {list(K.MODELS)})")
         self.model = model

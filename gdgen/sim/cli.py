@@ -14,10 +14,10 @@ import json
 import time
 from pathlib import Path
 
-import numpy as np
 
+def _force_mask(spec: str, scene):
+    import numpy as np
 
-def _force_mask(spec: str, scene) -> np.ndarray:
     n = scene.n_points
     if spec == "all":
         return np.ones(n, bool)
@@ -40,6 +40,8 @@ def _force_mask(spec: str, scene) -> np.ndarray:
 
 def _check_args(args) -> None:
     """Reject nonsense numbers up front (one-line ValueError naming the option)."""
+    import numpy as np
+
     for opt, v in (("--gravity", args.gravity), ("--force", args.force)):
         if v is not None and not np.isfinite(np.asarray(v, float)).all():
             raise ValueError(f"{opt}: expected 3 finite numbers, got {' '.join(map(str, v))}")
@@ -52,6 +54,8 @@ def _check_args(args) -> None:
 
 
 def run(args) -> int:
+    import numpy as np
+
     from gdgen.fit import load_model
     from gdgen.fit.cli import load_scene_arg
     from gdgen.method import ReducedMethodConfig, solver_and_calib_configs

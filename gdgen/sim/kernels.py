@@ -37,14 +37,14 @@ Hessian (used by the FD tests); the solver's ``project = 3`` clamps the full 9x9
 
 import numpy as np
 
-from gdcore.runtime import current_arch, ensure_init
+import taichi as ti  # kernels are defined here; Taichi is initialised by gdcore.runtime.ensure_init
 
+from gdcore.runtime import planned_arch
 
-ti = ensure_init()
 # The reduced solver's per-step kernels loop over ~1000 points doing ~40 us of work: on the CPU
 # backend the thread-pool hand-off costs more than it saves (measured on the 2-vCPU machine:
 # steps/s +10-20 % serial), so they run on the launching thread. On a GPU arch they stay parallel.
-_SERIAL_SMALL = current_arch() == "cpu"
+_SERIAL_SMALL = planned_arch() == "cpu"
 
 _nd1 = ti.types.ndarray(dtype=ti.f64, ndim=1)
 _nd2 = ti.types.ndarray(dtype=ti.f64, ndim=2)
