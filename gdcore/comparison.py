@@ -31,31 +31,17 @@ import numpy as np
 
 from gdcore.methods import method_names
 from gdcore.metrics import score_segment
+from scenes.registry import TABLE_SCENES
+from scenes.resolve import load_scene
 
 SEGMENTS = ("observed", "future", "novel")
 CACHE_VERSION = 1
 
 
 # --------------------------------------------------------------------------- scenes
-def load_scene(spec: str):
-    """A registry name or a path to an observation HDF5 / geometry file -> Scene."""
-    try:
-        from scenes.registry import load_scene as registry_load
-    except ImportError:
-        registry_load = None
-    if registry_load is not None:
-        return registry_load(spec)
-    if os.path.exists(spec):
-        from scenes.observation import read_observation
-
-        return read_observation(spec)
-    raise KeyError(f"unknown scene '{spec}' (the scene registry is not installed; pass a path to an .h5 file)")
-
-
 def scene_list(spec: str) -> list[str]:
+    """``all`` -> the paper's table scenes; otherwise the one spec (:func:`scenes.resolve.load_scene`)."""
     if spec == "all":
-        from scenes.registry import TABLE_SCENES
-
         return list(TABLE_SCENES)
     return [spec]
 

@@ -441,9 +441,9 @@ def main(argv=None) -> int:
         return 0
     if not a.scene:
         p.error("give a scene or --bench")
-    from scenes.loaders import load_scene_file
+    from scenes.resolve import load_scene
 
-    sc = load_scene_file(a.scene)
+    sc = load_scene(a.scene)
     out = a.out or f"{sc.name}.png"
     scene_grid(sc, out)
     print(f"wrote {out}")

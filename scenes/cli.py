@@ -51,12 +51,12 @@ def summarize(scene) -> str:
 
 def cmd_validate(args) -> int:
     from scenes.errors import SceneError
-    from scenes.loaders import load_scene_file
+    from scenes.resolve import load_scene
 
     rc = 0
     for path in args.files:
         try:
-            sc = load_scene_file(path, n_samples=args.n_samples, min_opacity=args.min_opacity)
+            sc = load_scene(path, n_samples=args.n_samples, min_opacity=args.min_opacity)
         except (SceneError, FileNotFoundError) as e:
             if getattr(args, "debug", False):
                 raise

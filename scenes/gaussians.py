@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from gdcore.geometry import median_spacing
+from gdcore.io import atomic_path
 from scenes.errors import SceneError
 from scenes.scene import Gaussians
 
@@ -350,8 +352,6 @@ def write_gs_ply(path: str | os.PathLike, g: Gaussians) -> None:
     :func:`read_gs_ply`). Scales/rotations are re-derived from the covariances when they
     disagree (e.g. a hand-edited covariance). Without ``sh_rest`` 45 zero f_rest columns
     are written (degree 3, what the INRIA viewer expects)."""
-    from gdcore.io import atomic_path
-
     path = str(path)
     G = _check_gaussians(path, g)
     scales, rot = _consistent_scales_rotations(g)
@@ -403,14 +403,8 @@ def gaussians_from_points(points: np.ndarray, colours: np.ndarray | None = None,
     pts = np.asarray(points, float).reshape(-1, 3)
     G = len(pts)
     if scale is None:
-        if G >= 2:
-            from scipy.spatial import cKDTree
-
-            d, _ = cKDTree(pts).query(pts, k=2)
-            nn = d[:, 1][d[:, 1] > 0]
-            scale = 0.5 * float(np.median(nn)) if len(nn) else 1e-3
-        else:
-            scale = 1e-3
+        h = median_spacing(pts)
+        scale = 0.5 * h if np.isfinite(h) else 1e-3
     s = np.broadcast_to(np.asarray(scale, float).reshape(-1, 1) if np.ndim(scale) else float(scale), (G, 3)).copy()
     if colours is None:
         colours = (0.7, 0.7, 0.7)

@@ -29,7 +29,8 @@ from pathlib import Path
 import numpy as np
 
 from scenes.errors import SceneError
-from scenes.scene import DEFAULT_DENSITY, MeshData, Scene, estimate_point_volume, make_scene
+from scenes.gaussians import is_gs_ply, read_gs_ply, read_ply_header, read_ply_vertices
+from scenes.scene import DEFAULT_DENSITY, Gaussians, MeshData, Scene, estimate_point_volume, make_scene, validate_points
 
 POINT_EXTS = (".npz", ".npy", ".xyz")
 MESH_EXTS = (".obj", ".stl", ".glb", ".gltf", ".off")
@@ -49,31 +50,6 @@ def _as_points(path, field, arr, *, cols=3) -> np.ndarray:
     if bad.any():
         raise SceneError(path, field, "finite coordinates (m)", f"{int(bad.sum())} rows with NaN/inf")
     return a
-
-
-def validate_points(path, pts: np.ndarray, field: str = "points") -> None:
-    """Reject sample sets no method can simulate.
-
-    >= 2 points, not all identical, no exact duplicates (a zero spacing breaks volume
-    estimates and neighbour stencils) and not collinear (an affine/3D fit is singular for a
-    line; a planar set, e.g. a cloth, is accepted).
-    """
-    n = len(pts)
-    if n < 2:
-        raise SceneError(path, field, "at least 2 points", f"{n}")
-    ext = pts.max(0) - pts.min(0)
-    if not (ext > 0).any():
-        raise SceneError(path, field, "points that are not all identical")
-    u = np.unique(pts, axis=0)
-    if len(u) < n:
-        raise SceneError(path, field, "distinct points (remove duplicates)", f"{n - len(u)} duplicates")
-    c = pts - pts.mean(0)
-    sv = np.linalg.svd(c, compute_uv=False)
-    # rms distance from the best line vs the coordinate magnitude: 1e-6 is above float32
-    # round-off (6e-8 |x|) so a line stored as float32 still counts as a line
-    scale = max(float(np.abs(pts).max()), float(ext.max()))
-    if n >= 3 and sv[1] / np.sqrt(n) <= 1e-6 * scale:
-        raise SceneError(path, field, "points spanning at least a plane", "collinear points")
 
 
 def _scene(path, rep, pts, *, density, mass=None, volume=None, normals=None, mesh=None, gaussians=None,
@@ -148,8 +124,6 @@ def load_points_file(path, *, density=DEFAULT_DENSITY, max_points=None, seed=0) 
         if table.shape[1] == 6:
             normals = table[:, 3:]
     elif ext == ".ply":
-        from scenes.gaussians import read_ply_vertices
-
         d = read_ply_vertices(path)
         if not all(k in d for k in "xyz"):
             raise SceneError(path, "vertex", "vertex properties x y z", f"properties {list(d)[:8]}")
@@ -168,9 +142,6 @@ def load_points_file(path, *, density=DEFAULT_DENSITY, max_points=None, seed=0) 
 
 def load_gaussians_file(path, *, min_opacity=None, density=DEFAULT_DENSITY, max_points=None, seed=0) -> Scene:
     """3DGS PLY -> Scene (representation 'gaussians', sample points = splat centres)."""
-    from scenes.gaussians import read_gs_ply
-    from scenes.scene import Gaussians
-
     g = read_gs_ply(path, min_opacity=min_opacity)
     keep = _subsample(len(g.centres), max_points, seed)
     if keep is not None:
@@ -291,8 +262,6 @@ def load_geometry(path: str | os.PathLike, *, n_samples: int = 1500, seed: int =
         raise SceneError(path, "<file>", "an existing geometry file", "no such file")
     ext = Path(path).suffix.lower()
     if ext == ".ply":
-        from scenes.gaussians import is_gs_ply, read_ply_header
-
         h = read_ply_header(path)
         v = h.element("vertex")
         gs_only = {"opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"}
@@ -312,35 +281,3 @@ def load_geometry(path: str | os.PathLike, *, n_samples: int = 1500, seed: int =
         return load_mesh_file(path, n_samples=n_samples, seed=seed, density=density,
                               surface_fraction=surface_fraction)
     raise SceneError(path, "<extension>", "one of " + " ".join(GEOMETRY_EXTS + OBS_EXTS), ext or "none")
-
-
-def load_scene_file(path: str | os.PathLike, **kwargs) -> Scene:
-    """Any scene source: an observation ``.h5/.hdf5`` (read and validated; a GS scene's
-    splats are attached from the 3DGS PLY its ``gs_ply`` attribute names), a built-in scene
-    name from :mod:`scenes.registry` (generated on first use, then cached), or a geometry
-    file (:func:`load_geometry`, ``kwargs`` passed on)."""
-    key = str(path)
-    if Path(key).suffix.lower() in OBS_EXTS:
-        try:
-            from scenes.registry import load_scene
-        except ImportError:  # registry not available: plain reader
-            from scenes.observation import read_observation as load_scene
-        try:
-            return load_scene(key)
-        except SceneError:
-            raise
-        except (ValueError, TypeError, KeyError, OSError, IndexError) as e:
-            # safety net at the input boundary: a malformed file the reader did not anticipate
-            # (e.g. a string where a number belongs) still gets a one-line answer naming the file
-            raise SceneError(key, "<file>", "a valid observation file (docs/observation_format.md)",
-                             f"{type(e).__name__}: {str(e)[:120]}") from e
-    if not os.path.exists(key) and not Path(key).suffix:
-        try:
-            from scenes.registry import SCENES, load_scene
-        except ImportError:
-            SCENES = {}
-        if key in SCENES:
-            return load_scene(key)
-        raise SceneError(key, "<file>", "an existing file or a built-in scene name"
-                         + (f" ({', '.join(SCENES)})" if SCENES else ""), "neither")
-    return load_geometry(key, **kwargs)

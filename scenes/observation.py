@@ -27,7 +27,7 @@ import numpy as np
 
 from gdcore.io import atomic_path
 from scenes.errors import SceneError
-from scenes.scene import DEFAULT_DENSITY, Floor, MeshData, Scene, Segment, estimate_point_volume
+from scenes.scene import DEFAULT_DENSITY, Floor, MeshData, Scene, Segment, estimate_point_volume, validate_points
 
 _KNOWN_ATTRS = {
     "dt", "gravity", "has_floor", "floor_z", "floor_friction", "scene", "kind",
@@ -93,16 +93,13 @@ def _dataset(path, f, key):
 
 def validate_rest_points(path, pts: np.ndarray, name="rest/points") -> None:
     """Reject point sets no method can simulate: <2 points, all identical, exact duplicates,
-    collinear (a coplanar thin shell is accepted); see :func:`scenes.loaders.validate_points`."""
+    collinear (a coplanar thin shell is accepted); see :func:`scenes.scene.validate_points`."""
     if len(pts) < 2:
         raise SceneError(path, name, "at least 2 points", f"{len(pts)}")
     extent = pts.max(0) - pts.min(0)
     if not (extent > 0).any():
         raise SceneError(path, name, "points that are not all identical")
-    # the same rules as the geometry loaders: no exact duplicates, not collinear
-    from scenes.loaders import validate_points
-
-    validate_points(path, pts, name)
+    validate_points(path, pts, name)  # the geometry loaders' rules: no exact duplicates, not collinear
 
 
 def _read_segment(f, path, key, n, default_gravity, dt, t0=0.0) -> Segment | None:

@@ -5,8 +5,11 @@ cached under ``$GDGEN_CACHE`` (default ``~/.cache/gdgen/scenes/``) in files name
 ``<name>-<hash>.h5`` where the hash covers the spec, the generator version and the MuJoCo
 version; a Gaussian-splat scene also gets ``<name>-<hash>.ply`` (INRIA 3DGS layout) next to it.
 
->>> from scenes.registry import load_scene
+>>> from scenes.resolve import load_scene
 >>> scene = load_scene("cabinet")          # generated the first time (seconds), then instant
+
+This module knows the built-in scenes and their cache files; turning any scene argument (a
+name, an observation file, a geometry file) into a Scene is :func:`scenes.resolve.load_scene`.
 """
 from __future__ import annotations
 
@@ -19,7 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from scenes.errors import SceneError
+from scenes.gaussians import write_gs_ply
+from scenes.generate import GENERATOR_VERSION, generate
+from scenes.observation import write_observation
 
 G = (0.0, 0.0, -9.81)
 
@@ -53,8 +58,6 @@ class SceneSpec:
     def digest(self) -> str:
         """Hash of the spec + generator version + MuJoCo version (the cache key)."""
         import mujoco
-
-        from scenes.generate import GENERATOR_VERSION
 
         blob = json.dumps(dataclasses.asdict(self), sort_keys=True, default=list)
         blob += f"|gen{GENERATOR_VERSION}|mujoco{mujoco.__version__}"
@@ -158,28 +161,9 @@ def cache_path(name: str) -> Path:
     return cache_dir() / f"{name}-{spec.digest()}.h5"
 
 
-def _attach_gaussians(scene, h5_path: str):
-    ply = scene.attrs.get("gs_ply")
-    if scene.representation != "gaussians" or ply is None:
-        return scene
-    from scenes.gaussians import read_gs_ply
-
-    ply = str(ply.decode() if isinstance(ply, bytes) else ply)
-    ply_path = ply if os.path.isabs(ply) else os.path.join(os.path.dirname(os.path.abspath(h5_path)), ply)
-    g = read_gs_ply(ply_path)
-    if g.centres.shape != scene.rest_points.shape or np.abs(g.centres - scene.rest_points).max() > 1e-6:
-        raise SceneError(ply_path, "x/y/z", f"splat centres equal to rest/points of {h5_path} ({scene.n_points} points)",
-                         f"{len(g.centres)} splats")
-    scene.gaussians = g
-    return scene
-
-
 def build_scene(name: str, *, progress: bool = False, path: str | os.PathLike | None = None) -> Path:
     """Generate registry scene ``name`` and write it (atomically) to ``path`` (default: its
     cache path); returns the .h5 path."""
-    from scenes.generate import generate
-    from scenes.observation import write_observation
-
     spec = SCENES[name]
     out = Path(path) if path is not None else cache_path(name)
     bar = None
@@ -193,8 +177,6 @@ def build_scene(name: str, *, progress: bool = False, path: str | os.PathLike | 
         if bar is not None:
             bar.close()
     if scene.gaussians is not None:
-        from scenes.gaussians import write_gs_ply
-
         ply = out.with_suffix(".ply")
         write_gs_ply(ply, scene.gaussians)  # atomic (scenes.gaussians writes via atomic_path)
         scene.attrs["gs_ply"] = ply.name
@@ -202,24 +184,13 @@ def build_scene(name: str, *, progress: bool = False, path: str | os.PathLike | 
     return out
 
 
-def load_scene(name_or_path: str | os.PathLike, *, regenerate: bool = False):
-    """A registry name (generated on first use, then read from the cache) or a path to an
-    observation .h5 (read and validated by :func:`scenes.observation.read_observation`).
-
-    GS scenes come with ``scene.gaussians`` read back from their 3DGS PLY.
-    """
-    from scenes.observation import read_observation
-
-    key = str(name_or_path)
-    if key not in SCENES:
-        if not os.path.exists(key) and not key.endswith((".h5", ".hdf5")):
-            raise SceneError(key, "<scene>", f"a registry name ({', '.join(SCENES)}) or an observation .h5 path",
-                             "neither")
-        path = key
-    else:
-        path = cache_path(key)
-        if regenerate or not path.exists() or (SCENES[key].representation == "gaussians"
-                                               and not path.with_suffix(".ply").exists()):
-            build_scene(key)
-    scene = read_observation(path)
-    return _attach_gaussians(scene, str(path))
+def scene_file(name: str, *, regenerate: bool = False) -> Path:
+    """The cached .h5 of registry scene ``name``, generated first when it is missing (or a GS
+    scene's .ply is) or ``regenerate`` is set."""
+    if name not in SCENES:
+        raise KeyError(f"{name}: not a built-in scene (choose from {', '.join(SCENES)})")
+    path = cache_path(name)
+    if regenerate or not path.exists() or (SCENES[name].representation == "gaussians"
+                                           and not path.with_suffix(".ply").exists()):
+        build_scene(name, path=path)
+    return path

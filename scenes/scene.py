@@ -14,6 +14,7 @@ from typing import Literal
 
 import numpy as np
 
+from gdcore.geometry import median_spacing
 from scenes.errors import SceneError
 
 Representation = Literal["points", "mesh", "gaussians"]
@@ -166,22 +167,43 @@ class Scene:
 
 
 def estimate_point_volume(points: np.ndarray) -> np.ndarray:
-    """Per-point volume (N,) m^3 = h^3 with h the median nearest-neighbour spacing.
+    """Per-point volume (N,) m^3 = h^3 with h the median nearest-neighbour spacing
+    (:func:`gdcore.geometry.median_spacing`).
 
     Robust for solids, thin shells and ropes alike (a convex hull is not).
     """
-    from scipy.spatial import cKDTree
-
     pts = np.asarray(points, float)
     if len(pts) < 2:
         raise SceneError("<points>", "rest/points", "at least 2 points to estimate a volume")
-    d, _ = cKDTree(pts).query(pts, k=2)
-    nn = d[:, 1]
-    nn = nn[nn > 0]
-    if len(nn) == 0:
+    h = median_spacing(pts)
+    if not np.isfinite(h):
         raise SceneError("<points>", "rest/points", "points that are not all identical")
-    h = float(np.median(nn))
     return np.full(len(pts), h**3)
+
+
+def validate_points(path, pts: np.ndarray, field: str = "points") -> None:
+    """Reject sample sets no method can simulate (geometry loaders and observation files alike).
+
+    >= 2 points, not all identical, no exact duplicates (a zero spacing breaks volume
+    estimates and neighbour stencils) and not collinear (an affine/3D fit is singular for a
+    line; a planar set, e.g. a cloth, is accepted).
+    """
+    n = len(pts)
+    if n < 2:
+        raise SceneError(path, field, "at least 2 points", f"{n}")
+    ext = pts.max(0) - pts.min(0)
+    if not (ext > 0).any():
+        raise SceneError(path, field, "points that are not all identical")
+    u = np.unique(pts, axis=0)
+    if len(u) < n:
+        raise SceneError(path, field, "distinct points (remove duplicates)", f"{n - len(u)} duplicates")
+    c = pts - pts.mean(0)
+    sv = np.linalg.svd(c, compute_uv=False)
+    # rms distance from the best line vs the coordinate magnitude: 1e-6 is above float32
+    # round-off (6e-8 |x|) so a line stored as float32 still counts as a line
+    scale = max(float(np.abs(pts).max()), float(ext.max()))
+    if n >= 3 and sv[1] / np.sqrt(n) <= 1e-6 * scale:
+        raise SceneError(path, field, "points spanning at least a plane", "collinear points")
 
 
 def make_scene(

@@ -24,7 +24,7 @@ MATERIAL_INPUTS = ("none", "no_w", "no_g", "no_Wprev", "full")
 
 
 def ablate_handles(scenes, seed, preset, out: Path) -> str:
-    from gdcore.comparison import load_scene
+    from scenes.resolve import load_scene
     from gdgen.fit import fit_gdgen
 
     rows = {}
@@ -46,7 +46,8 @@ def ablate_handles(scenes, seed, preset, out: Path) -> str:
 
 
 def ablate_material(scenes, seed, preset, out: Path, force: bool) -> str:
-    from gdcore.comparison import load_scene, run_method
+    from gdcore.comparison import run_method
+    from scenes.resolve import load_scene
 
     rows = {}
     for name in scenes:

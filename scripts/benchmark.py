@@ -18,7 +18,8 @@ os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
 
 
 def main(argv=None) -> int:
-    from gdcore.comparison import load_scene, run_method
+    from gdcore.comparison import run_method
+    from scenes.resolve import load_scene
     from gdcore.methods import get_method, method_names
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -61,7 +61,8 @@ def main(argv=None) -> int:
 
     from gdgen.fit import fit_gdgen
     from gdcore.io import atomic_path
-    from scenes.registry import load_scene, scene_names
+    from scenes.registry import scene_names
+    from scenes.resolve import load_scene
 
     overrides = {}
     for kv in args.set:

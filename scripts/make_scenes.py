@@ -17,7 +17,8 @@ import time
 def main(argv=None) -> int:
     from tqdm import tqdm
 
-    from scenes.registry import SCENES, build_scene, cache_path, load_scene
+    from scenes.registry import SCENES, build_scene, cache_path
+    from scenes.resolve import load_scene
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("names", nargs="*", help="scene names, or 'all' (default)")

@@ -62,7 +62,7 @@ def with_gravity(scene, g, n_frames):
 
 
 def run(method_name: str, frames: int, seed: int, preset: str) -> dict:
-    from gdcore.comparison import load_scene
+    from scenes.resolve import load_scene
     from gdcore.methods import get_method
     from gdcore.runtime import ensure_init
 

@@ -1,26 +1,12 @@
 """``gdgen fit SCENE [--out model.pt] [--handles J] [--steps N] [--seed S] [--preset quick]``.
 
-SCENE is a registry name (``scenes.registry.load_scene``, when that module exists) or an
-observation file (``scenes.observation.read_observation``). Writes the model (torch.save,
+SCENE is anything :func:`scenes.resolve.load_scene` takes: a registry name, an observation
+.h5 file or a geometry file (rest shape only: geometry-only eigenmodes). Writes the model (torch.save,
 see :mod:`gdgen.fit.model_io`) and a loss-curve PNG next to it (``<out stem>_losses.png``).
 """
 from __future__ import annotations
 
-import os
 from pathlib import Path
-
-
-def load_scene_arg(name: str):
-    """Scene from a registry name or a file path (registry preferred: it attaches splats)."""
-    try:
-        from scenes.registry import load_scene
-    except ModuleNotFoundError:
-        from scenes.observation import read_observation
-
-        if not os.path.exists(name):
-            raise FileNotFoundError(f"{name}: no such observation file (and no scene registry is installed)")
-        return read_observation(name)
-    return load_scene(name)
 
 
 def plot_losses(losses: dict, path) -> None:
@@ -51,8 +37,9 @@ def plot_losses(losses: dict, path) -> None:
 
 def run(args) -> int:
     from gdgen.fit import FitConfig, fit_gdgen, save_model
+    from scenes.resolve import load_scene
 
-    scene = load_scene_arg(args.scene)
+    scene = load_scene(args.scene)
     ov = {}
     if args.handles is not None:
         ov["n_handles"] = args.handles
@@ -85,7 +72,7 @@ def run(args) -> int:
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("fit", help="fit GDGen (eigenmodes, handles, material field) to a scene")
-    p.add_argument("scene", help="registry scene name or observation .h5 file")
+    p.add_argument("scene", help="registry scene name, observation .h5 file or geometry file")
     p.add_argument("--out", help="model path (default <scene>_gdgen.pt)")
     p.add_argument("--handles", type=int, help="J, number of learned eigenmode handles")
     p.add_argument("--steps", type=int, help="total training steps (split 2:1 over the two stages)")

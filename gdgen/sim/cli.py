@@ -57,17 +57,17 @@ def run(args) -> int:
     import numpy as np
 
     from gdgen.fit import load_model
-    from gdgen.fit.cli import load_scene_arg
     from gdgen.method import ReducedMethodConfig, solver_and_calib_configs
     from gdgen.sim.calibrate import calibrate, make_solver
     from gdgen.sim.outputs import write_outputs
+    from scenes.resolve import load_scene
 
     _check_args(args)
     res = load_model(args.model)
     scene_name = args.scene or res.scene_name
     if not scene_name:
         raise ValueError(f"{args.model}: model names no scene; pass --scene NAME_OR_FILE")
-    scene = load_scene_arg(scene_name)
+    scene = load_scene(scene_name)
     res = load_model(args.model, scene)  # refuses a model of another scene
     model = res.reduced_model()
     if res.material is None:  # geometry-only (Simplicits-like) model: isotropic constant E

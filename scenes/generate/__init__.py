@@ -10,6 +10,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from gdcore.geometry import nn_distances
+from scenes.gaussians import covariance
+from scenes.generate.builders import BUILDERS
+from scenes.generate.mjrun import run_segment
+from scenes.scene import Floor, Gaussians, MeshData, Segment, make_scene
+
 #: bump when a generator's output changes: it is part of every cache file name
 GENERATOR_VERSION = "2"
 
@@ -29,14 +35,8 @@ def _point_masses(model, build) -> np.ndarray:
 def make_gaussians(points: np.ndarray, colour, rng: np.random.Generator, sh_degree: int = 3):
     """Rest splats centred on the sample points: anisotropic scales about half the point
     spacing (m), random rotations (wxyz), opacities in [0.6, 0.95], colours around ``colour``."""
-    from scipy.spatial import cKDTree
-
-    from scenes.gaussians import covariance
-    from scenes.scene import Gaussians
-
     g = len(points)
-    d, _ = cKDTree(points).query(points, k=2)
-    h = np.median(d[:, 1])
+    h = np.median(nn_distances(points))
     scales = h * 0.5 * np.exp(rng.normal(0.0, 0.25, (g, 3)))
     q = rng.normal(size=(g, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
@@ -57,10 +57,6 @@ def generate(spec, progress=None):
     ``progress`` is called once per recorded frame.
     """
     import mujoco
-
-    from scenes.generate.builders import BUILDERS
-    from scenes.generate.mjrun import run_segment
-    from scenes.scene import Floor, MeshData, Segment, make_scene
 
     rng = np.random.default_rng(spec.seed)
     params = dict(spec.params)

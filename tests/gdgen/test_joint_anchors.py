@@ -95,7 +95,7 @@ def test_fitted_two_cube_hinge_turns_under_lateral_gravity_and_holds_under_verti
     20 frames: 5.1 / 4.4 deg lateral, 0.16 deg vertical; asserted with a 2x margin each way."""
     from dataclasses import replace
 
-    from gdcore.comparison import load_scene
+    from scenes.resolve import load_scene
     from gdcore.methods import get_method
     from scenes.scene import Segment
 

@@ -1,7 +1,7 @@
 """Issue 7 bad-input battery: every entry point answers bad input with ONE line naming the
 file, the field and the expectation, and exit code 2 (no traceback unless ``--debug``).
 
-Entry points: the loaders (``scenes.loaders.load_scene_file``, ``scenes.gaussians.read_gs_ply``),
+Entry points: the loaders (``scenes.resolve.load_scene``, ``scenes.gaussians.read_gs_ply``),
 ``gdgen validate`` / ``gdgen fit`` (in-process through ``gdgen.cli.main``), ``scripts/compare.py``
 (subprocess), and the method interface's ``fit(scene, config)`` for nonsense configs. The cases
 and the error/accept decisions are in :mod:`badinputs`.
@@ -66,11 +66,11 @@ def _assert_one_line(err: str, path: str, field: str):
 # ---------------------------------------------------------------------------- loaders
 @pytest.mark.parametrize("case", _param(ERROR_CASES))
 def test_loader_rejects_with_scene_error(case, tmp_path):
-    from scenes.loaders import load_scene_file
+    from scenes.resolve import load_scene
 
     p = case.build(str(tmp_path))
     with pytest.raises(SceneError) as ei:
-        load_scene_file(p)
+        load_scene(p)
     msg = str(ei.value)
     assert "\n" not in msg and msg.startswith(str(p)) and case.field in msg, msg
 
@@ -78,9 +78,9 @@ def test_loader_rejects_with_scene_error(case, tmp_path):
 @pytest.mark.parametrize("case", _param(ACCEPT_CASES))
 def test_loader_accepts_valid_borderline_inputs(case, tmp_path):
     """Coplanar points (thin shell) and an open zero-volume mesh are valid inputs."""
-    from scenes.loaders import load_scene_file
+    from scenes.resolve import load_scene
 
-    s = load_scene_file(case.build(str(tmp_path)))
+    s = load_scene(case.build(str(tmp_path)))
     assert s.n_points >= 2 and np.isfinite(s.rest_points).all()
     assert (s.volume > 0).all() and np.isfinite(s.volume).all() and (s.mass > 0).all()
     if case.id == "obj_no_volume":
@@ -323,11 +323,11 @@ def test_simulate_cli_rejects_bad_input(cid, model_file, tmp_path, capsys):
 @pytest.mark.parametrize("bad", ["missing_ply", "centres_differ", "nan_opacity"])
 def test_registry_splat_scene_with_bad_ply(bad, tmp_path):
     """An observation naming its 3DGS PLY (attrs gs_ply): a missing or inconsistent PLY is one
-    SceneError naming the PLY (scenes.registry.load_scene, used by fit and compare)."""
+    SceneError naming the PLY (scenes.resolve.load_scene, used by fit, simulate, validate and compare)."""
     import h5py
 
     from badinputs import _gs_ply, _set_first
-    from scenes.registry import load_scene
+    from scenes.resolve import load_scene
 
     p = write_base_h5(str(tmp_path / "gs.h5"))
     if bad == "missing_ply":

@@ -11,7 +11,8 @@ from hypothesis import strategies as st
 from gdcore.metrics import chamfer, chamfer_sequence, tracked_l2
 from scenes.errors import SceneError
 from scenes.gaussians import gaussians_from_points, read_gs_ply, write_gs_ply
-from scenes.loaders import load_geometry, load_scene_file
+from scenes.loaders import load_geometry
+from scenes.resolve import load_scene
 
 SETTINGS = settings(max_examples=int(os.environ.get("GDGEN_HYPOTHESIS_EXAMPLES", 40)), deadline=None, database=None, suppress_health_check=list(HealthCheck))
 FORMATS = ["npy", "npz", "xyz", "ply", "gs"]
@@ -147,7 +148,7 @@ def test_truncated_observation_h5_raises_scene_error(seed, where):
         with open(p, "r+b") as f:
             f.truncate(int(where * (size - 1)))
         with pytest.raises(SceneError):
-            load_scene_file(p)
+            load_scene(p)
 
 
 @SETTINGS

@@ -5,7 +5,8 @@ import trimesh
 
 from scenes.errors import SceneError
 from scenes.gaussians import gaussians_from_points, write_gs_ply
-from scenes.loaders import load_geometry, load_scene_file
+from scenes.loaders import load_geometry
+from scenes.resolve import load_scene
 from scenes.mesh_binding import MeshBinding
 
 
@@ -127,13 +128,13 @@ def test_gs_ply_routed_to_gaussians(tmp_path):
     np.testing.assert_allclose(s.rest_points, pts, rtol=1e-6, atol=1e-8)
 
 
-def test_load_scene_file_dispatches_h5(tmp_path):
+def test_load_scene_dispatches_geometry_and_h5(tmp_path):
     from scenes.observation import write_observation
 
     np.save(tmp_path / "c.npy", _cloud())
-    s = load_scene_file(tmp_path / "c.npy")
+    s = load_scene(tmp_path / "c.npy")
     write_observation(tmp_path / "c.h5", s)
-    t = load_scene_file(tmp_path / "c.h5")
+    t = load_scene(tmp_path / "c.h5")
     np.testing.assert_allclose(t.rest_points, s.rest_points, rtol=1e-6)
 
 
@@ -265,14 +266,20 @@ def test_validate_cli_subprocess(tmp_path):
     assert r.stderr.startswith("error: ") and "missing.h5" in r.stderr and "Traceback" not in r.stderr
 
 
-def test_load_scene_file_names(monkeypatch):
+def test_load_scene_names(monkeypatch, tmp_path):
     import scenes.registry as reg
+    from scenes.observation import write_observation
 
-    with pytest.raises(SceneError, match="built-in scene name"):
-        load_scene_file("no_such_scene")
+    with pytest.raises(SceneError, match="built-in scene name") as ei:
+        load_scene("no_such_scene")
+    assert str(ei.value).startswith("no_such_scene: ") and "\n" not in str(ei.value)
+    # a registry name resolves to the registry's cache file (here a stand-in written beforehand)
+    np.save(tmp_path / "c.npy", _cloud())
+    write_observation(tmp_path / "duck.h5", load_scene(tmp_path / "c.npy"))
     seen = []
-    monkeypatch.setattr(reg, "load_scene", lambda key: seen.append(key) or "scene")
-    assert load_scene_file("duck") == "scene" and seen == ["duck"]
+    monkeypatch.setattr(reg, "scene_file", lambda key, regenerate=False: seen.append(key) or tmp_path / "duck.h5")
+    s = load_scene("duck")
+    assert seen == ["duck"] and s.n_points == len(_cloud())
 
 
 def test_big_endian_ply_and_empty_face_element(tmp_path):
@@ -300,7 +307,7 @@ def test_malformed_observation_gets_one_line(tmp_path, capsys):
         f.attrs["gravity"] = [0, 0, -9.81]
         f["rest/points"] = _cloud()
     with pytest.raises(SceneError) as ei:
-        load_scene_file(p)
+        load_scene(p)
     assert str(p) in str(ei.value)
     assert main(["validate", str(p)]) == 2
     err = capsys.readouterr().err.strip().splitlines()

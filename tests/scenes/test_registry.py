@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from scenes.errors import SceneError
-from scenes.registry import SCENES, TABLE_SCENES, cache_path, load_scene, scene_names
+from scenes.registry import SCENES, TABLE_SCENES, cache_path, scene_names
+from scenes.resolve import load_scene
 
 CHEAP = ["two_cube_articulated", "two_cube_discontinuum", "two_cube_soft", "cabinet", "cabinet_pc",
          "multi_object", "rope", "robot_arm", "robot_arm_pc"]
@@ -133,7 +134,7 @@ def test_cache_and_paths(cache):
     mtime = os.stat(p).st_mtime_ns
     load_scene("two_cube_articulated")
     assert os.stat(p).st_mtime_ns == mtime  # cached: not regenerated
-    s1 = load_scene(str(p))  # a path goes to read_observation
+    s1 = load_scene(str(p))  # an .h5 path is read as an observation file
     s2 = load_scene("two_cube_articulated", regenerate=True)
     assert os.stat(p).st_mtime_ns != mtime
     assert np.array_equal(s1.observed.points, s2.observed.points)  # deterministic regeneration
