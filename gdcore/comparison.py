@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gdcore.io import write_json_atomic
 from gdcore.methods import method_names
 from gdcore.metrics import score_segment
 from scenes.registry import TABLE_SCENES
@@ -81,23 +82,6 @@ def _peak_rss_mb() -> float:
     import resource
 
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
-
-
-def _write_json_atomic(path: Path, data: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=_json_default))
-    os.replace(tmp, path)
-
-
-def _json_default(o):
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.bool_):
-        return bool(o)
-    return str(o)
 
 
 def write_predictions(path: Path, scene, preds: dict[str, np.ndarray]) -> None:
@@ -244,7 +228,7 @@ def run_method(scene, scene_spec: str, method: str, out: Path, *, seed: int, arc
                "segments": {}}
     rec["worker_wall_s"] = wall
     rec["cache_key"] = key
-    _write_json_atomic(res_path, rec)
+    write_json_atomic(res_path, rec)
     return rec
 
 
@@ -298,7 +282,7 @@ def run_comparison(scene_spec: str, methods: list[str], out_dir: str | os.PathLi
         if overrides:
             rec["variant_of"] = method
         results["methods"][tag] = rec
-        _write_json_atomic(out / "results.json", results)  # after every method: nothing lost
+        write_json_atomic(out / "results.json", results)  # after every method: nothing lost
         bar.update(1)
     bar.close()
     md = results_markdown(results)
@@ -308,7 +292,7 @@ def run_comparison(scene_spec: str, methods: list[str], out_dir: str | os.PathLi
         results["snapshots"] = str(out / "snapshots.png")
     except Exception as e:  # rendering is a report artefact: record why it is missing
         results["snapshots"] = f"not rendered: {type(e).__name__}: {e}"
-    _write_json_atomic(out / "results.json", results)
+    write_json_atomic(out / "results.json", results)
     return results
 
 
@@ -468,7 +452,7 @@ def main(argv=None) -> int:
         wp.add_argument("--config", default="{}", help="JSON dict of config overrides")
         a = wp.parse_args(argv[1:])
         rec = run_worker(a.method, a.scene, a.out, a.seed, a.arch, a.preset, json.loads(a.config), tag=a.tag)
-        _write_json_atomic(Path(a.out) / "methods" / _safe(a.tag) / "result.json", rec)
+        write_json_atomic(Path(a.out) / "methods" / _safe(a.tag) / "result.json", rec)
         return 0
     args = build_parser().parse_args(argv)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]

@@ -1,6 +1,7 @@
 """Atomic file output: a file a run claims it wrote is complete or absent, never half-written."""
 from __future__ import annotations
 
+import json
 import os
 import tempfile
 
@@ -21,3 +22,26 @@ def atomic_path(path: str | os.PathLike) -> tuple[str, callable]:
         os.replace(tmp, path)
 
     return tmp, commit
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` atomically (:func:`atomic_path`)."""
+    tmp, commit = atomic_path(path)
+    with open(tmp, "w") as f:
+        f.write(text)
+    commit()
+
+
+def _json_default(o):
+    """NumPy scalars and arrays as JSON numbers / lists (duck-typed: no NumPy import here);
+    anything else as its string."""
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    if hasattr(o, "item"):
+        return o.item()
+    return str(o)
+
+
+def write_json_atomic(path: str | os.PathLike, data, *, indent: int = 2) -> None:
+    """``data`` as JSON (NumPy values converted) written atomically to ``path``."""
+    write_text_atomic(path, json.dumps(data, indent=indent, default=_json_default))

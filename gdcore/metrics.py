@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from gdcore.geometry import nearest
+
 
 def _check_diag(diag: float, who: str) -> float:
     diag = float(diag)
@@ -29,11 +31,26 @@ def chamfer(p: np.ndarray, q: np.ndarray, diag: float = 1.0) -> float:
         raise ValueError("chamfer: both point sets need at least one point")
     if not (np.isfinite(p).all() and np.isfinite(q).all()):
         raise ValueError("chamfer: point sets must be finite")
-    from scipy.spatial import cKDTree  # SciPy's import (~1 s) only when a distance is computed
-
-    d_pq, _ = cKDTree(q).query(p, k=1)
-    d_qp, _ = cKDTree(p).query(q, k=1)
+    d_pq, _ = nearest(p, q)
+    d_qp, _ = nearest(q, p)
     return float(np.mean(d_pq**2) + np.mean(d_qp**2))
+
+
+def chamfer_and_grad(p: np.ndarray, q: np.ndarray, diag: float = 1.0) -> tuple[float, np.ndarray]:
+    """:func:`chamfer` of (M,3) ``p`` and (K,3) ``q`` and its gradient (M,3) w.r.t. ``p`` (1/m):
+    d/dp_i = 2 (p_i - q_nn(i)) / (M diag^2) + sum over q_j whose nearest p is p_i of
+    2 (p_i - q_j) / (K diag^2) (nearest-neighbour assignments held fixed)."""
+    diag = _check_diag(diag, "chamfer_and_grad")
+    p = np.asarray(p, float) / diag
+    q = np.asarray(q, float) / diag
+    if len(p) == 0 or len(q) == 0:
+        raise ValueError("chamfer_and_grad: both point sets need at least one point")
+    d_pq, i_pq = nearest(p, q)
+    d_qp, i_qp = nearest(q, p)
+    val = float(np.mean(d_pq**2) + np.mean(d_qp**2))
+    g = 2.0 * (p - q[i_pq]) / len(p)
+    np.add.at(g, i_qp, 2.0 * (p[i_qp] - q) / len(q))
+    return val, g / diag
 
 
 def chamfer_sequence(pred, gt, diag: float = 1.0) -> float:

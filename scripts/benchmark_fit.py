@@ -1,4 +1,4 @@
-"""Benchmark the GDGen fit on the built-in scenes (numbers for the issue-3 closing note).
+"""Benchmark the GDGen fit on the built-in scenes.
 
 For each scene: fit wall time, kinematic (handle-fit) Chamfer and L2 on the observed window
 (gdcore.metrics, normalised by the rest bbox diagonal), and how the learned w aligns with the
@@ -13,7 +13,6 @@ Results are printed as a table and written atomically as JSON.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from collections import Counter
 
@@ -60,7 +59,7 @@ def main(argv=None) -> int:
     import ast
 
     from gdgen.fit import fit_gdgen
-    from gdcore.io import atomic_path
+    from gdcore.io import write_json_atomic
     from scenes.registry import scene_names
     from scenes.resolve import load_scene
 
@@ -94,10 +93,8 @@ def main(argv=None) -> int:
         print(f"{name:24s} N={row['n_points']:5d} T={row['n_frames']:3d} {wall:6.1f}s "
               f"chamfer={row.get('kin_chamfer', float('nan')):.2e} l2={row.get('kin_l2', float('nan')):.4f} "
               f"parts={row['n_parts']} agree={row['part_agreement']}", flush=True)
-    tmp, commit = atomic_path(args.out)
-    with open(tmp, "w") as f:
-        json.dump({"preset": args.preset, "seed": args.seed, "overrides": overrides, "rows": rows}, f, indent=1)
-    commit()
+    write_json_atomic(args.out, {"preset": args.preset, "seed": args.seed, "overrides": overrides, "rows": rows},
+                      indent=1)
     return 0
 
 

@@ -19,7 +19,6 @@ shared machine). Writes a JSON table with ``--out`` (atomically).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 
@@ -102,13 +101,10 @@ def main(argv=None):
               + (f"  autodiff f+b {r['autodiff_fwd_bwd_substeps_per_s']:7.0f}/s" if "autodiff_fwd_bwd_substeps_per_s" in r
                  else ""), flush=True)
     if a.out:
-        from gdcore.io import atomic_path
+        from gdcore.io import write_json_atomic
 
-        tmp, commit = atomic_path(a.out)
-        with open(tmp, "w") as fh:
-            json.dump({"arch": a.arch or "cpu", "frames": a.frames, "substeps_per_frame": a.substeps, "rows": rows},
-                      fh, indent=1)
-        commit()
+        write_json_atomic(a.out, {"arch": a.arch or "cpu", "frames": a.frames, "substeps_per_frame": a.substeps,
+                                  "rows": rows}, indent=1)
     return rows
 
 

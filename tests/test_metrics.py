@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from gdcore.metrics import chamfer, chamfer_sequence, tracked_l2
+from gdcore.metrics import chamfer, chamfer_and_grad, chamfer_sequence, tracked_l2
 
 
 def _chamfer_brute(p, q):
@@ -39,3 +39,18 @@ def test_sequence_and_l2():
     assert chamfer_sequence(list(a), list(a)) == 0.0
     with pytest.raises(ValueError):
         tracked_l2(a, b[:, :10])
+
+
+def test_chamfer_gradient_matches_metric():
+    # the loss Spring-Gaus and DiffMPM fit with equals the project's metric, and its gradient matches central differences
+    rng = np.random.default_rng(0)
+    P = rng.normal(size=(30, 3))
+    Q = rng.normal(size=(25, 3))
+    val, g = chamfer_and_grad(P, Q, 2.0)
+    assert val == pytest.approx(chamfer(P, Q, 2.0), rel=1e-12)
+    eps = 1e-7
+    for i, c in [(0, 0), (5, 2), (17, 1)]:
+        d = np.zeros_like(P)
+        d[i, c] = eps
+        fd = (chamfer(P + d, Q, 2.0) - chamfer(P - d, Q, 2.0)) / (2 * eps)
+        assert g[i, c] == pytest.approx(fd, rel=1e-5, abs=1e-9)

@@ -37,6 +37,7 @@ from baselines.mpm.config import DiffMPMConfig, config_dict, resolve_config
 from baselines.mpm.mls_mpm import MPMControl, MPMModel, MPMSolver
 from baselines.mpm.physgaussian import MPMMethodBase, model_info, skipped_work
 from gdcore.methods import Diverged, Fitted, NotApplicable
+from gdcore.metrics import chamfer_and_grad
 
 BYTES_PER_PARTICLE_STEP = 2 * 24 * 8
 
@@ -99,8 +100,6 @@ class DiffMPMObjective:
 
     def _loss_grad_frames(self, X, frame_slots):
         """Loss and dL/dx at the frame slots (dict slot -> (N,3))."""
-        from scipy.spatial import cKDTree
-
         loss, grads = 0.0, {}
         nf = len(self.loss_frames)
         N = X.shape[1]
@@ -113,12 +112,9 @@ class DiffMPMObjective:
                 loss += float((d**2).sum()) / (len(P) * nf * self.diag**2)
                 g[P] = 2 * d / (len(P) * nf * self.diag**2)
             else:
-                y = np.asarray(self.targets[f], float)
-                d1, j1 = cKDTree(y).query(x)
-                d2, j2 = cKDTree(x).query(y)
-                loss += (float((d1**2).mean()) + float((d2**2).mean())) / (nf * self.diag**2)
-                g += 2 * (x - y[j1]) / (N * nf * self.diag**2)
-                np.add.at(g, j2, 2 * (x[j2] - y) / (len(y) * nf * self.diag**2))
+                val, grad = chamfer_and_grad(x, np.asarray(self.targets[f], float), self.diag)
+                loss += val / nf
+                g += grad / nf
             grads[frame_slots[f]] = g
         return loss, grads
 

@@ -17,6 +17,8 @@ import taichi as ti
 
 from baselines.mpm import kernels as K
 from baselines.mpm.config import MPMConfig
+from gdcore.geometry import median_spacing
+from gdcore.materials import lame
 from gdcore.methods import Diverged
 from gdcore.runtime import current_arch, ensure_init
 
@@ -68,8 +70,7 @@ class MPMModel:
 
     def wave_speed(self, E: float, nu: float) -> float:
         """P-wave speed c_p = sqrt((lam + 2 mu)/rho) (m/s) for the lightest particle density."""
-        mu = E / (2 * (1 + nu))
-        lam = E * nu / ((1 + nu) * (1 - 2 * nu))
+        mu, lam = lame(E, nu)
         return math.sqrt((lam + 2 * mu) / self.rho_min)
 
     def cfl_substeps(self, E: float, nu: float, v_max: float, frame_dt: float, cfg: MPMConfig) -> int:
@@ -91,12 +92,9 @@ class MPMModel:
 
 
 def point_spacing(points: np.ndarray) -> float:
-    """Median nearest-neighbour distance (m) of (N,3) points."""
-    from scipy.spatial import cKDTree
-
-    d, _ = cKDTree(points).query(points, k=2)
-    nn = d[:, 1][d[:, 1] > 0]
-    return float(np.median(nn)) if len(nn) else 1.0
+    """Median nearest-neighbour distance (m) of (N,3) points (1 m when undefined)."""
+    h = median_spacing(points)
+    return h if np.isfinite(h) else 1.0
 
 
 def build_model(
@@ -307,8 +305,7 @@ class MPMSolver:
 # ---------------------------------------------------------------------------- energies
 def elastic_energy_density(F: np.ndarray, E: float, nu: float, model: str) -> np.ndarray:
     """psi(F) (J/m^3) for (N,3,3) F, the energy whose Kirchhoff stress the kernels use."""
-    mu = E / (2 * (1 + nu))
-    lam = E * nu / ((1 + nu) * (1 - 2 * nu))
+    mu, lam = lame(E, nu)
     J = np.linalg.det(F)
     if model == "fixed_corotated":
         sig = np.linalg.svd(F, compute_uv=False)

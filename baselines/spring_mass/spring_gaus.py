@@ -50,6 +50,7 @@ from dataclasses import asdict, dataclass, fields, replace
 import numpy as np
 
 from gdcore.methods import Diverged, Fitted, NotApplicable, check_rollout
+from gdcore.metrics import chamfer_and_grad
 
 from .binding import Binding, make_anchors, make_binding, make_springs
 
@@ -182,20 +183,6 @@ class _Adam:
         return p - self.lr * mh / (np.sqrt(vh) + self.eps)
 
 
-def _chamfer_and_grad(P: np.ndarray, Q: np.ndarray, diag: float):
-    """Chamfer (the metric's convention, coordinates / diag) and its gradient w.r.t. P."""
-    from scipy.spatial import cKDTree
-
-    p = P / diag
-    q = Q / diag
-    d_pq, i_pq = cKDTree(q).query(p, k=1)
-    d_qp, i_qp = cKDTree(p).query(q, k=1)
-    val = float(np.mean(d_pq**2) + np.mean(d_qp**2))
-    g = 2.0 * (p - q[i_pq]) / len(p)
-    np.add.at(g, i_qp, 2.0 * (p[i_qp] - q) / len(q))
-    return val, g / diag
-
-
 class SpringGausMethod:
     """The Spring-Gaus baseline (see the module docstring for the adaptation)."""
 
@@ -263,7 +250,7 @@ class SpringGausMethod:
             else:
                 vals = []
                 for t in range(1, T):
-                    v_, g_ = _chamfer_and_grad(P[t], np.asarray(obs.frames[t], float), diag)
+                    v_, g_ = chamfer_and_grad(P[t], np.asarray(obs.frames[t], float), diag)
                     vals.append(v_)
                     G[t] = g_ / (T - 1)
                 val = float(np.mean(vals))

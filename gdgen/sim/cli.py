@@ -10,7 +10,6 @@ total force (N, split equally over the ``--on`` points) and writes the outputs o
 """
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -104,12 +103,9 @@ def run(args) -> int:
                "force": None if args.force is None else list(args.force), "on": args.on,
                "stiffness_scale": cal["stiffness_scale"], "damping_s": cal["damping"],
                "newton": solver.newton_summary(), "time_s": time.perf_counter() - t0, "outputs": written}
-    from gdcore.io import atomic_path
+    from gdcore.io import write_json_atomic
 
-    tmp, commit = atomic_path(str(out / "summary.json"))
-    with open(tmp, "w") as f:
-        json.dump(summary, f, indent=1)
-    commit()
+    write_json_atomic(out / "summary.json", summary, indent=1)
     for k, v in written.items():
         print(f"  {k}: {v}")
     nw = summary["newton"]

@@ -388,13 +388,12 @@ def point_eval(F: _nd3, mu: _nd1, lam: _nd1, alpha: _nd2, axes: _nd2, stable: ti
 
 
 def lame(E_iso: np.ndarray, E_aniso: np.ndarray, nu: float):
-    """(mu, lam, alpha) from Young's moduli (Pa): mu = E/(2(1+nu)), lam = E nu/((1+nu)(1-2nu)),
-    alpha_k = E_k/(2(1+nu)) (the paper's relations)."""
-    E_iso = np.asarray(E_iso, np.float64)
-    mu = E_iso / (2.0 * (1.0 + nu))
-    lam = E_iso * nu / ((1.0 + nu) * (1.0 - 2.0 * nu))
-    alpha = np.asarray(E_aniso, np.float64) / (2.0 * (1.0 + nu))
-    return mu, lam, alpha
+    """(mu, lam, alpha) from Young's moduli (Pa) (:func:`gdcore.materials.lame` and
+    :func:`gdcore.materials.fibre_moduli`, the paper's relations)."""
+    from gdcore import materials
+
+    mu, lam = materials.lame(np.asarray(E_iso, np.float64), nu)
+    return mu, lam, materials.fibre_moduli(np.asarray(E_aniso, np.float64), nu)
 
 
 def eval_points(F, mu, lam, alpha, axes=None, stable=True, mode=0):

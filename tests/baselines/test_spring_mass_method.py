@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from baselines.spring_mass import SpringGausMethod
-from baselines.spring_mass.spring_gaus import _chamfer_and_grad, build_system, make_config
+from baselines.spring_mass.spring_gaus import build_system, make_config
 from baselines.spring_mass.solver import SpringMassSolver
 from gdcore.methods import Fitted, NotApplicable, get_method
 from gdcore.metrics import chamfer, tracked_l2
@@ -114,21 +114,6 @@ def test_untracked_observations_use_chamfer():
         m.fit(sc, {"preset": "quick", "loss": "l2"})
 
 
-def test_chamfer_gradient_matches_metric():
-    # the loss equals the project's metric, and its gradient matches central differences
-    rng = np.random.default_rng(0)
-    P = rng.normal(size=(30, 3))
-    Q = rng.normal(size=(25, 3))
-    val, g = _chamfer_and_grad(P, Q, 2.0)
-    assert val == pytest.approx(chamfer(P, Q, 2.0), rel=1e-12)
-    eps = 1e-7
-    for i, c in [(0, 0), (5, 2), (17, 1)]:
-        d = np.zeros_like(P)
-        d[i, c] = eps
-        fd = (chamfer(P + d, Q, 2.0) - chamfer(P - d, Q, 2.0)) / (2 * eps)
-        assert g[i, c] == pytest.approx(fd, rel=1e-5, abs=1e-9)
-
-
 def test_floor_scene_and_errors(beam, fitted):
     m = SpringGausMethod()
     with pytest.raises(ValueError):
@@ -194,29 +179,6 @@ def test_adjoint_and_taichi_autodiff_fits_agree(beam):
     b = SpringGausMethod().fit(beam, {**cfg, "gradient": "autodiff"}, seed=0)
     np.testing.assert_allclose(a.info["loss_history"], b.info["loss_history"], rtol=1e-9)
     np.testing.assert_allclose(a.payload.theta_k, b.payload.theta_k, rtol=1e-9, atol=1e-9)
-
-
-@pytest.mark.slow
-def test_budgets_on_1000_points_30_frames():
-    # the budgets on a ~1000-point, 30-frame scene (CPU seconds of this process, which
-    # is what the 2-core budget means when the machine is shared): default fit < 60 s, all
-    # rollouts < 10 s, quick preset < 10 s in total
-    import time
-
-    sc = _beam_scene(n=1000, T=30, T2=20, T3=30)
-    m = SpringGausMethod()
-    c0 = time.process_time()
-    f = m.fit(sc, {"preset": "quick"}, seed=0)
-    for seg in ("observed", "future", "novel"):
-        m.rollout(f, sc, seg)
-    assert time.process_time() - c0 < 10.0
-    c0 = time.process_time()
-    f = m.fit(sc, None, seed=0)
-    assert time.process_time() - c0 < 60.0
-    c0 = time.process_time()
-    for seg in ("observed", "future", "novel"):
-        assert np.isfinite(m.rollout(f, sc, seg)).all()
-    assert time.process_time() - c0 < 10.0
 
 
 def test_fitted_pickles_and_info_is_json(beam, fitted):

@@ -71,17 +71,17 @@ def test_save_model_failing_midway_keeps_previous_model(tmp_path, monkeypatch, f
 
 
 def test_comparison_json_write_is_atomic(tmp_path):
-    from gdcore.comparison import _write_json_atomic
+    from gdcore.io import write_json_atomic
 
     p = tmp_path / "results.json"
-    _write_json_atomic(p, {"a": 1})
+    write_json_atomic(p, {"a": 1})
 
     class Unprintable:
         def __str__(self):
             raise RuntimeError("cannot serialise (simulated)")
 
     with pytest.raises(RuntimeError):
-        _write_json_atomic(p, {"a": 2, "bad": Unprintable()})
+        write_json_atomic(p, {"a": 2, "bad": Unprintable()})
     assert json.loads(p.read_text()) == {"a": 1}
     assert _leftovers(tmp_path) == []
 
