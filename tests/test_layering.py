@@ -6,7 +6,7 @@ function-local imports both count (a function-local import is still a dependency
 bottom up (``LAYERS``; a module belongs to the first group whose prefix matches it):
 
 - ``gdcore-base``: gdcore's shared helpers (methods, runtime, metrics, io, geometry,
-  ...: every gdcore module not named below); they import nothing of the
+  materials, stability, ...: every gdcore module not named below); they import nothing of the
   project.
 - ``scenes``: the data layer; imports gdcore-base only.
 - ``gdgen``: the GDGen method; imports scenes and gdcore-base, never baselines; the one
@@ -16,6 +16,8 @@ bottom up (``LAYERS``; a module belongs to the first group whose prefix matches 
   them) plus the modules those need.
 - ``gdcore-runner``: gdcore.comparison and gdcore.snapshots; import scenes and gdcore-base
   only (methods are found by string in the registry).
+- ``gdcore-tools``: gdcore.stability, the stability sweep over every solver: it may import
+  any layer, and no layer imports it (only scripts/stress.py and the tests do).
 
 Importing a module and starting Taichi are different things: the last test imports every
 package in a fresh interpreter and checks Taichi is not initialised and nothing was printed.
@@ -34,6 +36,7 @@ PACKAGES = ("gdcore", "scenes", "gdgen", "baselines")
 #: (layer, module prefixes); first match wins, so the specific gdcore modules come first
 LAYERS = [
     ("gdcore-runner", ("gdcore.comparison", "gdcore.snapshots")),
+    ("gdcore-tools", ("gdcore.stability",)),
     ("gdcore-base", ("gdcore",)),
     ("scenes", ("scenes",)),
     ("gdgen", ("gdgen",)),
@@ -47,6 +50,7 @@ ALLOWED = {
     "gdgen": (("scenes", "gdcore-base"), ("gdcore.snapshots",)),
     "baselines": (("scenes", "gdcore-base"), ("gdgen.sim", "gdgen.fit", "gdgen.method", "gdgen.reduced_model")),
     "gdcore-runner": (("scenes", "gdcore-base"), ()),
+    "gdcore-tools": (("scenes", "gdcore-base", "gdgen", "baselines"), ()),
 }
 
 

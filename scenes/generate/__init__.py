@@ -24,7 +24,7 @@ def _point_masses(model, build) -> np.ndarray:
     """MuJoCo body mass (kg) split equally over the body's points."""
     if build.mass is not None:
         return np.asarray(build.mass, float)
-    bid = build.binding.bid
+    bid = build.attachment.bid
     mass = np.empty(len(bid))
     for b in np.unique(bid):
         sel = bid == b
@@ -68,20 +68,20 @@ def generate(spec, progress=None):
     model = mujoco.MjModel.from_xml_string(build.xml)
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
-    bindings = [build.binding.resolve(model, data, rest)]
-    if build.mesh_binding is not None:
+    attachments = [build.attachment.resolve(model, data, rest)]
+    if build.mesh_attachment is not None:
         mrest = np.asarray(build.mesh_vertices, np.float32).astype(np.float64)
-        bindings.append(build.mesh_binding.resolve(model, data, mrest))
-    err = np.abs(bindings[0].positions(data) - rest).max()
+        attachments.append(build.mesh_attachment.resolve(model, data, mrest))
+    err = np.abs(attachments[0].positions(data) - rest).max()
     if err > 1e-5:
-        raise AssertionError(f"{spec.name}: binding does not reproduce the rest points (max error {err:.3g} m)")
+        raise AssertionError(f"{spec.name}: the point attachment does not reproduce the rest points (max error {err:.3g} m)")
     mass = _point_masses(model, build)
 
     segs = {}
     mesh_obs = None
     n_run = spec.n_observed + spec.n_future
     if n_run:
-        out = run_segment(model, data, bindings, n_run, substeps, gravity=spec.gravity, progress=progress)
+        out = run_segment(model, data, attachments, n_run, substeps, gravity=spec.gravity, progress=progress)
         pts = out[0]
         pts[0] = rest  # frame 0 IS the rest state (bit-exact)
         t = spec.dt * np.arange(n_run)
@@ -96,7 +96,7 @@ def generate(spec, progress=None):
     if spec.n_novel:
         force = None if spec.novel_force is None else np.asarray(spec.novel_force, float)
         mask = None if force is None else np.asarray(build.novel_mask, bool)
-        out = run_segment(model, data, bindings[:1], spec.n_novel, substeps, gravity=spec.novel_gravity,
+        out = run_segment(model, data, attachments[:1], spec.n_novel, substeps, gravity=spec.novel_gravity,
                           force=force, mask=mask, progress=progress)
         out[0][0] = rest
         segs["novel"] = Segment(time=spec.dt * np.arange(spec.n_novel), gravity=np.asarray(spec.novel_gravity, float),

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from scenes.generate import geometry as geo
-from scenes.generate.mjrun import FlexBinding, RigidBinding
+from scenes.generate.mjrun import FlexEmbedding, RigidAttachment
 
 
 @dataclass
@@ -32,14 +32,14 @@ class Build:
     volume: np.ndarray
     fixed: np.ndarray
     part: np.ndarray
-    binding: object
+    attachment: object
     normals: np.ndarray | None = None
     mass: np.ndarray | None = None         # None: MuJoCo body mass split over its points
     point_body: list[str] | None = None     # body name per point (rigid builds)
     mesh_vertices: np.ndarray | None = None
     mesh_faces: np.ndarray | None = None
     mesh_part: np.ndarray | None = None
-    mesh_binding: object = None
+    mesh_attachment: object = None
     novel_mask: np.ndarray | None = None
     floor: tuple | None = None             # (z, friction) or None
     attrs: dict = field(default_factory=dict)
@@ -79,7 +79,7 @@ def _rigid_build(parts: list[Part], n_points: int, rng, xml: str, *, surface_fra
     pts = np.concatenate(pts)
     b = Build(xml=xml, rest_points=pts, volume=np.concatenate(vol), fixed=np.concatenate(fixed),
               part=np.concatenate(part), normals=np.concatenate(nrm), point_body=bodies,
-              binding=RigidBinding(body_names, np.concatenate(part)))
+              attachment=RigidAttachment(body_names, np.concatenate(part)))
     if with_mesh:
         vs, fs, mp, off = [], [], [], 0
         for p in parts:
@@ -93,7 +93,7 @@ def _rigid_build(parts: list[Part], n_points: int, rng, xml: str, *, surface_fra
         b.mesh_vertices = np.concatenate(vs)
         b.mesh_faces = np.concatenate(fs)
         b.mesh_part = np.concatenate(mp)
-        b.mesh_binding = RigidBinding(body_names, b.mesh_part)
+        b.mesh_attachment = RigidAttachment(body_names, b.mesh_part)
     del trimesh
     return b
 
@@ -145,7 +145,7 @@ def soft(params: dict, n_points: int, rng, gravity) -> Build:
            f'</flexcomp></worldbody></mujoco>')
     b = Build(xml=xml, rest_points=pts, volume=np.full(n_points, mass / params["density"] / n_points),
               fixed=np.zeros(n_points, bool), part=np.zeros(n_points, int), normals=nrm,
-              mass=np.full(n_points, mass / n_points), binding=FlexBinding("soft", vid, w),
+              mass=np.full(n_points, mass / n_points), attachment=FlexEmbedding("soft", vid, w),
               floor=(0.0, params["friction"]), flex_mass=mass, gaussian_colour=tuple(params["colour"]))
     z = pts[:, 2]
     b.novel_mask = z > z.min() + params.get("force_top_frac", 0.7) * (z.max() - z.min())
@@ -349,7 +349,7 @@ def two_cube(params: dict, n_points: int, rng, gravity) -> Build:
         part = np.r_[np.zeros(n_b, int), np.ones(n_points - n_b, int)]
         b = Build(xml=xml, rest_points=pts, volume=np.full(n_points, 2 * s**3 / n_points), fixed=part == 0,
                   part=part, normals=np.concatenate([nb, nt]), mass=np.full(n_points, mass / n_points),
-                  binding=FlexBinding("soft", vid, w), flex_mass=mass)
+                  attachment=FlexEmbedding("soft", vid, w), flex_mass=mass)
         b.novel_mask = part == 1
         b.attrs = {"gt_young": params["young"], "gt_poisson": params["poisson"], "gt_corner": np.zeros(3),
                    "gt_edge": s}

@@ -1,6 +1,6 @@
 """Generic MuJoCo runner: step a model and map its state to the scene's sample points.
 
-Two kinds of binding from points to MuJoCo state:
+Two kinds of attachment of sample points to MuJoCo state (rigid bodies, flex vertices):
 
 * rigid: point i is fixed in the frame of body ``b_i``: p = x_b + R_b @ l_i (l_i from rest);
 * flex: point i is a trilinear combination of flex vertices: p = sum_k w_ik v_{id_ik}
@@ -19,7 +19,7 @@ import numpy as np
 
 
 @dataclass
-class RigidBinding:
+class RigidAttachment:
     """Points attached to named bodies; ``body_index`` (N,) indexes ``body_names``."""
 
     body_names: list[str]
@@ -50,7 +50,7 @@ class RigidBinding:
 
 
 @dataclass
-class FlexBinding:
+class FlexEmbedding:
     """Points embedded in flex ``flex_name``: vert_ids (N,8) into its vertices, weights (N,8)."""
 
     flex_name: str
@@ -93,12 +93,12 @@ def _apply_force(data, targets, force: np.ndarray, n_masked: int) -> None:
             data.xfrc_applied[b, 3:] = np.cross(p - data.xipos[b], f)
 
 
-def run_segment(model, data, bindings, n_frames: int, substeps: int, *, gravity=None, force=None,
+def run_segment(model, data, attachments, n_frames: int, substeps: int, *, gravity=None, force=None,
                 mask=None, reset: bool = True, progress=None) -> list[np.ndarray]:
-    """Record ``n_frames`` frames (frame 0 = current/reset state) for each binding.
+    """Record ``n_frames`` frames (frame 0 = current/reset state) for each attachment.
 
-    Returns one (n_frames, N_b, 3) array per binding. ``force`` (3,) N total over the points
-    ``mask`` (N,) of the FIRST binding.
+    Returns one (n_frames, N_b, 3) array per attachment. ``force`` (3,) N total over the points
+    ``mask`` (N,) of the FIRST attachment.
     """
     import mujoco
 
@@ -109,9 +109,9 @@ def run_segment(model, data, bindings, n_frames: int, substeps: int, *, gravity=
     mujoco.mj_forward(model, data)
     targets = None
     if force is not None and mask is not None and mask.any() and np.any(force):
-        targets = bindings[0].force_targets(model, mask)
+        targets = attachments[0].force_targets(model, mask)
         n_masked = int(mask.sum())
-    out = [np.empty((n_frames, len(b.positions(data)), 3)) for b in bindings]
+    out = [np.empty((n_frames, len(b.positions(data)), 3)) for b in attachments]
     for t in range(n_frames):
         if t > 0:
             for _ in range(substeps):
@@ -124,7 +124,7 @@ def run_segment(model, data, bindings, n_frames: int, substeps: int, *, gravity=
             mujoco.mj_kinematics(model, data)  # positions of the state just reached
             if model.nflex:
                 mujoco.mj_flex(model, data)
-        for o, b in zip(out, bindings):
+        for o, b in zip(out, attachments):
             o[t] = b.positions(data)
         if progress is not None:
             progress()

@@ -1,30 +1,20 @@
 """Pins the stability envelope documented in docs/stability.md (measured by
-``scripts/stress.py``) with a small subset: inside the envelope every solver stays finite and
+:mod:`gdcore.stability`, ``scripts/stress.py``) with a small subset: inside the envelope every solver stays finite and
 bounded; outside it, divergence is detected (``Diverged``), never silent (no NaN returned, no
 unbounded state without an error)."""
 from __future__ import annotations
 
-import importlib.util
-import os
-import sys
-
 import numpy as np
 import pytest
 
-ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from gdcore import stability
+
 FRAMES = 8
 
 
 @pytest.fixture(scope="module")
 def stress():
-    spec = importlib.util.spec_from_file_location("stress", os.path.join(ROOT, "scripts", "stress.py"))
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["stress"] = mod  # dataclasses resolve their module through sys.modules
-    spec.loader.exec_module(mod)
-    from gdcore.runtime import ensure_init
-
-    ensure_init()
-    return mod
+    return stability
 
 
 def _run(stress, solver, **kw):
@@ -87,8 +77,8 @@ def test_reduced_energy_growth_is_detected(stress):
 
 
 def test_mpm_particles_outside_grid_are_detected(stress):
-    """Particles 10 grid extents away: Diverged, not a silent clamp into the grid (a kernel
-    variant tried on 2026-12-14 clamped them silently; scripts/stress.py caught it)."""
+    """Particles 10 grid extents away: Diverged, not a silent clamp into the grid (clamping
+    positions into the grid interior would hide the bad input)."""
     r = _run(stress, "mpm", start="outside_grid")  # 10 grid extents away from the grid it was built for
     assert r.status in stress.DETECTED_STATUSES, f"{r.status}: {r.reason}"
 

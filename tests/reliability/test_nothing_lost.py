@@ -1,4 +1,4 @@
-"""Issue 7 "nothing lost": atomic outputs, a failing method never takes finished results with
+"""Nothing lost: atomic outputs, a failing method never takes finished results with
 it, NaN never reaches an output file, and a model refuses to load against the wrong scene."""
 from __future__ import annotations
 
@@ -87,15 +87,12 @@ def test_comparison_json_write_is_atomic(tmp_path):
 
 
 def test_stress_outputs_are_atomic(tmp_path, monkeypatch):
-    """scripts/stress.py writes through atomic_path: a failing write keeps the old table."""
-    import importlib.util
+    """scripts/stress.py writes its tables with gdcore.io.write_text_atomic: a failing write
+    keeps the old table."""
+    from gdcore.io import write_text_atomic
 
-    spec = importlib.util.spec_from_file_location("stress", os.path.join(ROOT, "scripts", "stress.py"))
-    stress = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, "stress", stress)  # dataclasses look their module up
-    spec.loader.exec_module(stress)
     p = tmp_path / "stress.md"
-    stress._write_atomic(str(p), "old table\n")
+    write_text_atomic(str(p), "old table\n")
 
     real_open = open
 
@@ -109,7 +106,7 @@ def test_stress_outputs_are_atomic(tmp_path, monkeypatch):
 
     monkeypatch.setattr("builtins.open", bad_open)
     with pytest.raises(OSError):
-        stress._write_atomic(str(p), "new table\n")
+        write_text_atomic(str(p), "new table\n")
     monkeypatch.setattr("builtins.open", real_open)
     assert p.read_text() == "old table\n"
 

@@ -1,4 +1,4 @@
-"""Geometry loaders, scene-file dispatch, mesh binding and `gdgen validate`."""
+"""Geometry loaders, scene-file dispatch, mesh skinning and `gdgen validate`."""
 import numpy as np
 import pytest
 import trimesh
@@ -7,7 +7,7 @@ from scenes.errors import SceneError
 from scenes.gaussians import gaussians_from_points, write_gs_ply
 from scenes.loaders import load_geometry
 from scenes.resolve import load_scene
-from scenes.mesh_binding import MeshBinding
+from scenes.mesh_skinning import MeshSkinning
 
 
 def _cloud(n=200, seed=0):
@@ -195,13 +195,13 @@ def test_bad_inputs_raise_scene_error_naming_field(tmp_path):
         assert str(path) in str(ei.value) and "expected" in str(ei.value)
 
 
-# ---------------------------------------------------------------------------- mesh binding
+# ---------------------------------------------------------------------------- mesh skinning
 @pytest.mark.parametrize("mode", ["affine", "rigid"])
-def test_mesh_binding_exact_for_global_motion(mode):
+def test_mesh_skinning_exact_for_global_motion(mode):
     rng = np.random.default_rng(7)
     x = rng.uniform(-0.5, 0.5, size=(400, 3))
     v = rng.uniform(-0.6, 0.6, size=(60, 3))
-    b = MeshBinding.fit(x, v, k=8, mode=mode)
+    b = MeshSkinning.fit(x, v, k=8, mode=mode)
     frames, expect = [], []
     for t in range(3):
         Q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
@@ -218,20 +218,20 @@ def test_mesh_binding_exact_for_global_motion(mode):
     np.testing.assert_allclose(b.deform(x), v, atol=1e-12)
 
 
-def test_mesh_binding_on_flat_patch():
+def test_mesh_skinning_on_flat_patch():
     """Coplanar neighbourhoods (a flat cloth) with vertices in the plane stay exact (pseudo-inverse)."""
     rng = np.random.default_rng(8)
     x = np.c_[rng.uniform(size=(300, 2)), np.zeros(300)]
     v = np.c_[rng.uniform(0.1, 0.9, size=(30, 2)), np.zeros(30)]
-    b = MeshBinding.fit(x, v)
+    b = MeshSkinning.fit(x, v)
     A = np.array([[1.2, 0.1, 0.0], [-0.3, 0.9, 0.0], [0.5, 0.2, 1.0]])
     np.testing.assert_allclose(b.deform(x @ A.T + 1.0), v @ A.T + 1.0, atol=1e-10)
 
 
-def test_mesh_binding_follows_loaded_mesh(tmp_path):
+def test_mesh_skinning_follows_loaded_mesh(tmp_path):
     trimesh.creation.box(extents=(0.2, 0.2, 0.2)).export(tmp_path / "b.obj")
     s = load_geometry(tmp_path / "b.obj", n_samples=300)
-    b = MeshBinding.fit(s.rest_points, s.mesh.vertices)
+    b = MeshSkinning.fit(s.rest_points, s.mesh.vertices)
     A = np.diag([1.5, 1.0, 0.8])
     np.testing.assert_allclose(b.deform(s.rest_points @ A.T), s.mesh.vertices @ A.T, atol=1e-10)
 

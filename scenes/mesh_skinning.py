@@ -1,4 +1,4 @@
-"""Bind mesh vertices to simulation sample points, so methods can output deformed meshes.
+"""Skin mesh vertices to simulation sample points, so methods can output deformed meshes.
 
 Each vertex v follows a weighted least-squares fit of the motion of its k nearest rest
 sample points x_i (weights w_i = 1 / (|v - x_i|^2 + h^2), h = half the median sample
@@ -21,8 +21,8 @@ import numpy as np
 
 
 @dataclass
-class MeshBinding:
-    """Precomputed vertex -> sample-point binding (see module docstring).
+class MeshSkinning:
+    """Precomputed vertex -> sample-point skinning (see module docstring).
 
     vertices (V,3) m rest vertices, rest_points (N,3) m, idx (V,k) neighbour indices,
     weights (V,k) normalised weights, coeffs (V,k) affine coefficients, mode 'affine'|'rigid'.
@@ -36,18 +36,18 @@ class MeshBinding:
     mode: str = "affine"
 
     @classmethod
-    def fit(cls, rest_points: np.ndarray, vertices: np.ndarray, k: int = 8, mode: str = "affine") -> "MeshBinding":
-        """Bind ``vertices`` (V,3) m to ``rest_points`` (N,3) m via their k nearest samples."""
+    def fit(cls, rest_points: np.ndarray, vertices: np.ndarray, k: int = 8, mode: str = "affine") -> "MeshSkinning":
+        """Skin ``vertices`` (V,3) m to ``rest_points`` (N,3) m via their k nearest samples."""
         from scipy.spatial import cKDTree
 
         x = np.asarray(rest_points, float)
         v = np.asarray(vertices, float)
         if x.ndim != 2 or x.shape[1] != 3 or len(x) < 2:
-            raise ValueError(f"MeshBinding.fit: rest_points must be (N>=2,3), got {x.shape}")
+            raise ValueError(f"MeshSkinning.fit: rest_points must be (N>=2,3), got {x.shape}")
         if v.ndim != 2 or v.shape[1] != 3:
-            raise ValueError(f"MeshBinding.fit: vertices must be (V,3), got {v.shape}")
+            raise ValueError(f"MeshSkinning.fit: vertices must be (V,3), got {v.shape}")
         if mode not in ("affine", "rigid"):
-            raise ValueError(f"MeshBinding.fit: mode must be 'affine' or 'rigid', got {mode!r}")
+            raise ValueError(f"MeshSkinning.fit: mode must be 'affine' or 'rigid', got {mode!r}")
         k = int(min(max(k, 1), len(x)))
         tree = cKDTree(x)
         d, idx = tree.query(v, k=k)
@@ -73,7 +73,7 @@ class MeshBinding:
         if single:
             p = p[None]
         if p.ndim != 3 or p.shape[1:] != self.rest_points.shape:
-            raise ValueError(f"MeshBinding.deform: points must be (T,{len(self.rest_points)},3), got {np.shape(points)}")
+            raise ValueError(f"MeshSkinning.deform: points must be (T,{len(self.rest_points)},3), got {np.shape(points)}")
         Y = p[:, self.idx]  # (T,V,k,3)
         if self.mode == "affine":
             U = Y - self.rest_points[self.idx][None]
