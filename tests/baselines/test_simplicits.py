@@ -4,11 +4,10 @@ import pytest
 
 pytestmark = pytest.mark.filterwarnings("ignore::SyntaxWarning")
 
-fit_mod = pytest.importorskip("gdgen.fit")
-
-from gdgen.sim.reduced_solver import ReducedSolver, SolverConfig, handle_index  # noqa: E402
-from gdgen.sim.synthetic import lattice_box  # noqa: E402
-from scenes.scene import make_scene  # noqa: E402
+import gdgen.fit as fit_mod
+from gdgen.sim.reduced_solver import ReducedSolver, SolverConfig, handle_index
+from gdgen.sim.synthetic import lattice_box
+from scenes.scene import make_scene
 
 
 def _bar_scene(nx=20, n=4, h=0.01):

@@ -1,4 +1,4 @@
-"""The bad-input battery of issue 7 as data: each case writes one bad (or borderline) file.
+"""The bad-input battery as data: each case writes one bad (or borderline) file.
 
 A case is ``Case(id, kind, build, field, status)``: ``build(dir) -> path`` writes the file,
 ``field`` is a substring the one-line error must contain (the field it names), ``kind`` says

@@ -1,4 +1,4 @@
-"""Issue 7 bad-input battery: every entry point answers bad input with ONE line naming the
+"""The bad-input battery: every entry point answers bad input with ONE line naming the
 file, the field and the expectation, and exit code 2 (no traceback unless ``--debug``).
 
 Entry points: the loaders (``scenes.resolve.load_scene``, ``scenes.gaussians.read_gs_ply``),

@@ -7,10 +7,11 @@ import pytest
 from scenes.errors import SceneError
 from scenes.observation import read_observation, write_observation
 
-EXAMPLE = os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "examples", "double_pendulum.h5")
+# written by an independent tool (MuJoCo + h5py), not by this project: gzip-compressed
+# datasets, extra and string root attributes, a novel segment with a force, rest/mass, mesh/
+EXAMPLE = os.path.join(os.path.dirname(__file__), "..", "data", "double_pendulum.h5")
 
 
-@pytest.mark.skipif(not os.path.exists(EXAMPLE), reason="shared/examples not present")
 def test_reads_foreign_file_as_is():
     s = read_observation(EXAMPLE)
     assert s.n_points == 800 and s.fixed.sum() == 260
