@@ -30,7 +30,7 @@ import numpy as np
 
 from scenes.errors import SceneError
 from scenes.gaussians import is_gs_ply, read_gs_ply, read_ply_header, read_ply_vertices
-from scenes.scene import DEFAULT_DENSITY, Gaussians, MeshData, Scene, estimate_point_volume, make_scene, validate_points
+from scenes.scene import DEFAULT_DENSITY, Gaussians, MeshData, Scene, make_scene, validate_points
 
 POINT_EXTS = (".npz", ".npy", ".xyz")
 MESH_EXTS = (".obj", ".stl", ".glb", ".gltf", ".off")
