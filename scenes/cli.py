@@ -7,16 +7,18 @@ from __future__ import annotations
 
 import sys
 
-import numpy as np
-
 
 def _vec(v) -> str:
+    import numpy as np
+
     return "(" + ", ".join(f"{float(x):.4g}" for x in np.asarray(v).reshape(-1)) + ")"
 
 
 def summarize(scene) -> str:
     """One paragraph describing a Scene (N, representation, segments, dt, gravity, floor,
     fixed count, mass, bbox)."""
+    import numpy as np  # the CLI modules import nothing heavy at module level (``gdgen --help``)
+
     lo, hi = scene.rest_points.min(0), scene.rest_points.max(0)
     parts = [f"{scene.source or scene.name}: scene '{scene.name}'", f"representation {scene.representation}",
              f"N={scene.n_points} points"]
@@ -49,12 +51,12 @@ def summarize(scene) -> str:
 
 def cmd_validate(args) -> int:
     from scenes.errors import SceneError
-    from scenes.loaders import load_scene_file
+    from scenes.resolve import load_scene
 
     rc = 0
     for path in args.files:
         try:
-            sc = load_scene_file(path, n_samples=args.n_samples, min_opacity=args.min_opacity)
+            sc = load_scene(path, n_samples=args.n_samples, min_opacity=args.min_opacity)
         except (SceneError, FileNotFoundError) as e:
             if getattr(args, "debug", False):
                 raise

@@ -10,14 +10,13 @@ total force (N, split equally over the ``--on`` points) and writes the outputs o
 """
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
-import numpy as np
 
+def _force_mask(spec: str, scene):
+    import numpy as np
 
-def _force_mask(spec: str, scene) -> np.ndarray:
     n = scene.n_points
     if spec == "all":
         return np.ones(n, bool)
@@ -40,6 +39,8 @@ def _force_mask(spec: str, scene) -> np.ndarray:
 
 def _check_args(args) -> None:
     """Reject nonsense numbers up front (one-line ValueError naming the option)."""
+    import numpy as np
+
     for opt, v in (("--gravity", args.gravity), ("--force", args.force)):
         if v is not None and not np.isfinite(np.asarray(v, float)).all():
             raise ValueError(f"{opt}: expected 3 finite numbers, got {' '.join(map(str, v))}")
@@ -52,18 +53,20 @@ def _check_args(args) -> None:
 
 
 def run(args) -> int:
+    import numpy as np
+
     from gdgen.fit import load_model
-    from gdgen.fit.cli import load_scene_arg
     from gdgen.method import ReducedMethodConfig, solver_and_calib_configs
     from gdgen.sim.calibrate import calibrate, make_solver
     from gdgen.sim.outputs import write_outputs
+    from scenes.resolve import load_scene
 
     _check_args(args)
     res = load_model(args.model)
     scene_name = args.scene or res.scene_name
     if not scene_name:
         raise ValueError(f"{args.model}: model names no scene; pass --scene NAME_OR_FILE")
-    scene = load_scene_arg(scene_name)
+    scene = load_scene(scene_name)
     res = load_model(args.model, scene)  # refuses a model of another scene
     model = res.reduced_model()
     if res.material is None:  # geometry-only (Simplicits-like) model: isotropic constant E
@@ -100,12 +103,9 @@ def run(args) -> int:
                "force": None if args.force is None else list(args.force), "on": args.on,
                "stiffness_scale": cal["stiffness_scale"], "damping_s": cal["damping"],
                "newton": solver.newton_summary(), "time_s": time.perf_counter() - t0, "outputs": written}
-    from gdcore.io import atomic_path
+    from gdcore.io import write_json_atomic
 
-    tmp, commit = atomic_path(str(out / "summary.json"))
-    with open(tmp, "w") as f:
-        json.dump(summary, f, indent=1)
-    commit()
+    write_json_atomic(out / "summary.json", summary, indent=1)
     for k, v in written.items():
         print(f"  {k}: {v}")
     nw = summary["newton"]

@@ -10,6 +10,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from gdcore.geometry import nn_distances
+from scenes.gaussians import covariance
+from scenes.generate.builders import BUILDERS
+from scenes.generate.mjrun import run_segment
+from scenes.scene import Floor, Gaussians, MeshData, Segment, make_scene
+
 #: bump when a generator's output changes: it is part of every cache file name
 GENERATOR_VERSION = "2"
 
@@ -18,7 +24,7 @@ def _point_masses(model, build) -> np.ndarray:
     """MuJoCo body mass (kg) split equally over the body's points."""
     if build.mass is not None:
         return np.asarray(build.mass, float)
-    bid = build.binding.bid
+    bid = build.attachment.bid
     mass = np.empty(len(bid))
     for b in np.unique(bid):
         sel = bid == b
@@ -29,14 +35,8 @@ def _point_masses(model, build) -> np.ndarray:
 def make_gaussians(points: np.ndarray, colour, rng: np.random.Generator, sh_degree: int = 3):
     """Rest splats centred on the sample points: anisotropic scales about half the point
     spacing (m), random rotations (wxyz), opacities in [0.6, 0.95], colours around ``colour``."""
-    from scipy.spatial import cKDTree
-
-    from scenes.gaussians import covariance
-    from scenes.scene import Gaussians
-
     g = len(points)
-    d, _ = cKDTree(points).query(points, k=2)
-    h = np.median(d[:, 1])
+    h = np.median(nn_distances(points))
     scales = h * 0.5 * np.exp(rng.normal(0.0, 0.25, (g, 3)))
     q = rng.normal(size=(g, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
@@ -61,10 +61,6 @@ def generate(spec, progress=None, builders=None):
     """
     import mujoco
 
-    from scenes.generate.builders import BUILDERS
-    from scenes.generate.mjrun import run_segment
-    from scenes.scene import Floor, MeshData, Segment, make_scene
-
     rng = np.random.default_rng(spec.seed)
     params = dict(spec.params)
     substeps = int(params.pop("substeps"))  # MuJoCo steps per recorded frame
@@ -75,20 +71,20 @@ def generate(spec, progress=None, builders=None):
     model = mujoco.MjModel.from_xml_string(build.xml)
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
-    bindings = [build.binding.resolve(model, data, rest)]
-    if build.mesh_binding is not None:
+    attachments = [build.attachment.resolve(model, data, rest)]
+    if build.mesh_attachment is not None:
         mrest = np.asarray(build.mesh_vertices, np.float32).astype(np.float64)
-        bindings.append(build.mesh_binding.resolve(model, data, mrest))
-    err = np.abs(bindings[0].positions(data) - rest).max()
+        attachments.append(build.mesh_attachment.resolve(model, data, mrest))
+    err = np.abs(attachments[0].positions(data) - rest).max()
     if err > 1e-5:
-        raise AssertionError(f"{spec.name}: binding does not reproduce the rest points (max error {err:.3g} m)")
+        raise AssertionError(f"{spec.name}: the point attachment does not reproduce the rest points (max error {err:.3g} m)")
     mass = _point_masses(model, build)
 
     segs = {}
     mesh_obs = None
     n_run = spec.n_observed + spec.n_future
     if n_run:
-        out = run_segment(model, data, bindings, n_run, substeps, gravity=spec.gravity, progress=progress)
+        out = run_segment(model, data, attachments, n_run, substeps, gravity=spec.gravity, progress=progress)
         pts = out[0]
         pts[0] = rest  # frame 0 IS the rest state (bit-exact)
         t = spec.dt * np.arange(n_run)
@@ -103,7 +99,7 @@ def generate(spec, progress=None, builders=None):
     if spec.n_novel:
         force = None if spec.novel_force is None else np.asarray(spec.novel_force, float)
         mask = None if force is None else np.asarray(build.novel_mask, bool)
-        out = run_segment(model, data, bindings[:1], spec.n_novel, substeps, gravity=spec.novel_gravity,
+        out = run_segment(model, data, attachments[:1], spec.n_novel, substeps, gravity=spec.novel_gravity,
                           force=force, mask=mask, progress=progress)
         out[0][0] = rest
         segs["novel"] = Segment(time=spec.dt * np.arange(spec.n_novel), gravity=np.asarray(spec.novel_gravity, float),
