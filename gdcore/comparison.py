@@ -21,6 +21,7 @@ import hashlib
 import json
 import os
 import platform
+import signal
 import subprocess
 import sys
 import time
@@ -29,11 +30,15 @@ from pathlib import Path
 
 import numpy as np
 
+from gdcore.cache import Entry, cache_inputs, cache_key, scene_digest, write_npz_atomic
 from gdcore.methods import method_names
 from gdcore.metrics import score_segment
+from gdcore.provenance import CodeVersion, code_version, run_provenance
 
 SEGMENTS = ("observed", "future", "novel")
-CACHE_VERSION = 1
+
+#: exit codes of ``compare.py``
+EXIT_COMPLETE, EXIT_INCOMPLETE, EXIT_BAD_INPUT = 0, 1, 2
 
 
 # --------------------------------------------------------------------------- scenes
@@ -98,10 +103,23 @@ def _peak_rss_mb() -> float:
 
 
 def _write_json_atomic(path: Path, data: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=_json_default))
-    os.replace(tmp, path)
+    _write_text_atomic(path, json.dumps(data, indent=2, default=_json_default))
+
+
+def _write_text_atomic(path: Path, text: str) -> None:
+    """``text`` to ``path`` through :func:`gdcore.io.atomic_path` (a unique temporary file,
+    so concurrent runs on one directory never share one)."""
+    from gdcore.io import atomic_path
+
+    tmp, commit = atomic_path(path)
+    try:
+        with open(tmp, "w") as f:
+            f.write(text)
+        commit()
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
 
 
 def _json_default(o):
@@ -132,7 +150,7 @@ def run_worker(method: str, scene_spec: str, out_dir: str, seed: int, arch: str,
                overrides: dict | None = None, tag: str | None = None) -> dict:
     """Fit one method and roll out every segment; returns (and writes) its result record.
     ``tag`` names the output folder (several configs of one method in a sweep)."""
-    from gdcore.methods import NotApplicable, check_rollout, get_method
+    from gdcore.methods import Diverged, NotApplicable, check_rollout, get_method
     from gdcore.runtime import ensure_init
 
     ensure_init(arch)
@@ -161,7 +179,9 @@ def run_worker(method: str, scene_spec: str, out_dir: str, seed: int, arch: str,
                 rec["segments"][name] = {"status": "n/a", "reason": str(e)}
                 continue
             except Exception as e:  # a failed rollout: "-" with the reason, others still run
-                rec["segments"][name] = {"status": "failed", "reason": f"{type(e).__name__}: {e}"}
+                # diverged: the method's answer (kept in the cache); any other error is retried
+                rec["segments"][name] = {"status": "failed", "reason": f"{type(e).__name__}: {e}",
+                                         "diverged": isinstance(e, Diverged)}
                 continue
             dt = time.perf_counter() - t0
             preds[name] = p
@@ -171,21 +191,18 @@ def run_worker(method: str, scene_spec: str, out_dir: str, seed: int, arch: str,
     except Exception as e:
         rec.update(status="failed", reason=f"{type(e).__name__}: {e}", traceback=traceback.format_exc())
     tag = tag or method
+    entry = Entry(out, _safe(tag))
+    written = []
     if preds:
-        write_predictions(out / "predictions" / f"{_safe(tag)}.h5", scene, preds)
-        (out / "methods" / _safe(tag)).mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(out / "methods" / _safe(tag) / "predictions.npz", **preds)  # for snapshots
+        write_predictions(entry.path(entry.h5), scene, preds)
+        write_npz_atomic(entry.path(entry.npz), preds)  # for snapshots
+        written = [entry.h5, entry.npz]
+    rec["files"] = entry.file_records(written)  # hashed from disk: what a later run checks
     rec["peak_rss_mb"] = _peak_rss_mb()
     return rec
 
 
 # --------------------------------------------------------------------------- runner
-def _cache_key(method: str, scene, seed: int, preset: str, overrides: dict | None = None) -> str:
-    h = hashlib.sha256(json.dumps([CACHE_VERSION, method, scene.fingerprint(), scene.name, seed, preset,
-                                   overrides or {}], sort_keys=True).encode())
-    return h.hexdigest()[:16]
-
-
 def _versions() -> dict:
     from importlib import metadata
 
@@ -231,34 +248,72 @@ def scene_needs(scene) -> list[str]:
     return s
 
 
+def _log_stderr(msg: str) -> None:
+    from tqdm import tqdm
+
+    tqdm.write(msg, file=sys.stderr)  # on its own line, even under a progress bar
+
+
+def method_code_version(method: str) -> CodeVersion:
+    """:func:`gdcore.provenance.code_version`; a method module that is not there is bad input."""
+    try:
+        return code_version(method)
+    except ModuleNotFoundError as e:
+        raise ValueError(f"--methods {method}: {e}") from None
+
+
 def run_method(scene, scene_spec: str, method: str, out: Path, *, seed: int, arch: str, preset: str,
-               overrides: dict | None = None, force: bool = False, tag: str | None = None) -> dict:
-    """One method on one scene in a worker process, cached in ``out/methods/<tag or method>/``."""
+               overrides: dict | None = None, force: bool = False, tag: str | None = None, log=None,
+               code: CodeVersion | None = None) -> dict:
+    """One method on one scene in a worker process, cached in ``out/methods/<tag or method>/``
+    (:mod:`gdcore.cache`). Returns the row: the entry's record plus ``cached`` (taken from the
+    cache, not computed now), ``code_version`` and, when an entry was there but not trusted,
+    ``cache_miss`` (which file and why). ``log(line)`` reports misses and waits (stderr).
+    ``code``: the method's :class:`~gdcore.provenance.CodeVersion` (computed if not given)."""
+    log = log or _log_stderr
     tag = tag or method
-    res_path = out / "methods" / _safe(tag) / "result.json"
-    key = _cache_key(method, scene, seed, preset, overrides)
-    if res_path.exists() and not force:
-        try:
-            cached = json.loads(res_path.read_text())
-            if cached.get("cache_key") == key and cached.get("status") in ("ok", "n/a"):
-                cached["cached"] = True
-                return cached
-        except (OSError, json.JSONDecodeError):
-            pass
-    t0 = time.perf_counter()
-    cmd = [sys.executable, "-m", "gdcore.comparison", "worker", "--method", method, "--scene", scene_spec,
-           "--out", str(out), "--seed", str(seed), "--arch", arch, "--preset", preset, "--tag", tag,
-           "--config", json.dumps(overrides or {})]
-    proc = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=None, text=True)
-    wall = time.perf_counter() - t0
-    if proc.returncode == 0 and res_path.exists():
-        rec = json.loads(res_path.read_text())
-    else:
-        rec = {"method": method, "status": "failed", "reason": f"worker exited with code {proc.returncode}",
-               "segments": {}}
-    rec["worker_wall_s"] = wall
-    rec["cache_key"] = key
-    _write_json_atomic(res_path, rec)
+    out = Path(out)
+    entry = Entry(out, _safe(tag))
+    code = code or method_code_version(method)
+    inputs = cache_inputs(method, scene_digest(scene, scene_spec), seed=seed, preset=preset, arch=arch,
+                          overrides=overrides, code=code.as_dict())
+    key = cache_key(inputs)
+    miss = None
+    with entry.lock(on_wait=lambda: log(f"{tag}: waiting for another run that holds {entry.rel(entry.dir)}/")) as fd:
+        if force:
+            miss = "--force"
+        else:
+            rec, why = entry.read(key, inputs)
+            if rec is not None and not row_failure(rec):
+                rec["cached"] = True
+                return rec
+            if rec is not None:
+                why = f"{entry.rel(entry.result)}: the cached attempt failed ({row_failure(rec)})"
+            if why:
+                miss = why
+                log(f"{tag}: not taken from the cache: {why}; recomputing")
+        entry.clear()
+        t0 = time.perf_counter()
+        cmd = [sys.executable, "-m", "gdcore.comparison", "worker", "--method", method, "--scene", scene_spec,
+               "--out", str(out), "--seed", str(seed), "--arch", arch, "--preset", preset, "--tag", tag,
+               "--config", json.dumps(overrides or {}), "--cache-inputs", json.dumps(inputs)]
+        # the worker inherits the lock: it lasts until the worker exits, even if this process dies
+        proc = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=None, text=True, pass_fds=(fd,))
+        wall = time.perf_counter() - t0
+        rec, why = entry.read(key, inputs)
+        if rec is None:
+            entry.clear()  # files of an unfinished entry would stand beside a "failed" row
+            reason = (f"worker exited with code {proc.returncode}" if proc.returncode != 0
+                      else f"the worker's result does not verify: {why}")
+            rec = {"method": method, "status": "failed", "reason": reason, "segments": {}, "files": {},
+                   "cache_key": key, "cache_inputs": inputs, "code_version": code.label}
+        elif proc.returncode != 0:
+            log(f"{tag}: worker exited with code {proc.returncode} after committing its result (kept: it verifies)")
+        rec["worker_wall_s"] = wall
+        rec = entry.commit(rec)
+    rec["cached"] = False
+    if miss:
+        rec["cache_miss"] = miss
     return rec
 
 
@@ -284,11 +339,18 @@ def parse_variant(text: str) -> tuple[str, str, dict]:
 
 def run_comparison(scene_spec: str, methods: list[str], out_dir: str | os.PathLike, *, seed: int = 0,
                    arch: str = "cpu", preset: str = "default", force: bool = False, progress: bool = True,
-                   variants: list[tuple[str, str, dict]] | None = None) -> dict:
+                   variants: list[tuple[str, str, dict]] | None = None, snapshots: bool = True,
+                   command: list[str] | str | None = None, log=None) -> dict:
     """Run ``methods`` on one scene; write results.json, results.md, predictions/, snapshots.png.
-    ``variants``: extra rows (tag, method, config overrides), see :func:`parse_variant`."""
+    ``variants``: extra rows (tag, method, config overrides), see :func:`parse_variant`.
+    ``command``: the command line recorded in ``provenance`` (default ``sys.argv``).
+
+    ``results["outputs"]`` says what this run wrote (``written``), which prediction files are
+    a cached entry's (``from_cache``, checksums verified) and what was not written and why
+    (``skipped``); a snapshot that fails is a ``log`` warning line, never an exception."""
     from tqdm import tqdm
 
+    log = log or _log_stderr
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     scene = load_scene(scene_spec)
@@ -298,37 +360,94 @@ def run_comparison(scene_spec: str, methods: list[str], out_dir: str | os.PathLi
         "bbox_diag_m": scene.bbox_diag, "seed": seed, "preset": preset, "arch": arch,
         "metric": "Chamfer: sum over both directions of the mean squared NN distance, coordinates / rest bbox "
                   "diagonal, mean over frames; L2: mean tracked point distance / rest bbox diagonal",
+        "provenance": run_provenance(command),
         "versions": _versions(), "machine": _machine(), "skipped": scene_needs(scene), "methods": {},
     }
     # trivial predictors: the floor of every table
     triv = trivial_predictions(scene)
     results["trivial"] = {k: score_predictions(scene, v) for k, v in triv.items()}
     runs = [(m, m, None) for m in methods] + [tuple(v) for v in (variants or [])]
+    codes = {m: method_code_version(m) for m in dict.fromkeys(r[1] for r in runs)}  # once per run
     bar = tqdm(total=len(runs), desc=f"{scene.name}", unit="method", disable=not progress)
     for tag, method, overrides in runs:
         bar.set_postfix_str(tag)
         rec = run_method(scene, scene_spec, method, out, seed=seed, arch=arch, preset=preset,
-                         overrides=overrides, force=force, tag=tag)
+                         overrides=overrides, force=force, tag=tag, log=log, code=codes[method])
         if overrides:
             rec["variant_of"] = method
         results["methods"][tag] = rec
         _write_json_atomic(out / "results.json", results)  # after every method: nothing lost
         bar.update(1)
     bar.close()
-    md = results_markdown(results)
-    (out / "results.md").write_text(md)
+    outputs: dict = {"written": ["results.json", "results.md"], "from_cache": [], "skipped": {}}
+    for tag, rec in results["methods"].items():
+        preds = [f for f in rec.get("files", {}) if f.startswith("predictions/")]
+        (outputs["from_cache"] if rec.get("cached") else outputs["written"]).extend(preds)
+        if not preds:
+            why = (f"{rec.get('status')}: {rec.get('reason')}" if rec.get("status") != "ok"
+                   else "no segment was rolled out")
+            outputs["skipped"][f"predictions/{_safe(tag)}.h5"] = why
+    _write_text_atomic(out / "results.md", results_markdown(results))
+    png = out / "snapshots.png"
     try:
-        render_snapshots(scene, out, [r[0] for r in runs])
-        results["snapshots"] = str(out / "snapshots.png")
-    except Exception as e:  # rendering is a report artefact: record why it is missing
-        results["snapshots"] = f"not rendered: {type(e).__name__}: {e}"
+        if not snapshots:
+            raise _Skipped("not requested: --no-snapshots")
+        left_out = render_snapshots(scene, out, results["methods"])
+        results["snapshots"] = str(png)
+        outputs["written"].append("snapshots.png")
+        for tag, why in left_out.items():
+            log(f"warning: snapshots.png: row {tag} left out: {why}")
+    except Exception as e:  # rendering is a report artefact: the table is complete without it
+        why = str(e) if isinstance(e, _Skipped) else f"not rendered: {type(e).__name__}: {' '.join(str(e).split())}"
+        if png.exists():  # an older picture next to this table would show other results
+            png.unlink()
+            why += "; the older snapshots.png was removed"
+        results["snapshots"] = why
+        outputs["skipped"]["snapshots.png"] = why
+        if not isinstance(e, _Skipped):
+            log(f"warning: snapshots.png {why}")
+    results["outputs"] = outputs
     _write_json_atomic(out / "results.json", results)
     return results
 
 
-def render_snapshots(scene, out: Path, methods: list[str], n_cols: int = 5) -> None:
+class _Skipped(Exception):
+    """An output deliberately not written (the message says why)."""
+
+
+def row_failure(rec: dict) -> str | None:
+    """Why a row is not a complete answer (None if it is): the method failed (a crash, a killed
+    worker) or a rollout raised something other than :class:`~gdcore.methods.Diverged`. An
+    ``n/a`` method or segment and a diverged rollout are answers: the table shows their reason."""
+    if rec.get("status") not in ("ok", "n/a"):
+        return rec.get("reason") or str(rec.get("status"))
+    for name, seg in (rec.get("segments") or {}).items():
+        if seg.get("status") == "failed" and not seg.get("diverged"):
+            return f"{name}: {seg.get('reason')}"
+    return None
+
+
+def incomplete_rows(results: dict) -> dict[str, str]:
+    """{row: reason} of the rows that are not a complete answer (:func:`row_failure`)."""
+    return {tag: why for tag, rec in results.get("methods", {}).items() if (why := row_failure(rec))}
+
+
+def outputs_report(results: dict, out: str | os.PathLike) -> list[str]:
+    """The lines saying what a run wrote, what it kept from the cache and what it did not write."""
+    o = results.get("outputs") or {}
+    lines = [f"wrote {out}/" + ", ".join(o.get("written", []))]
+    if o.get("from_cache"):
+        lines.append("kept from the cache (written by an earlier run, checksums verified): " + ", ".join(o["from_cache"]))
+    for name, why in (o.get("skipped") or {}).items():
+        lines.append(f"not written: {name} ({why})")
+    return lines
+
+
+def render_snapshots(scene, out: Path, methods: dict[str, dict], n_cols: int = 5) -> dict[str, str]:
     """DIR/snapshots.png: rows = ground truth + each method, columns = frames of the observed
-    rollout followed by the future and novel ones (shared camera)."""
+    rollout followed by the future and novel ones (shared camera). ``methods``: {row: record};
+    a row's predictions are read from its entry and checked against the record's sha256.
+    Returns {row: why} of the rows with a result that could not be shown."""
     from gdcore.snapshots import snapshot_grid
 
     segs = [n for n in SEGMENTS if scene.segment(n) is not None and scene.segment(n).tracked]
@@ -338,13 +457,20 @@ def render_snapshots(scene, out: Path, methods: list[str], n_cols: int = 5) -> N
     T = scene.segment(seg).n_frames
     ids = sorted(set(np.linspace(0, T - 1, n_cols).round().astype(int).tolist()))
     rows = {"ground truth": [scene.segment(seg).points[t] for t in ids]}
-    for m in methods:
-        p = out / "methods" / _safe(m) / "predictions.npz"
-        if p.exists():
-            with np.load(p) as z:
-                if seg in z:
-                    rows[m] = [z[seg][t] for t in ids]
+    left_out = {}
+    for m, rec in methods.items():
+        entry = Entry(out, _safe(m))
+        if rec.get("status") != "ok" or entry.npz not in rec.get("files", {}):
+            continue
+        try:
+            preds = entry.load_predictions(rec)
+        except (OSError, ValueError) as e:
+            left_out[m] = str(e)
+            continue
+        if seg in preds:
+            rows[m] = [preds[seg][t] for t in ids]
     snapshot_grid(rows, out / "snapshots.png", frame_ids=ids)
+    return left_out
 
 
 # --------------------------------------------------------------------------- tables
@@ -386,7 +512,7 @@ def results_markdown(results: dict) -> str:
              f"frames {results['frames']}, seed {results['seed']}, preset {results['preset']}", "",
              "Chamfer (x1, coordinates / rest bbox diagonal) of physics rollouts; L2 = mean tracked distance / diagonal.", ""]
     hdr = ["method"] + [f"{s} CD" for s in segs] + [f"{s} L2" for s in segs] + \
-          ["kinematic-fit CD", "fit s", "rollout s", "peak RSS MB"]
+          ["kinematic-fit CD", "fit s", "rollout s", "peak RSS MB", "code", "cached"]
     lines += ["| " + " | ".join(hdr) + " |", "|" + "---|" * len(hdr)]
     for name, tr in results["trivial"].items():
         row = [f"*{name}*"]
@@ -394,7 +520,7 @@ def results_markdown(results: dict) -> str:
             for s in segs:
                 v = tr.get(s, {}).get(metric)
                 row.append("-" if v is None else f"{v:.4f}")
-        row += ["-", "0", "0", "-"]
+        row += ["-", "0", "0", "-", "-", "-"]
         lines.append("| " + " | ".join(row) + " |")
     notes = _Notes()
     for m, rec in results["methods"].items():
@@ -405,6 +531,8 @@ def results_markdown(results: dict) -> str:
         rt = [s.get("rollout_time_s", 0.0) for s in rec.get("segments", {}).values() if s.get("status") == "ok"]
         row.append(f"{sum(rt):.1f}" if rt else "-")
         row.append(f"{rec['peak_rss_mb']:.0f}" if "peak_rss_mb" in rec else "-")
+        row.append(rec.get("code_version") or "-")
+        row.append("yes" if rec.get("cached") else "no")
         lines.append("| " + " | ".join(row) + " |")
     lines.append("")
     lines += notes.lines()
@@ -412,6 +540,9 @@ def results_markdown(results: dict) -> str:
         lines.append("")
     if results.get("skipped"):
         lines.append("Skipped for this scene: " + "; ".join(results["skipped"]) + ".")
+    for m, rec in results["methods"].items():
+        if rec.get("cache_miss"):
+            lines.append(f"- {m} recomputed: {rec['cache_miss']}")
     for m, rec in results["methods"].items():
         sk = (rec.get("info") or {}).get("skipped")
         if sk:
@@ -449,9 +580,27 @@ def paper_tables(all_results: list[dict], methods: list[str]) -> str:
 
 
 # --------------------------------------------------------------------------- CLI
+EPILOG = """\
+cache: DIR/methods/<method>/ keeps each finished method (result.json, written last, records the
+sha256 of every file of the entry). A rerun takes a method from it only when the method, config,
+seed, preset, arch, the scene's content and the code (package version + a hash of the method's
+source files) are the same and every file reads back with its recorded checksum; otherwise it
+recomputes and prints which file or input differed. Runs sharing DIR wait for each other per method.
+
+exit codes:
+  0    the table is complete: every row has results, a reason the method does not apply,
+       or a diverged rollout (a result of that method)
+  1    the table is incomplete: a method failed (a crash, a killed worker, a rollout error other
+       than divergence) or an internal error; the finished rows are written, a rerun retries the rest
+  2    bad input (unknown method or scene, unreadable scene file, bad --variant)
+  130  interrupted (Ctrl-C); 143 terminated (SIGTERM): committed rows are kept
+snapshots.png is a report artefact: when it cannot be rendered the run prints a warning and
+the exit code still reflects the table."""
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="compare.py",
+        prog="compare.py", epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Fit every method on a scene's observed window, roll each out (reconstruction, future, novel force) "
                     "as a physics simulation, and score all with one metric (Chamfer / rest bbox diagonal), timed.")
     p.add_argument("--scene", required=True,
@@ -466,6 +615,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="tiny budgets (smoke test; numbers are not the paper's)")
     p.add_argument("--force", action="store_true", help="recompute methods whose results are cached")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
+    p.add_argument("--no-snapshots", action="store_true", help="do not render snapshots.png (Open3D)")
     p.add_argument("--variant", action="append", default=[], metavar="TAG=METHOD:JSON",
                    help="an extra row: METHOD with config overrides, e.g. "
                         "'gdgen+gate=gdgen:{\"fit\": {\"dirichlet_gate\": true}}' (repeatable)")
@@ -480,52 +630,89 @@ def main(argv=None) -> int:
             wp.add_argument(a, required=True)
         wp.add_argument("--seed", type=int, required=True)
         wp.add_argument("--config", default="{}", help="JSON dict of config overrides")
+        wp.add_argument("--cache-inputs", required=True, help="JSON of gdcore.cache.cache_inputs (the entry's key)")
         a = wp.parse_args(argv[1:])
+        inputs = json.loads(a.cache_inputs)
         rec = run_worker(a.method, a.scene, a.out, a.seed, a.arch, a.preset, json.loads(a.config), tag=a.tag)
-        _write_json_atomic(Path(a.out) / "methods" / _safe(a.tag) / "result.json", rec)
+        rec.update(cache_key=cache_key(inputs), cache_inputs=inputs, code_version=CodeVersion(**inputs["code"]).label)
+        Entry(a.out, _safe(a.tag)).commit(rec)  # the commit marker, after every file of the entry
         return 0
+    previous = signal.signal(signal.SIGTERM, _raise_terminated) if _main_thread() else None
+    try:
+        return _main(argv)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like Ctrl-C so the running worker is stopped and nothing half-done stays."""
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated(signum)
+
+
+def _main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
+
+
+def _main(argv) -> int:
     args = build_parser().parse_args(argv)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     bad = [m for m in methods if m not in method_names() and ":" not in m]
     if bad:
         print(f"error: --methods: unknown method(s) {', '.join(bad)}; choose from {', '.join(method_names())}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
     preset = "quick" if args.quick else "default"
     try:
         variants = [parse_variant(v) for v in args.variant]
         specs = scene_list(args.scene)
         all_results = []
+        incomplete = {}
+        command = [sys.argv[0], *argv]
         for spec in specs:
             name = Path(spec).stem if os.path.exists(spec) else spec
             # one scene: --out DIR as given; several: DIR/<scene>/ (default runs/<scene>/)
             out = args.out if (args.out and len(specs) == 1) else os.path.join(args.out or "runs", name)
             r = run_comparison(spec, methods, out, seed=args.seed, arch=args.arch, preset=preset, force=args.force,
-                               variants=variants)
+                               variants=variants, snapshots=not args.no_snapshots, command=command)
             print(results_markdown(r))
-            print(f"wrote {out}/results.json, results.md, predictions/, snapshots.png")
+            print("\n".join(outputs_report(r, out)), flush=True)
+            incomplete.update({f"{r['scene']}/{k}" if len(specs) > 1 else k: v for k, v in incomplete_rows(r).items()})
             all_results.append(r)
         if len(all_results) > 1:
             tables = paper_tables(all_results, methods + [v[0] for v in variants])
             base = Path(args.out or "runs")
             base.mkdir(parents=True, exist_ok=True)
-            (base / "tables.md").write_text(tables)
+            _write_text_atomic(base / "tables.md", tables)
             print(tables)
+            print(f"wrote {base}/tables.md")
     except (ValueError, KeyError, FileNotFoundError) as e:  # bad input (SceneError is a ValueError)
         if args.debug:
             raise
         msg = e.args[0] if isinstance(e, KeyError) and len(e.args) == 1 else str(e)
         print(f"error: {' '.join(str(msg).split())}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("error: interrupted (finished methods are kept in their result.json)", file=sys.stderr)
-        return 130
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt as e:  # Ctrl-C or SIGTERM: the running worker was stopped with it
+        term = isinstance(e, Terminated)
+        print(f"error: {'terminated (SIGTERM)' if term else 'interrupted'}; finished methods are kept in their "
+              "committed result.json, the method that was running is recomputed next time", file=sys.stderr)
+        return 143 if term else 130
     except Exception as e:  # a bug: one line, traceback with --debug; finished methods are on disk
         if args.debug:
             raise
         print(f"error: internal error {type(e).__name__}: {' '.join(str(e).split())} "
               "(rerun with --debug for the traceback)", file=sys.stderr)
-        return 1
-    return 0
+        return EXIT_INCOMPLETE
+    if incomplete:
+        print(f"incomplete table: {len(incomplete)} row(s) without results: "
+              + "; ".join(f"{k} ({' '.join(str(v).split())[:200]})" for k, v in incomplete.items())
+              + "; a rerun retries them", file=sys.stderr)
+        return EXIT_INCOMPLETE
+    return EXIT_COMPLETE
 
 
 if __name__ == "__main__":

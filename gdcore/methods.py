@@ -76,13 +76,20 @@ def method_names() -> list[str]:
     return list(_REGISTRY)
 
 
-def get_method(name: str) -> Method:
-    import importlib
-
+def method_spec(name: str) -> tuple[str, str]:
+    """(module, factory) of a registry name or an out-of-tree ``package.module:Factory``,
+    without importing anything."""
     if ":" in name:  # an out-of-tree method given as "package.module:Factory"
         mod, fn = name.split(":")
     elif name not in _REGISTRY:
         raise KeyError(f"unknown method '{name}'; choose from {', '.join(_REGISTRY)} (or give module:Factory)")
     else:
         mod, fn = _REGISTRY[name].split(":")
+    return mod, fn
+
+
+def get_method(name: str) -> Method:
+    import importlib
+
+    mod, fn = method_spec(name)
     return getattr(importlib.import_module(mod), fn)()

@@ -42,7 +42,8 @@ def _run(args, cwd):
 def test_runner_scores_isolates_failures_and_caches(scene_file, tmp_path):
     out = tmp_path / "run"
     r = _run(["--scene", str(scene_file), "--methods", "toy_method:FreeFall,toy_method:Crashes", "--out", str(out)], tmp_path)
-    assert r.returncode == 0, r.stderr
+    assert r.returncode == 1, r.stderr  # a method failed: the table is incomplete
+    assert "incomplete table" in r.stderr and "toy_method:Crashes" in r.stderr
     res = json.loads((out / "results.json").read_text())
     ff = res["methods"]["toy_method:FreeFall"]
     # the toy is the exact solution of the observed and future segments: zero error

@@ -151,7 +151,7 @@ def test_compare_keeps_finished_methods_and_never_writes_nan(tmp_path):
     # resume: the finished method comes from its cache, the failed one is rerun
     r = _compare(["--scene", scene, "--out", str(out), "--methods", "toy_methods:FreeFall,toy_methods:WorkerDies"],
                  tmp_path)
-    assert r.returncode == 0, r.stderr
+    assert r.returncode == 1, r.stderr  # the table is incomplete: WorkerDies died again
     res = json.loads((out / "results.json").read_text())
     assert res["methods"]["toy_methods:FreeFall"].get("cached") is True
     assert not res["methods"]["toy_methods:WorkerDies"].get("cached")
