@@ -8,6 +8,13 @@ Each method runs in its own worker process (``python -m gdcore.comparison worker
 - a finished method's result is on disk (``DIR/methods/<method>/result.json`` plus its
   predictions) before the next one starts, so an interrupted run loses nothing.
 
+A rerun takes a row from that cache entry (:mod:`gdcore.cache`) only if it was made by the same
+code (:mod:`gdcore.provenance`: package version + the method's source files) for the same scene
+content and config, and every file reads back with the sha256 recorded when it was written;
+otherwise it says which file or input differs and recomputes. Each row says which code made
+it (``code_version``) and whether it was ``cached``; the run's report lists what it wrote, what
+it kept from the cache and what it did not write and why.
+
 Scoring (``gdcore.metrics``): Chamfer on coordinates divided by the rest bounding-box diagonal
 (sum of the two mean squared NN distances), averaged over frames, and the tracked L2 where
 the segment is tracked. Every rollout is a physics rollout of the fitted system from its initial
@@ -148,8 +155,9 @@ def write_predictions(path: Path, scene, preds: dict[str, np.ndarray]) -> None:
 
 def run_worker(method: str, scene_spec: str, out_dir: str, seed: int, arch: str, preset: str,
                overrides: dict | None = None, tag: str | None = None) -> dict:
-    """Fit one method and roll out every segment; returns (and writes) its result record.
-    ``tag`` names the output folder (several configs of one method in a sweep)."""
+    """Fit one method and roll out every segment; writes its prediction files (atomically) and
+    returns its result record with their checksums (``files``); the caller commits the record as
+    the entry's result.json. ``tag`` names the output folder (several configs of one method)."""
     from gdcore.methods import Diverged, NotApplicable, check_rollout, get_method
     from gdcore.runtime import ensure_init
 
