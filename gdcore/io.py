@@ -27,9 +27,14 @@ def atomic_path(path: str | os.PathLike) -> tuple[str, callable]:
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` to ``path`` atomically (:func:`atomic_path`)."""
     tmp, commit = atomic_path(path)
-    with open(tmp, "w") as f:
-        f.write(text)
-    commit()
+    try:
+        with open(tmp, "w") as f:
+            f.write(text)
+        commit()
+    except BaseException:  # a failed write leaves the old file and no temporary beside it
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
 
 
 def _json_default(o):
