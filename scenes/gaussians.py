@@ -458,3 +458,13 @@ def write_gs_ply_sequence(directory: str | os.PathLike, g: Gaussians, centres: n
         write_gs_ply(p, transform_gaussians(g, c[t], None if F is None else F[t]))
         out.append(p)
     return out
+
+
+def attach_splats(scene, ply_path) -> None:
+    """Set ``scene.gaussians`` from the 3DGS PLY at ``ply_path``; its splat centres must equal
+    the scene's rest points (to 1e-6 m), else a :class:`SceneError` naming the PLY."""
+    g = read_gs_ply(ply_path)
+    if g.centres.shape != scene.rest_points.shape or np.abs(g.centres - scene.rest_points).max() > 1e-6:
+        raise SceneError(str(ply_path), "x/y/z", f"splat centres equal to the rest points ({scene.n_points} points)",
+                         f"{len(g.centres)} splats")
+    scene.gaussians = g

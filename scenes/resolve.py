@@ -5,6 +5,7 @@ scripts) turns its scene argument into a Scene here:
 
 =========================  ==============================================================
 a built-in name            :mod:`scenes.registry` (generated on first use, then cached)
+a zoo name ``zoo/...``     :mod:`scenes.zoo` (``make_scenes.py --zoo --list``; generated on first use)
 ``.h5`` / ``.hdf5``        observation file, :func:`scenes.observation.read_observation`
 any other existing file    geometry file, :func:`scenes.loaders.load_geometry`
 =========================  ==============================================================
@@ -19,11 +20,9 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import numpy as np
-
-from scenes import registry
+from scenes import registry, zoo
 from scenes.errors import SceneError
-from scenes.gaussians import read_gs_ply
+from scenes.gaussians import attach_splats
 from scenes.loaders import OBS_EXTS, load_geometry
 from scenes.observation import read_observation
 from scenes.scene import Scene
@@ -39,11 +38,13 @@ def load_scene(spec: str | os.PathLike, *, regenerate: bool = False, **geometry)
     key = str(spec)
     if key in registry.SCENES and not os.path.exists(key):
         return _read_observation_file(str(registry.scene_file(key, regenerate=regenerate)))
+    if key.startswith(zoo.PREFIX) and not os.path.exists(key):
+        return zoo.load_zoo_scene(key, force=regenerate)
     if Path(key).suffix.lower() in OBS_EXTS:
         return _read_observation_file(key)
     if not os.path.exists(key):
-        raise SceneError(key, "<scene>", f"a built-in scene name ({', '.join(registry.SCENES)}), an observation "
-                         ".h5 file or a geometry file", "neither an existing file nor a built-in name")
+        raise SceneError(key, "<scene>", f"a built-in scene name ({', '.join(registry.SCENES)}), a zoo scene name "
+                         f"({zoo.PREFIX}..., see make_scenes.py --zoo --list), an observation .h5 file or a geometry file", "neither an existing file nor a built-in name")
     return load_geometry(key, **geometry)
 
 
@@ -68,9 +69,5 @@ def attach_gaussians(scene: Scene, h5_path: str) -> Scene:
         return scene
     ply = str(ply.decode() if isinstance(ply, bytes) else ply)
     ply_path = ply if os.path.isabs(ply) else os.path.join(os.path.dirname(os.path.abspath(h5_path)), ply)
-    g = read_gs_ply(ply_path)
-    if g.centres.shape != scene.rest_points.shape or np.abs(g.centres - scene.rest_points).max() > 1e-6:
-        raise SceneError(ply_path, "x/y/z", f"splat centres equal to rest/points of {h5_path} ({scene.n_points} points)",
-                         f"{len(g.centres)} splats")
-    scene.gaussians = g
+    attach_splats(scene, ply_path)
     return scene

@@ -168,7 +168,7 @@ def _mujoco_force(plan: ZooPlan):
     mujoco.mj_forward(model, data)
     rest = np.asarray(build.rest_points, np.float32).astype(np.float64)
     disp = np.zeros(3)
-    b = build.binding.resolve(model, data, rest)
+    b = build.attachment.resolve(model, data, rest)
     if plan.novel != "push":
         out = run_segment(model, data, [b], _probe_frames(spec), substeps, gravity=spec.gravity)[0]
         disp = out[-1, mask].mean(0) - out[0, mask].mean(0)
@@ -300,11 +300,7 @@ def load_zoo_scene(name: str, force: bool = False):
         build_zoo_scene(z, path=path)
     scene = read_observation(path)
     if z.representation == "gaussians":
-        from scenes.gaussians import read_gs_ply
+        from scenes.gaussians import attach_splats
 
-        g = read_gs_ply(path.with_suffix(".ply"))
-        if g.centres.shape != scene.rest_points.shape or np.abs(g.centres - scene.rest_points).max() > 1e-6:
-            raise SceneError(str(path.with_suffix(".ply")), "x/y/z", f"splat centres equal to rest/points of {path}",
-                             f"{len(g.centres)} splats")
-        scene.gaussians = g
+        attach_splats(scene, path.with_suffix(".ply"))
     return scene

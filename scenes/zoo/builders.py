@@ -12,7 +12,7 @@ import numpy as np
 
 from scenes.generate import geometry as geo
 from scenes.generate.builders import Build, Part, _box, _f, _header, _quat, _rigid_build, _rot_x
-from scenes.generate.mjrun import FlexBinding, RigidBinding
+from scenes.generate.mjrun import FlexEmbedding, RigidAttachment
 
 
 def _rot_z(a):
@@ -222,13 +222,13 @@ def solid_mesh(shape: str, size: float, aspect=(1.0, 1.0, 1.0)):
 _FLEX_CONTACT_TIME = 0.004
 
 
-def _flex(name, pts, pitch, mass, params) -> tuple[str, FlexBinding, int, int]:
+def _flex(name, pts, pitch, mass, params) -> tuple[str, FlexEmbedding, int, int]:
     verts, tets, vid, w = geo.lattice_tets(pts, pitch)
     xml = (f'<flexcomp name="{name}" type="direct" dim="3" point="{_f(verts)}" element="{" ".join(map(str, tets.ravel()))}" '
            f'mass="{mass:.9g}" radius="{params["radius"]}">'
            f'<elasticity young="{params["young"]:.9g}" poisson="{params["poisson"]:.9g}" damping="{params["damping"]:.9g}"/>'
            f'<contact condim="3" selfcollide="none" solref="{_FLEX_CONTACT_TIME:.9g} 1"/></flexcomp>')
-    return xml, FlexBinding(name, vid, w), len(verts), len(tets)
+    return xml, FlexEmbedding(name, vid, w), len(verts), len(tets)
 
 
 def soft_solid(params: dict, n_points: int, rng, gravity) -> Build:
@@ -245,12 +245,12 @@ def soft_solid(params: dict, n_points: int, rng, gravity) -> Build:
     pts, nrm, solid_volume = geo.sample_solid(mesh, ns, n_points - ns, rng)
     volume = float(mesh.volume) if mesh.is_volume else solid_volume
     mass = params["density"] * volume
-    fx, binding, nv, ne = _flex("soft", pts, params["pitch"], mass, params)
+    fx, attachment, nv, ne = _flex("soft", pts, params["pitch"], mass, params)
     xml = (_header(params["timestep"], gravity, "Euler") +
            f'<worldbody><geom name="floor" type="plane" size="5 5 0.1" friction="{params["friction"]}"/>{fx}'
            f'</worldbody></mujoco>')
     b = Build(xml=xml, rest_points=pts, volume=np.full(n_points, volume / n_points), fixed=np.zeros(n_points, bool),
-              part=np.zeros(n_points, int), normals=nrm, mass=np.full(n_points, mass / n_points), binding=binding,
+              part=np.zeros(n_points, int), normals=nrm, mass=np.full(n_points, mass / n_points), attachment=attachment,
               floor=(0.0, params["friction"]), flex_mass=mass, gaussian_colour=tuple(params.get("colour", (0.8, 0.4, 0.3))))
     z = pts[:, 2]
     b.novel_mask = z > z.min() + 0.6 * (z.max() - z.min())   # the top 40 % of the body
@@ -259,8 +259,8 @@ def soft_solid(params: dict, n_points: int, rng, gravity) -> Build:
     return b
 
 
-class CompositeBinding:
-    """Several bindings side by side: ``parts`` is a list of (binding, point indices (n_k,))
+class CompositeAttachment:
+    """Several attachments side by side: ``parts`` is a list of (attachment, point indices (n_k,))
     that together cover the N points once. Builds using it give per-point masses explicitly."""
 
     def __init__(self, parts):
@@ -316,12 +316,12 @@ def soft_on_rigid(params: dict, n_points: int, rng, gravity) -> Build:
            f'<body name="base" pos="0 0 {bx[2] / 2:.9g}"><freejoint/><geom type="box" size="{_f(bx / 2)}" '
            f'density="{params["base_density"]}" friction="{mu}"/></body>{fx}</worldbody></mujoco>')
     ib, isoft = np.arange(n_base), np.arange(n_base, n_points)
-    binding = CompositeBinding([(RigidBinding(["base"], np.zeros(n_base, int)), ib), (fb, isoft)])
+    attachment = CompositeAttachment([(RigidAttachment(["base"], np.zeros(n_base, int)), ib), (fb, isoft)])
     part = np.r_[np.zeros(n_base, int), np.ones(n_soft, int)]
     mass = np.r_[np.full(n_base, mass_base / n_base), np.full(n_soft, mass_soft / n_soft)]
     vol = np.r_[np.full(n_base, float(np.prod(bx)) / n_base), np.full(n_soft, volume / n_soft)]
     b = Build(xml=xml, rest_points=pts, volume=vol, fixed=np.zeros(n_points, bool), part=part,
-              normals=np.concatenate([nbn, ns_]), mass=mass, binding=binding, floor=(0.0, mu),
+              normals=np.concatenate([nbn, ns_]), mass=mass, attachment=attachment, floor=(0.0, mu),
               gaussian_colour=tuple(params.get("colour", (0.3, 0.7, 0.4))))
     b.novel_mask = part == 1
     b.attrs = {"gt_young": params["young"], "gt_poisson": params["poisson"], "gt_flex_vertices": nv,

@@ -4,7 +4,7 @@ MuJoCo's soft contacts.
 
 Bodies are convex (box, sphere, cylinder, capsule, or the convex hull of a pybullet_data mesh),
 each a free rigid body above the floor z = 0. Points are bound rigidly to their body like
-:class:`scenes.generate.mjrun.RigidBinding`: p = x_b + R_b @ l_i with l_i from rest. A novel
+:class:`scenes.generate.mjrun.RigidAttachment`: p = x_b + R_b @ l_i with l_i from rest. A novel
 force (total F split equally over the masked points, each share acting at its point) is
 applied as the summed share at the masked points' centroid, which gives the same net force
 and torque.
