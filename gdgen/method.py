@@ -111,9 +111,12 @@ def fit_reduced(name: str, scene, model, cfg: ReducedMethodConfig, info: dict, s
     else:
         cal = {"stiffness_scale": cfg.stiffness_scale, "damping": cfg.damping, "loss": float("nan")}
         skipped.append("no calibration (disabled or no observed window)")
+    # a calibration that fell back to a more robust solver names the settings its rollouts need
     future_cfg = solver_cfg if cal_future is None else replace(
-        solver_cfg, stiffness_scale=cal_future["stiffness_scale"], damping=cal_future["damping"])
-    solver_cfg = replace(solver_cfg, stiffness_scale=cal["stiffness_scale"], damping=cal["damping"])
+        solver_cfg, stiffness_scale=cal_future["stiffness_scale"], damping=cal_future["damping"],
+        **cal_future.get("solver_overrides", {}))
+    solver_cfg = replace(solver_cfg, stiffness_scale=cal["stiffness_scale"], damping=cal["damping"],
+                         **cal.get("solver_overrides", {}))
     if cal_future is None:
         future_cfg = solver_cfg
     from gdgen.sim.calibrate import make_solver
@@ -123,6 +126,9 @@ def fit_reduced(name: str, scene, model, cfg: ReducedMethodConfig, info: dict, s
         skipped.append(f"fixed DOFs removed ({probe.n_removed} of {probe.K} per axis)")
     if scene.representation != "gaussians":
         skipped.append("no covariance update (input is not splats)")
+    for label, c in (("calibration", cal), ("future calibration", cal_future or {})):
+        if c.get("fallback"):  # every candidate of the search diverged: what was done instead
+            skipped.append(f"{label} fallback: {c['fallback']}")
     info = dict(info)
     info.update({
         "stiffness_scale": cal["stiffness_scale"],
@@ -134,7 +140,8 @@ def fit_reduced(name: str, scene, model, cfg: ReducedMethodConfig, info: dict, s
     if cal_future is not None:
         info.update({"future_stiffness_scale": cal_future["stiffness_scale"], "future_damping_s": cal_future["damping"],
                      "future_calibration_loss": cal_future["loss"],
-                     "future_calibration_time_s": cal_future["time_s"]})
+                     "future_calibration_time_s": cal_future["time_s"],
+                     "future_calibration_fallback": cal_future.get("fallback")})
     payload = {"model": model, "solver_cfg": solver_cfg, "future_cfg": future_cfg, "fit": info.pop("_fit", None)}
     return Fitted(method=name, payload=payload, info=info)
 

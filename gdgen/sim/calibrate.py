@@ -1,30 +1,52 @@
 """Calibration of the scalars the energy training does not determine, and the three rollouts.
 
-Method (robust search, no differentiable simulation):
+Method (robust search, no differentiable simulation). Each candidate (s, gamma) is scored by
+simulating the observed window from rest under the scene's gravity with a cheaper solver
+(``calib_cubature`` points, ``calib_max_iter`` Newton iterations) and measuring the mean point
+distance to the observation (tracked) or the Chamfer distance (untracked), normalised by the
+rest bbox diagonal; a diverged candidate scores +inf.
 
 1. global stiffness scale s (all moduli multiplied by s; the energy training fixes E only up
    to a scale relative to the mass): log-spaced grid of ``n_grid`` values over
    ``s0 * 10^[-decades, +decades]`` with s0 chosen so the scaled median E_iso equals
    ``E_ref = 100 rho |g| L`` (a body whose static gravity sag is ~1 % of its size L), then
-   ``n_golden`` golden-section iterations on log s inside the bracket of the best grid point;
-2. strain-rate damping gamma (s) on a grid of ``damping_grid`` x dt at the calibrated s;
+   ``n_golden`` golden-section iterations on log s inside the bracket of the best grid point,
+   all undamped (if every grid point diverges undamped: at the weakest damping candidate
+   under which one does not);
+2. strain-rate damping gamma (s): the candidates ``damping_grid`` x dt scored at that s;
+3. joint refinement (``joint``, with two or more damping candidates): s and gamma trade off
+   (damping slows the motion as a softer body does), so the search minimises the profile
+   P(gamma) = min_s loss(s, gamma) over the damping candidates. P at one gamma is a bounded
+   Brent search on log s within +-``joint_decades`` of the best s so far (moved along when its
+   minimum lies at an edge) to ``joint_xtol`` decades; starting at the gamma of step 2, the
+   profiles of its neighbours in the sorted candidate list are evaluated and the search moves
+   to a better one until neither neighbour improves (a descent over the candidate index).
 
-each candidate scored by simulating the observed window from rest under the scene's
-gravity with a cheaper solver (``calib_cubature`` points) and measuring the mean point
-distance to the observation (tracked) or the Chamfer distance (untracked), normalised by the
-rest bbox diagonal. A diverged candidate scores +inf. Future rollouts start from the
-least-squares projection of the last two observed frames onto the reduced DOFs,
-Z_t = argmin |phi(Z) - x_t|^2_M, with the backward-Euler velocity (Z_T - Z_{T-1}) / dt
-(untracked observations: the end state of the simulated observed window instead), and use
-their own (s, gamma) from :func:`calibrate_continuation`: the same search scoring rollouts
-started from the projected middle frame of the observed window against its second half.
+Fallback (``fallback``): when every candidate of the search diverges, the search runs again
+with a more robust solver (``fallback_substeps`` backward-Euler steps per frame, the full
+solver's Newton iteration cap, and the damping candidates extended to 3, 10, 30 dt), then,
+if that also diverges everywhere, over a grid extended by ``fallback_decades`` on both sides.
+If no candidate completes the observed window even then, the candidate whose rollout stayed
+finite over the most frames is kept (ties: the lower error over those frames). The result says
+what was done under ``"fallback"`` (None when the plain search succeeded) and which solver
+settings the rollouts need under ``"solver_overrides"``. ``fallback=False`` raises
+:class:`gdcore.methods.Diverged` instead.
+
+Future rollouts start from the least-squares projection of the last two observed frames onto
+the reduced DOFs, Z_t = argmin |phi(Z) - x_t|^2_M, with the backward-Euler velocity
+(Z_T - Z_{T-1}) / dt (untracked observations: the end state of the simulated observed window
+instead), and use their own (s, gamma) from :func:`calibrate_continuation`: the same search
+scoring rollouts started from the projected middle frame of the observed window against its
+second half.
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy.optimize import minimize_scalar
 
 from gdcore.methods import Diverged
 from gdcore.metrics import score_segment
@@ -33,9 +55,14 @@ from gdgen.sim.integrator import State
 from gdgen.sim.reduced_solver import ReducedSolver
 from gdgen.sim.rollout import RolloutResult
 
+#: damping candidates (x dt) added to the grid by the robust fallback
+FALLBACK_DAMPING = (3.0, 10.0, 30.0)
+
 
 @dataclass
 class CalibConfig:
+    """Settings of :func:`calibrate` (see the module docstring for the search)."""
+
     n_grid: int = 9
     decades: float = 3.0
     n_golden: int = 5
@@ -43,6 +70,16 @@ class CalibConfig:
     calib_cubature: int = 300
     calib_max_iter: int = 12
     calib_frames: int | None = None  # frames of the observed window used (None: all)
+    # joint (s, gamma) refinement: profile descent over the damping candidates
+    joint: bool = True
+    joint_decades: float = 0.1      # half-width (decades of s) of a profile's Brent bracket
+    joint_xtol: float = 1e-3        # Brent tolerance on log10 s
+    joint_max_eval: int = 20        # cap on rollouts per Brent search (it stops at joint_xtol first, ~10)
+    joint_max_moves: int = 4        # bracket moves per profile when its minimum is at an edge
+    # when every candidate diverges: robust solver, then an extended grid (False: raise Diverged)
+    fallback: bool = True
+    fallback_substeps: int = 4      # x the solver's substeps
+    fallback_decades: float = 3.0   # grid extension on both sides
 
 
 def make_solver(model, scene, cfg: SolverConfig) -> ReducedSolver:
@@ -50,15 +87,22 @@ def make_solver(model, scene, cfg: SolverConfig) -> ReducedSolver:
 
 
 def reference_scale(model, scene) -> float:
-    """s0 such that s0 * median(E_iso) = 100 rho |g| L (Pa)."""
+    """s0 such that s0 * median(E_iso) = 100 rho |g| L (Pa); the median over the finite moduli
+    (of max_k E_k where no E_iso is positive; 1 Pa where none is)."""
     rho = float(np.sum(scene.mass) / max(np.sum(scene.volume), 1e-30))
     g = float(np.linalg.norm(scene.gravity)) or 9.81
     E_ref = 100.0 * rho * g * scene.bbox_diag
     E = np.asarray(model.E, float)
-    E_med = float(np.median(E[:, 0] if E.ndim == 2 else E))
-    if E_med <= 0:
-        E_med = float(np.median(E.max(1))) if E.ndim == 2 else 1.0
-    return E_ref / max(E_med, 1e-30)
+    E_iso, E_max = (E[:, 0], E.max(1)) if E.ndim == 2 else (E, E)
+    E_med = _finite_median(E_iso)
+    if not E_med > 0:
+        E_med = _finite_median(E_max)
+    return E_ref / (E_med if E_med > 0 else 1.0)
+
+
+def _finite_median(v: np.ndarray) -> float:
+    v = v[np.isfinite(v)]
+    return float(np.median(v)) if v.size else 0.0
 
 
 def observed_loss(solver: ReducedSolver, scene, n_frames: int | None = None, start: int = 0) -> float:
@@ -66,6 +110,12 @@ def observed_loss(solver: ReducedSolver, scene, n_frames: int | None = None, sta
     or, for ``start`` > 0 (tracked only), from the projected state of frame ``start`` with the
     finite-difference velocity of frames start-1, start (the continuation the future uses).
     A diverged rollout scores +inf."""
+    return _window_score(solver, scene, n_frames, start)[0]
+
+
+def _window_score(solver: ReducedSolver, scene, n_frames: int | None, start: int) -> tuple[float, int, float]:
+    """(loss, frames simulated before any divergence, loss over those frames): loss is +inf
+    when the rollout diverged; the partial loss is +inf when fewer than two frames survived."""
     seg = scene.observed
     T = seg.n_frames if n_frames is None else min(n_frames, seg.n_frames)
     g = seg.gravity if seg.gravity is not None else scene.gravity
@@ -75,11 +125,12 @@ def observed_loss(solver: ReducedSolver, scene, n_frames: int | None = None, sta
         state0 = State(Z1, (Z1 - solver.project_points(seg.points[start - 1])) / scene.dt)
     res = solver.simulate(T - start, solver.control(g, seg.external_force(scene.n_points)), state0,
                           raise_diverged=False)
-    if res.diverged is not None:
-        return float("inf")
-    sub = _truncate(seg, T, start)
-    s = score_segment(res.points, sub, scene.bbox_diag)
-    return float(s.get("l2", s["chamfer"]))
+    n_ok = int(len(res.points))
+    if n_ok < 2:
+        return float("inf"), n_ok, float("inf")
+    s = score_segment(res.points, _truncate(seg, start + n_ok, start), scene.bbox_diag)
+    partial = float(s.get("l2", s["chamfer"]))
+    return (float("inf") if res.diverged is not None else partial), n_ok, partial
 
 
 def _truncate(seg, T, start=0):
@@ -89,67 +140,182 @@ def _truncate(seg, T, start=0):
                    frames=None if seg.frames is None else seg.frames[start:T])
 
 
+class _Search:
+    """The (s, gamma) search of :func:`calibrate` with one solver setting: a cache of scored
+    candidates keyed by (log10 s, gamma)."""
+
+    def __init__(self, solver: ReducedSolver, scene, calib: CalibConfig, start: int):
+        self.solver, self.scene, self.calib, self.start = solver, scene, calib, start
+        self.cache: dict[tuple[float, float], tuple[float, int, float]] = {}
+
+    def score(self, log_s: float, gamma: float = 0.0) -> tuple[float, int, float]:
+        key = (round(float(log_s), 9), float(gamma))
+        if key not in self.cache:
+            self.solver.set_stiffness_scale(10.0**log_s)
+            self.solver.set_damping(gamma)
+            n = None if self.start > 0 else self.calib.calib_frames
+            self.cache[key] = _window_score(self.solver, self.scene, n, self.start)
+        return self.cache[key]
+
+    def loss(self, log_s: float, gamma: float = 0.0) -> float:
+        return self.score(log_s, gamma)[0]
+
+    def stiffness(self, grid: np.ndarray, gamma: float = 0.0) -> tuple[float, float, list[float]]:
+        """Grid + golden section on log s at damping gamma: (best log s, its loss, the grid losses)."""
+        c = self.calib
+        vals = [self.loss(float(x), gamma) for x in grid]
+        i = int(np.argmin(vals))
+        best_x, best_v = float(grid[i]), float(vals[i])
+        if not np.isfinite(best_v):
+            return best_x, best_v, vals
+        r = (math.sqrt(5.0) - 1.0) / 2.0
+        a, b = float(grid[max(i - 1, 0)]), float(grid[min(i + 1, len(grid) - 1)])
+        x1, x2 = b - r * (b - a), a + r * (b - a)
+        f1, f2 = self.loss(x1, gamma), self.loss(x2, gamma)
+        for _ in range(max(0, c.n_golden - 1)):
+            if f1 < f2:
+                b, x2, f2 = x2, x1, f1
+                x1 = b - r * (b - a)
+                f1 = self.loss(x1, gamma)
+            else:
+                a, x1, f1 = x1, x2, f2
+                x2 = a + r * (b - a)
+                f2 = self.loss(x2, gamma)
+        for x, v in ((x1, f1), (x2, f2)):
+            if v < best_v:
+                best_x, best_v = float(x), float(v)
+        return best_x, best_v, vals
+
+    def profile(self, gamma: float, centre: float) -> tuple[float, float]:
+        """min over log s of loss(s, gamma) near ``centre``: bounded Brent on
+        [centre - w, centre + w], moved by w while the minimum lies at an edge."""
+        c = self.calib
+        w, tol = float(c.joint_decades), float(c.joint_xtol)
+        lo, hi = centre - w, centre + w
+        best = (centre, self.cache.get((round(float(centre), 9), float(gamma)), (math.inf,))[0])
+        for _ in range(max(0, c.joint_max_moves) + 1):
+            seen: list[tuple[float, float]] = []
+
+            def f(x, _seen=seen):
+                v = self.loss(float(x), gamma)
+                _seen.append((float(x), v))
+                return v if np.isfinite(v) else 1e6  # finite stand-in so the parabola steps stay defined
+
+            minimize_scalar(f, bounds=(lo, hi), method="bounded",
+                            options={"xatol": tol, "maxiter": max(3, int(c.joint_max_eval))})
+            x, v = min(seen, key=lambda t: t[1])
+            if v < best[1]:
+                best = (x, v)
+            if not np.isfinite(v):
+                break
+            if x - lo <= 2.0 * tol:
+                lo, hi = lo - w, hi - w
+            elif hi - x <= 2.0 * tol:
+                lo, hi = lo + w, hi + w
+            else:
+                break
+        return best
+
+    def joint(self, gammas: list[float], best_x: float, k: int) -> tuple[float, float, float, int]:
+        """Profile descent over the sorted damping candidates from index k:
+        (log s, gamma, loss, number of profiles evaluated)."""
+        prof: dict[int, tuple[float, float]] = {k: self.profile(gammas[k], best_x)}
+        while True:
+            for j in (k - 1, k + 1):
+                if 0 <= j < len(gammas) and j not in prof:
+                    prof[j] = self.profile(gammas[j], prof[k][0])
+            j = min((j for j in (k - 1, k, k + 1) if j in prof), key=lambda j: prof[j][1])
+            if j == k or not prof[j][1] < prof[k][1]:
+                break
+            k = j
+        x, v = prof[k]
+        return x, gammas[k], v, len(prof)
+
+
+def _search(search: _Search, grid: np.ndarray, gammas: list[float]) -> dict:
+    """Steps 1-3 of the module docstring on one solver setting; when the whole grid diverges
+    undamped, step 1 runs at the next stronger damping candidate until some grid point does not."""
+    calib = search.calib
+    for g0 in gammas:
+        best_x, best_v, vals = search.stiffness(grid, g0)
+        if np.isfinite(best_v):
+            break
+    out = {"grid_log10_s": [float(x) for x in grid], "grid_loss": [float(v) for v in vals], "grid_damping": g0,
+           "profiles": 0}
+    best_g = g0
+    if np.isfinite(best_v):
+        scored = [(search.loss(best_x, g) if g != g0 else best_v) for g in gammas]
+        k = int(np.argmin(scored))  # ties: the smaller gamma (gamma = 0 first)
+        best_v, best_g = float(scored[k]), gammas[k]
+        if calib.joint and len(gammas) >= 2:
+            x, g, v, n_prof = search.joint(gammas, best_x, k)
+            out["profiles"] = n_prof
+            if v < best_v:
+                best_x, best_g, best_v = x, g, v
+    out.update(log_s=best_x, damping=best_g, loss=best_v)
+    return out
+
+
 def calibrate(model, scene, solver_cfg: SolverConfig, calib: CalibConfig | None = None, start: int = 0,
               damping_grid=None, center_scale: float | None = None) -> dict:
-    """Fit stiffness scale and damping on ``scene.observed``; returns a dict with
-    ``stiffness_scale``, ``damping``, ``loss`` (normalised L2 or Chamfer), ``evaluations``, ``time_s``.
-    ``start`` > 0: score continuations from projected frame ``start`` (see :func:`observed_loss`)."""
+    """Fit the stiffness scale s and the damping gamma (s) on ``scene.observed`` (module docstring).
+
+    Returns a dict: ``stiffness_scale``, ``damping`` (s), ``loss`` (normalised L2 or Chamfer;
+    over the frames that stayed finite when the last-resort fallback was taken),
+    ``evaluations`` (scored rollouts), ``profiles`` (joint-refinement profiles), ``time_s``,
+    ``fallback`` (None, or what the fallback did), ``solver_overrides`` (SolverConfig fields the
+    rollouts need, {} without fallback), ``reference_scale``, ``start_frame``, the grid and its
+    losses. ``start`` > 0: score continuations from projected frame ``start`` (see
+    :func:`observed_loss`). ``center_scale``: the grid centre (default :func:`reference_scale`).
+    Raises Diverged when every candidate diverges and ``calib.fallback`` is False."""
     calib = calib or CalibConfig()
     t0 = time.perf_counter()
     if scene.observed is None:
         raise ValueError("calibration needs scene.observed")
+    s0 = reference_scale(model, scene) if center_scale is None else float(center_scale)
+    grid = np.log10(s0) + np.linspace(-calib.decades, calib.decades, calib.n_grid)
+    gammas = sorted({float(g) * scene.dt for g in (calib.damping_grid if damping_grid is None else damping_grid)}
+                    | {0.0})
     cfg = replace(solver_cfg, n_cubature=min(solver_cfg.n_cubature, calib.calib_cubature),
                   max_iter=min(solver_cfg.max_iter, calib.calib_max_iter), damping=0.0)
-    solver = make_solver(model, scene, cfg)
-    s0 = reference_scale(model, scene) if center_scale is None else float(center_scale)
-    cache: dict[float, float] = {}
-
-    def loss_at(log_s: float, gamma: float = 0.0) -> float:
-        key = (round(log_s, 9), gamma)
-        if key not in cache:
-            solver.set_stiffness_scale(10.0**log_s)
-            solver.set_damping(gamma)
-            n = None if start > 0 else calib.calib_frames
-            cache[key] = observed_loss(solver, scene, n, start)
-        return cache[key]
-
-    grid = np.log10(s0) + np.linspace(-calib.decades, calib.decades, calib.n_grid)
-    vals = [loss_at(float(x)) for x in grid]
-    i = int(np.argmin(vals))
-    lo = grid[max(i - 1, 0)]
-    hi = grid[min(i + 1, len(grid) - 1)]
-    best_x, best_v = float(grid[i]), float(vals[i])
-    # golden section on log s inside [lo, hi]
-    r = (np.sqrt(5) - 1) / 2
-    a, b = float(lo), float(hi)
-    c, d = b - r * (b - a), a + r * (b - a)
-    fc, fd = loss_at(c), loss_at(d)
-    for _ in range(max(0, calib.n_golden - 1)):
-        if fc < fd:
-            b, d, fd = d, c, fc
-            c = b - r * (b - a)
-            fc = loss_at(c)
-        else:
-            a, c, fc = c, d, fd
-            d = a + r * (b - a)
-            fd = loss_at(d)
-    for x, v in ((c, fc), (d, fd)):
-        if v < best_v:
-            best_x, best_v = float(x), float(v)
-    # damping at the calibrated stiffness
-    best_g = 0.0
-    for gm in (calib.damping_grid if damping_grid is None else damping_grid):
-        gamma = float(gm) * scene.dt
-        if gamma == 0.0:
-            continue
-        v = loss_at(best_x, gamma)
-        if v < best_v:
-            best_v, best_g = v, gamma
-    if not np.isfinite(best_v):
+    searches = [_Search(make_solver(model, scene, cfg), scene, calib, start)]
+    res = _search(searches[0], grid, gammas)
+    fallback, overrides = None, {}
+    if not np.isfinite(res["loss"]) and calib.fallback:
+        substeps = max(1, int(solver_cfg.substeps)) * max(1, int(calib.fallback_substeps))
+        overrides = {"substeps": substeps}
+        robust = replace(cfg, substeps=substeps, max_iter=max(cfg.max_iter, solver_cfg.max_iter))
+        gammas_r = sorted(set(gammas) | {g * scene.dt for g in FALLBACK_DAMPING})
+        searches.append(_Search(make_solver(model, scene, robust), scene, calib, start))
+        res = _search(searches[-1], grid, gammas_r)
+        what = (f"every candidate diverged; robust solver ({substeps} substeps per frame, "
+                f"{robust.max_iter} Newton iterations, damping up to {FALLBACK_DAMPING[-1]:g} dt)")
+        fallback = what
+        if not np.isfinite(res["loss"]):
+            ext, D = float(calib.fallback_decades), float(grid[1] - grid[0]) if len(grid) > 1 else 1.0
+            steps = D * np.arange(1, max(1, int(math.ceil(ext / D - 1e-9))) + 1)
+            wide = np.concatenate([grid[0] - steps[::-1], grid, grid[-1] + steps])
+            res = _search(searches[-1], wide, gammas_r)
+            fallback = what + f" and the grid extended by {ext:g} decades on both sides"
+        if not np.isfinite(res["loss"]):  # last resort: the candidate that stayed finite longest
+            # most frames finite, then the lower error over them, then the closer to s0
+            (ls, g), (_, n_ok, part) = max(searches[-1].cache.items(), key=lambda kv: (
+                kv[1][1], -kv[1][2], -abs(kv[0][0] - math.log10(s0)), -kv[0][1]))
+            T = scene.observed.n_frames - start
+            res.update(log_s=ls, damping=g, partial_loss=part, frames_finite=n_ok)
+            how = (f"{n_ok} of {T} frames, loss {part:.3g} over them" if np.isfinite(part)
+                   else "every one diverged in its first step")
+            fallback += f"; no candidate completed the observed window: kept the one that stayed finite longest ({how})"
+    if not np.isfinite(res["loss"]) and not calib.fallback:
         raise Diverged("calibration: every stiffness candidate diverged on the observed window")
-    return {"stiffness_scale": float(10.0**best_x), "damping": best_g, "loss": best_v, "start_frame": start,
-            "evaluations": len(cache), "reference_scale": s0, "time_s": time.perf_counter() - t0,
-            "grid_log10_s": [float(x) for x in grid], "grid_loss": [float(v) for v in vals]}
+    out = {"stiffness_scale": float(10.0**res["log_s"]), "damping": float(res["damping"]), "loss": float(res["loss"]),
+           "start_frame": start, "evaluations": sum(len(s.cache) for s in searches), "profiles": res["profiles"],
+           "fallback": fallback, "solver_overrides": overrides, "reference_scale": s0,
+           "time_s": time.perf_counter() - t0, "grid_log10_s": res["grid_log10_s"], "grid_loss": res["grid_loss"]}
+    for k in ("partial_loss", "frames_finite"):
+        if k in res:
+            out[k] = res[k]
+    return out
 
 
 def calibrate_continuation(model, scene, solver_cfg: SolverConfig, calib: CalibConfig | None = None,

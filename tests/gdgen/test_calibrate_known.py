@@ -6,24 +6,29 @@ time gamma*; the calibration starts from the unscaled model and must find s* and
 
 Tolerances, from how :func:`calibrate` searches (default :class:`CalibConfig`):
 
-* stiffness: a grid of n_grid = 9 values of log10 s, evenly spaced over +-3 decades around the
-  reference scale s0 (spacing D = 6/8 = 0.75 decades), then golden-section search inside the
-  bracket [x_(i-1), x_(i+1)] (width 2D = 1.5 decades) of the best grid point: the first of
-  n_golden = 5 iterations places two interior points, each further one shrinks the bracket by
-  r = (sqrt 5 - 1)/2, so the bracket that holds the minimiser (the loss is unimodal there) ends
-  2D r^(n_golden-1) = 0.219 decades wide, and the reported scale is one of its two interior
-  points: |log10(s / s*)| <= 0.219. s* is placed between grid points (log10(s*/s0) = 0.4, 1.1)
-  so the golden-section search, not the grid, has to find it.
+* stiffness, sequential search (``joint=False``): a grid of n_grid = 9 values of log10 s,
+  evenly spaced over +-3 decades around the reference scale s0 (spacing D = 6/8 = 0.75
+  decades), then golden-section search inside the bracket [x_(i-1), x_(i+1)] (width 2D = 1.5
+  decades) of the best grid point: the first of n_golden = 5 iterations places two interior
+  points, each further one shrinks the bracket by r = (sqrt 5 - 1)/2, so the bracket that holds
+  the minimiser (the loss is unimodal there) ends 2D r^(n_golden-1) = 0.219 decades wide, and
+  the reported scale is one of its two interior points: |log10(s / s*)| <= 0.219.
+* stiffness, joint search (``joint=True``): the reported s minimises the profile at the
+  reported gamma by a bounded Brent search with tolerance joint_xtol on log10 s; Brent stops
+  once the bracket holding the minimiser lies within 2 (joint_xtol / 3 + sqrt(eps) |log10 s|)
+  of the returned point, under joint_xtol for |log10 s| < 1e4: |log10(s / s*)| <= joint_xtol.
+* s* is placed between grid points (log10(s*/s0) = 0.4, 1.1, -0.6) so the refinement, not the
+  grid, has to find it.
 * damping: gamma is picked from the discrete candidates damping_grid x dt = {0, 0.03, 0.1, 0.3,
   1} dt, consecutive ones a factor >= 3 apart; gamma* is one of them, so recovering it means
   returning exactly that candidate.
 
-Where the search cannot recover a known answer, the case is an xfail(strict) with the measured
-numbers: gamma is searched after s, at the s of the undamped search, and only on the grid;
-whenever the golden-section residual in s costs more loss than the damping term changes, a
-neighbouring gamma compensates it. The observation itself is reproduced exactly by the
-calibration's scorer at (s*, gamma*) (loss 0), so these are failures of the search, not of the
-model class.
+The sequential search does not recover gamma in two cases (xfail(strict), with the measured
+numbers): gamma is chosen after s, at the s of the undamped search, and whenever the
+golden-section residual in s costs more loss than the damping term changes, a neighbouring
+gamma compensates it. The observation itself is reproduced exactly by the calibration's scorer
+at (s*, gamma*) (loss 0), so these are failures of the search, not of the model class; the joint
+search recovers all five.
 """
 from dataclasses import replace
 
@@ -69,35 +74,46 @@ def _stiffness_tolerance(c: CalibConfig) -> float:
     return 2.0 * spacing * r ** (c.n_golden - 1)
 
 
-CASES = [
-    pytest.param(0.4, 1.0, id="s0x10^0.4-gamma1dt"),
-    pytest.param(1.1, 0.3, id="s0x10^1.1-gamma0.3dt"),
-    pytest.param(1.1, 0.0, id="s0x10^1.1-undamped"),
-    pytest.param(0.4, 0.3, id="s0x10^0.4-gamma0.3dt", marks=pytest.mark.xfail(strict=True, reason=(
-        "damping not recovered: s is found at gamma = 0 with log10 error +0.038 (within the 0.219 "
-        "bound), and at that s gamma = 0.1 dt scores 3.5e-3 < 0.3 dt (the truth scores 0 at s*); "
-        "gamma is never refined jointly with s"))),
-    pytest.param(-0.6, 0.0, id="s0x10^-0.6-undamped", marks=pytest.mark.xfail(strict=True, reason=(
-        "spurious damping: an undamped observation calibrates to gamma = 0.3 dt (loss 6.5e-3) "
-        "because s is off by -0.025 decades after the golden section; gamma is never refined "
-        "jointly with s"))),
-]
+def _sequential_xfail(reason):
+    return pytest.mark.xfail(strict=True, reason="sequential search: " + reason)
 
 
-@pytest.mark.parametrize("s_rel,gamma_dt", CASES)
-def test_calibration_recovers_known_stiffness_and_damping(s_rel, gamma_dt):
+CASES = [(0.4, 1.0), (1.1, 0.3), (1.1, 0.0), (0.4, 0.3), (-0.6, 0.0)]
+SEQUENTIAL_FAILS = {
+    (0.4, 0.3): ("damping not recovered: s is found at gamma = 0 with log10 error +0.038 (within the "
+                 "0.219 bound), and at that s gamma = 0.1 dt scores 3.5e-3 < 0.3 dt (the truth scores 0 "
+                 "at s*)"),
+    (-0.6, 0.0): ("spurious damping: an undamped observation calibrates to gamma = 0.3 dt (loss 6.5e-3) "
+                  "because s is off by -0.025 decades after the golden section"),
+}
+
+
+def _params():
+    out = []
+    for joint in (True, False):
+        for s_rel, g in CASES:
+            marks = [_sequential_xfail(SEQUENTIAL_FAILS[(s_rel, g)])] if not joint and (s_rel, g) in SEQUENTIAL_FAILS else []
+            out.append(pytest.param(s_rel, g, joint, marks=marks,
+                                    id=f"{'joint' if joint else 'sequential'}-s0x10^{s_rel}-gamma{g}dt"))
+    return out
+
+
+@pytest.mark.parametrize("s_rel,gamma_dt,joint", _params())
+def test_calibration_recovers_known_stiffness_and_damping(s_rel, gamma_dt, joint):
     model, scene, s_star, gamma_star = _observed(s_rel, gamma_dt)
     # the answer is in the model class: the calibration's own scorer reproduces the observation
     # at (s*, gamma*) (same solver, same inputs: the rollout is deterministic)
     solver = make_solver(model, scene, SOLVER)
     solver.set_stiffness_scale(s_star)
-    solver.cfg.damping = gamma_star
+    solver.set_damping(gamma_star)
     assert observed_loss(solver, scene) <= 1e-12
-    calib = CalibConfig()
+    calib = CalibConfig(joint=joint)
     cal = calibrate(model, scene, SOLVER, calib)
     err = abs(np.log10(cal["stiffness_scale"] / s_star))
-    print(f"s*/s0 = 10^{s_rel}, gamma* = {gamma_dt} dt: log10 error {err:.4f} "
-          f"(bound {_stiffness_tolerance(calib):.3f}), gamma = {cal['damping'] / DT:.2f} dt, loss {cal['loss']:.2e}")
+    bound = calib.joint_xtol if joint else _stiffness_tolerance(calib)
+    print(f"s*/s0 = 10^{s_rel}, gamma* = {gamma_dt} dt, joint={joint}: log10 error {err:.5f} (bound {bound:.3g}), "
+          f"gamma = {cal['damping'] / DT:.2f} dt, loss {cal['loss']:.2e}, {cal['evaluations']} rollouts")
+    assert cal["fallback"] is None and cal["solver_overrides"] == {}
     assert np.isfinite(cal["loss"])
-    assert err <= _stiffness_tolerance(calib)
+    assert err <= bound
     assert cal["damping"] == pytest.approx(gamma_star, abs=1e-12 * DT)
