@@ -107,14 +107,16 @@ def fit_reduced(name: str, scene, model, cfg: ReducedMethodConfig, info: dict, s
         if cfg.calibrate_future:
             from gdgen.sim.calibrate import calibrate_continuation
 
-            cal_future = calibrate_continuation(model, scene, solver_cfg, calib_cfg, main=cal)
+            # on the solver settings the main calibration's rollouts need (its fallback's)
+            cal_future = calibrate_continuation(model, scene, replace(solver_cfg, **cal.get("solver_overrides", {})),
+                                                calib_cfg, main=cal)
     else:
         cal = {"stiffness_scale": cfg.stiffness_scale, "damping": cfg.damping, "loss": float("nan")}
         skipped.append("no calibration (disabled or no observed window)")
     # a calibration that fell back to a more robust solver names the settings its rollouts need
     future_cfg = solver_cfg if cal_future is None else replace(
         solver_cfg, stiffness_scale=cal_future["stiffness_scale"], damping=cal_future["damping"],
-        **cal_future.get("solver_overrides", {}))
+        **{**cal.get("solver_overrides", {}), **cal_future.get("solver_overrides", {})})
     solver_cfg = replace(solver_cfg, stiffness_scale=cal["stiffness_scale"], damping=cal["damping"],
                          **cal.get("solver_overrides", {}))
     if cal_future is None:

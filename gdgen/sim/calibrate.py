@@ -27,7 +27,8 @@ with a more robust solver (``fallback_substeps`` backward-Euler steps per frame,
 solver's Newton iteration cap, and the damping candidates extended to 3, 10, 30 dt), then,
 if that also diverges everywhere, over a grid extended by ``fallback_decades`` on both sides.
 If no candidate completes the observed window even then, the candidate whose rollout stayed
-finite over the most frames is kept (ties: the lower error over those frames). The result says
+finite over the most frames is kept (ties: the lower error over those frames, then the scale
+closer to s0) with loss +inf, and ``"frames_finite"`` says how far it got. The result says
 what was done under ``"fallback"`` (None when the plain search succeeded) and which solver
 settings the rollouts need under ``"solver_overrides"``. ``fallback=False`` raises
 :class:`gdcore.methods.Diverged` instead.
@@ -70,7 +71,9 @@ class CalibConfig:
     calib_cubature: int = 300
     calib_max_iter: int = 12
     calib_frames: int | None = None  # frames of the observed window used (None: all)
-    # joint (s, gamma) refinement: profile descent over the damping candidates
+    # joint (s, gamma) refinement: profile descent over the damping candidates. Cost: ~10
+    # rollouts per profile, 2-5 profiles (known-answer bar, default grid: 34-57 rollouts in all
+    # against 19 without)
     joint: bool = True
     joint_decades: float = 0.1      # half-width (decades of s) of a profile's Brent bracket
     joint_xtol: float = 1e-3        # Brent tolerance on log10 s
