@@ -71,9 +71,12 @@ class CalibConfig:
     calib_cubature: int = 300
     calib_max_iter: int = 12
     calib_frames: int | None = None  # frames of the observed window used (None: all)
-    # joint (s, gamma) refinement: profile descent over the damping candidates. Cost: ~10
-    # rollouts per profile, 2-5 profiles (known-answer bar, default grid: 34-57 rollouts in all
-    # against 19 without)
+    # joint (s, gamma) refinement: profile descent over the damping candidates, ~10 rollouts per
+    # profile. On by default: it recovers a known (s, gamma) in all five cases of
+    # tests/gdgen/test_calibrate_known.py (the sequential search: 3 of 5, and 2 of 5 with the
+    # method's default grid), for 2.5-4x the rollouts (34-57 against 19 there); GDGen fit of the
+    # zoo pile-bullet-s0 scene, default preset: calibration 52 -> 136 s, continuation loss
+    # 0.074 -> 0.065; cabinet, quick preset: fit 36 -> 40 s, future L2 0.049 -> 0.038
     joint: bool = True
     joint_decades: float = 0.1      # half-width (decades of s) of a profile's Brent bracket
     joint_xtol: float = 1e-3        # Brent tolerance on log10 s

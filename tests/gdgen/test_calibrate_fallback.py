@@ -74,7 +74,8 @@ def test_fallback_finds_a_stiffer_scale_that_completes_the_window(bar):
     # the fitted (s, gamma) with the rollout settings the fallback names simulates the whole
     # observed window without diverging (simulate raises Diverged otherwise)
     cfg = replace(solver_cfg, stiffness_scale=cal["stiffness_scale"], damping=cal["damping"], **cal["solver_overrides"])
-    res = make_solver(model, scene, cfg).simulate(scene.observed.n_frames, make_solver(model, scene, cfg).control(scene.gravity))
+    solver = make_solver(model, scene, cfg)
+    res = solver.simulate(scene.observed.n_frames, solver.control(scene.gravity))
     assert res.diverged is None and np.isfinite(res.points).all()
     assert np.abs(res.points - scene.rest_points[None]).max() <= extent * scene.bbox_diag
 

@@ -92,7 +92,8 @@ def _params():
     out = []
     for joint in (True, False):
         for s_rel, g in CASES:
-            marks = [_sequential_xfail(SEQUENTIAL_FAILS[(s_rel, g)])] if not joint and (s_rel, g) in SEQUENTIAL_FAILS else []
+            fails = not joint and (s_rel, g) in SEQUENTIAL_FAILS
+            marks = [_sequential_xfail(SEQUENTIAL_FAILS[(s_rel, g)])] if fails else []
             out.append(pytest.param(s_rel, g, joint, marks=marks,
                                     id=f"{'joint' if joint else 'sequential'}-s0x10^{s_rel}-gamma{g}dt"))
     return out
