@@ -38,6 +38,16 @@ rule to the per-anchor log parameters, dL/dtheta_a = sum_{e ni a} k_e/2 dL/dk_e,
 on the host. Memory: x, v, f (S+1, A, 3) f64, i.e. about 72 S A bytes (S = frames *
 substeps per frame) for the fused path, twice that with Taichi autodiff (gradient arrays).
 
+Public API (used directly, without a Scene or fitting; SI units, A anchors, E springs):
+``SpringSystem(rest (A,3) m, mass (A,) kg, pinned (A,) bool, springs (E,2) int,
+rest_len (E,) m)`` (``binding.make_springs`` builds k-nearest springs), ``Contact(z m,
+friction, restitution)`` or None, ``SpringMassSolver(system, contact, drag 1/s)`` and
+``simulate(theta_k (A,), theta_c (A,), x0 (A,3) m, v0 (A,3) m/s, gravity (3,) m/s^2,
+fext (A,3) N, n_frames, frame_dt s, n_sub) -> (X, V) (n_frames, A, 3)`` with per-anchor log
+stiffness / log damping (a uniform stiffness k: ``theta_k = log(k)`` everywhere);
+``system.energy(...)`` (J); :func:`lattice_young_modulus` converts a lattice's spring
+stiffness to a continuum Young's modulus.
+
 Stability: symplectic Euler is stable for h * omega_max < 2. We bound omega_max^2 by the
 Gershgorin bound max_j 2 sum_{e ni j} k_e / m_j and add the dashpot rate
 gamma = max_j 2 sum c_e / m_j, and pick h = cfl * 2 / (omega_max + gamma).
@@ -284,6 +294,20 @@ def _adjoint(
                 gd = gn * (k * n + c * (dv - dvn * n) / length) + mag * (gfe - gn * n) / length
                 gx2[src, b] = gx2[src, b] + gd
                 gx2[src, a] = gx2[src, a] - gd
+
+
+def lattice_young_modulus(k: float, a: float, shells: int = 3) -> float:
+    """Young's modulus E_[100] (Pa) along a lattice axis of a simple-cubic lattice (spacing a,
+    m) whose anchors are joined by springs of stiffness k (N/m) to their first ``shells``
+    neighbour shells (1: the 6 edges, 2: + 12 face diagonals, 3: + 8 body diagonals).
+
+    Bond sums (Cauchy-Born): C_ijkl = 1/(2 a^3) sum_b k |r_b|^2 n_i n_j n_k n_l, giving
+    C11 = (1, 3, 13/3) k/a and C12 = (0, 1, 7/3) k/a for 1, 2, 3 shells, and
+    E_[100] = (C11 - C12)(C11 + 2 C12) / (C11 + C12) = (1, 2.5, 2.7) k/a. The lattice is
+    cubic, not isotropic: this is the modulus of a bar or beam along a lattice axis.
+    """
+    c11, c12 = {1: (1.0, 0.0), 2: (3.0, 1.0), 3: (13.0 / 3.0, 7.0 / 3.0)}[int(shells)]
+    return (c11 - c12) * (c11 + 2 * c12) / (c11 + c12) * k / a
 
 
 @dataclass

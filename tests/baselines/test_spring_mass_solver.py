@@ -1,4 +1,5 @@
-"""Physics tests of the Taichi spring-mass solver (baselines/spring_mass/solver.py)."""
+"""Tests of the Taichi spring-mass solver (baselines/spring_mass/solver.py): kernels, contact,
+gradients, binding. The closed-form physics cases are in tests/physics/test_spring_physics.py."""
 import numpy as np
 import pytest
 
@@ -62,52 +63,6 @@ def test_two_mass_period(wh):
     # momentum is conserved exactly by equal-and-opposite spring forces
     p = (sys_.mass[None, :, None] * np.diff(X, axis=0)).sum(1)
     np.testing.assert_allclose(p, 0.0, atol=1e-12)
-
-
-def test_energy_bounded_without_damping():
-    # Symplectic Euler conserves a modified energy E + O(h): the energy error oscillates with an
-    # O(h) amplitude and does not drift. Check both: no growth from the first to the last
-    # quarter of a long run, and halving h halves the error (first order).
-    rng = np.random.default_rng(1)
-    sys_ = _complete_system(6, rng)
-    sol = SpringMassSolver(sys_, None)
-    tk = np.log(rng.uniform(20, 60, 6))
-    tc = np.full(6, -80.0)  # no damping (c ~ 1e-35)
-    x0 = sys_.rest + rng.normal(size=sys_.rest.shape) * 0.01
-    v0 = rng.normal(size=sys_.rest.shape) * 0.05
-    w, _ = sys_.max_rates(tk, tc)
-    errs = []
-    for h in (0.05 / w, 0.025 / w):
-        n = int(round(400 / (w * h)))
-        X, V = sol.simulate(tk, tc, x0, v0, np.zeros(3), np.zeros((6, 3)), n, h, n_sub=1)
-        E = sys_.energy(X, V, tk, np.zeros(3), np.zeros((6, 3)))
-        dE = np.abs(E - E[0]) / E[0]
-        q = len(dE) // 4
-        assert dE[-q:].max() <= 1.5 * dE[:q].max() + 1e-12  # no secular drift
-        errs.append(dE.max())
-    assert errs[0] < 0.05
-    assert 0.35 < errs[1] / errs[0] < 0.65  # O(h)
-
-
-def test_free_fall_closed_form():
-    # Springs at rest length feel no force under uniform gravity, so every anchor falls freely.
-    # Symplectic Euler: v_n = v0 + n h g, x_n = x0 + n h v0 + h^2 g n (n+1)/2 exactly; this
-    # differs from the continuous x0 + v0 t + g t^2/2 by g h t / 2.
-    rng = np.random.default_rng(2)
-    sys_ = _complete_system(5, rng)
-    sol = SpringMassSolver(sys_, None)
-    v0 = np.tile([0.3, -0.2, 1.0], (5, 1))
-    dt, n_sub, T = 1 / 30, 7, 31
-    X, V = sol.simulate(np.full(5, np.log(100.0)), np.full(5, np.log(0.1)), sys_.rest, v0, G, np.zeros((5, 3)), T, dt,
-                        n_sub=n_sub)
-    h = dt / n_sub
-    n = np.arange(T)[:, None, None] * n_sub
-    x_disc = sys_.rest + n * h * v0 + h * h * G * n * (n + 1) / 2
-    np.testing.assert_allclose(X, x_disc, atol=1e-11)
-    np.testing.assert_allclose(V, v0 + n * h * G, atol=1e-11)
-    t = np.arange(T)[:, None, None] * dt
-    x_cont = sys_.rest + v0 * t + 0.5 * G * t * t
-    assert np.abs(X - x_cont).max() <= 9.81 * h * t.max() / 2 + 1e-11
 
 
 def _cube_system(n_side=3, spacing=0.05, z0=0.3, mass=0.01):
