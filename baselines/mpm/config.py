@@ -32,6 +32,7 @@ class MPMConfig:
     over_cfl: str = "raise"  # CFL needs > max_substeps: "raise" Diverged, or "allow" (run above the bound)
     min_substeps: int = 1
     fixed_radius: float = 1.0  # grid nodes within this many cells of a fixed particle are held
+    floor_mode: str = "particle"  # floor on the particles ("particle") or on grid nodes ("grid"): see mls_mpm.FLOOR_MODES
 
 
 @dataclass
@@ -153,6 +154,8 @@ def check_config(cfg) -> None:
     num(m, "max_substeps", max(1, m.min_substeps) if isinstance(m.min_substeps, int) else 1, False, integer=True,
         prefix="mpm.")
     num(m, "fixed_radius", 0, False, prefix="mpm.")
+    if getattr(m, "floor_mode", "particle") not in ("particle", "grid"):
+        raise ValueError(f"{type(cfg).__name__}: mpm.floor_mode: expected 'particle' or 'grid' (got {m.floor_mode!r})")
     if m.over_cfl not in ("raise", "allow"):
         raise ValueError(f"{type(cfg).__name__}: mpm.over_cfl: expected 'raise' or 'allow' (got {m.over_cfl!r})")
     num(cfg, "density", 0, optional=True)

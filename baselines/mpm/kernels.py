@@ -240,15 +240,15 @@ def p2g_binned(
 def grid_update(
     grid_mv: GV, grid_m: GS, grid_fixed: GI, grid_v: GV,
     origin: vec3, dx: ti.f64, dt: ti.f64, gravity: vec3, bound: ti.i32,
-    has_floor: ti.template(), floor_z: ti.f64, friction: ti.f64,
+    has_floor: ti.template(), floor_node_z: ti.f64, friction: ti.f64,
 ):
     """Grid velocity v_i = p_i / m_i + dt g, then boundary conditions.
 
     - box walls: the ``bound`` outermost node layers of each face get a slip condition
       (outward normal velocity set to 0, as in Taichi's mpm3d);
-    - floor (only compiled in when ``has_floor``): nodes at or below z = floor_z with
-      v_z < 0 get v_z = 0 and Coulomb friction on the tangential part,
-      v_t <- v_t max(0, 1 + mu_f v_z / |v_t|);
+    - grid floor (only compiled in when ``has_floor``, i.e. floor_mode "grid"): nodes at or
+      below z = floor_node_z with v_z < 0 get v_z = 0 and Coulomb friction on the tangential
+      part, v_t <- v_t max(0, 1 + mu_f v_z / |v_t|) (the particle floor is in :func:`g2p`);
     - nodes touched by fixed particles (``grid_fixed``) are held at zero velocity (sticky).
     """
     for I in ti.grouped(grid_m):
@@ -263,7 +263,7 @@ def grid_update(
                     v[d] = 0.0
             if ti.static(has_floor):
                 zn = origin[2] + ti.cast(I[2], ti.f64) * dx
-                if zn <= floor_z and v[2] < 0.0:
+                if zn <= floor_node_z and v[2] < 0.0:
                     vn = v[2]
                     vt = ti.Vector([v[0], v[1], 0.0])
                     # sqrt(|vt|^2 + tiny): |vt| has an infinite derivative at 0 that would
@@ -285,9 +285,14 @@ def g2p(
     x: PV, v: PV, C: PM,
     grid_v: GV, fixed: CI, x_rest: CV,
     origin: vec3, inv_dx: ti.f64, dt: ti.f64,
+    particle_floor: ti.template(), floor_z: ti.f64, friction: ti.f64,
 ):
     """Grid-to-particle: v_p = sum w v_i, C_p = 4/dx^2 sum w v_i (x_i - x_p)^T, x_p += dt v_p.
 
+    Particle floor (only compiled in when ``particle_floor``, floor_mode "particle"): a new
+    position below z = floor_z is put on the plane; if the particle moves into it (v_z < 0)
+    v_z is removed and the tangential velocity gets the Coulomb friction law of the grid
+    floor, v_t <- v_t max(0, 1 + mu_f v_z / |v_t|). C is left as interpolated.
     Fixed particles are held kinematically at x_rest (v = 0, C = 0). Positions are clamped
     to [origin + dx, origin + (n-2) dx] per axis (velocity into the wall zeroed) so the next
     stencil stays inside the grid.
@@ -308,6 +313,17 @@ def g2p(
             new_v += weight * g_v
             new_C += (4.0 * inv_dx * inv_dx * weight) * g_v.outer_product(dpos)
         new_x = x[s_in, p] + dt * new_v
+        if ti.static(particle_floor):
+            if new_x[2] < floor_z:
+                vn = new_v[2]
+                if vn < 0.0:
+                    vt = ti.Vector([new_v[0], new_v[1], 0.0])
+                    vtn = ti.sqrt(vt.norm_sqr() + 1e-30)  # smooth at 0 for the adjoint (see grid_update)
+                    scale = 0.0
+                    if vtn > 1e-12:
+                        scale = ti.max(0.0, 1.0 + friction * vn / vtn)
+                    new_v = vt * scale
+                new_x[2] = floor_z
         if fixed[p] != 0:
             new_x = x_rest[p]
             new_v = ti.Vector.zero(ti.f64, 3)

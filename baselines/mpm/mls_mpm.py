@@ -6,6 +6,20 @@ fixed mask, floor), the particle state lives in slots of an :class:`MPMSolver` b
 rollouts ping-pong two slots; the differentiable rollout of DiffMPM keeps one slot per
 substep and runs :meth:`MPMSolver.step_grad` backwards (grid recomputed, as in difftaichi).
 Kernels are in :mod:`baselines.mpm.kernels`.
+
+Public API (used directly, without a Scene or fitting; SI units throughout, N particles):
+
+- ``build_model(points (N,3) m, mass (N,) kg, vol (N,) m^3, fixed (N,) bool, MPMConfig,
+  floor=None, extra_points=None) -> MPMModel``: grid fitted around the points; ``floor`` is
+  any object with ``.z`` (m) and ``.friction`` (e.g. :class:`scenes.scene.Floor`), None for
+  none; ``MPMConfig.model`` picks the constitutive model, ``floor_mode`` where the floor acts;
+- ``MPMSolver(model, n_slots=2)``: ``set_material(E Pa, nu)``,
+  ``set_control(MPMControl(gravity (3,) m/s^2, force (N,3) N or None))``,
+  ``set_state(slot, x (N,3) m, v (N,3) m/s = 0, C (N,3,3) 1/s = 0, F (N,3,3) = I)``,
+  ``step(s_in, s_out, control=None, dt s)``, ``get_state(slot) -> {'x','v','C','F'}``;
+- ``model.wave_speed(E, nu)`` (m/s) and ``model.cfl_substeps(...)`` for a stable dt;
+- ``run_frames(solver, state0, frame_times, t0, control, E, nu, cfg)``: rollout sampled at
+  frame times with CFL substeps; ``total_energy(model, state, E, nu, gravity)`` (J).
 """
 from __future__ import annotations
 
@@ -20,6 +34,35 @@ from gdcore.methods import Diverged
 from gdcore.runtime import current_arch, ensure_init
 
 ti = ensure_init()
+
+
+#: Where the floor z = floor_z acts.
+#:
+#: - ``"particle"`` (default): on the material points, after G2P. A particle whose new
+#:   position is below the plane is put on it; if it moves into the plane its normal velocity
+#:   is removed and its tangential velocity reduced by Coulomb friction,
+#:   v_t <- v_t max(0, 1 + mu_f v_n / |v_t|) (v_n < 0 the removed normal velocity). The grid
+#:   floor condition acts on nodes :data:`FLOOR_NODE_DEPTH` cells below the plane, so bodies
+#:   rest with their lowest particles within ~0.16 cells of it.
+#: - ``"grid"``: on grid nodes at or below the plane (the same friction law on node
+#:   velocities), as in Taichi's mpm3d boundary. A particle feels the floor through every
+#:   node of its quadratic B-spline stencil, which reaches 1.5 cells: bodies rest with their
+#:   lowest particles about 1.25 cells above the plane (a 10 cm cube on a 3.4 cm grid
+#:   floats 4.2 cm high). Kept to reproduce runs made with it.
+FLOOR_MODES = ("particle", "grid")
+
+#: floor_mode "particle": depth (cells) below the plane of the grid node layer that gets the
+#: floor condition. A particle's quadratic B-spline stencil reaches 1.5 cells; with the
+#: floor condition on nodes at the plane ("grid") bodies rest with their lowest particles
+#: 1.1-1.25 cells above it, because the contact stress is carried by nodes in the stencil.
+#: One cell down, a particle on the plane still has a floor node in its stencil (weight 1/8),
+#: so the grid carries the contact stress; the particle projection stops the particles on
+#: the plane. The remaining gap is 0.10-0.16 cells (measured, 10 cm cube, dx = 2.5-5.2 cm).
+#: Deeper layers leave the stencil of a particle on the plane without support: the positions
+#: are clamped but the grid velocity below the plane keeps moving down, F does not see the
+#: clamp and the body collapses onto the plane (1.25 cells: a 10 cm cube ends 4-6 cm high;
+#: projection alone: 4.6 cm).
+FLOOR_NODE_DEPTH = 1.0
 
 
 @dataclass
@@ -38,7 +81,8 @@ class MPMModel:
     nodes; x_rest (N,3) m; mass (N,) kg; vol (N,) m^3; fixed (N,) bool; floor_z (m) or None
     (no floor code path at all); friction: Coulomb coefficient of the floor; model:
     constitutive model name; bound: slip-wall node layers; grid_fixed (nx,ny,nz) bool:
-    nodes held at zero velocity because a fixed particle's stencil covers them.
+    nodes held at zero velocity because a fixed particle's stencil covers them;
+    floor_mode: where the floor acts (see :data:`FLOOR_MODES`).
     """
 
     origin: np.ndarray
@@ -53,6 +97,11 @@ class MPMModel:
     model: str = "fixed_corotated"
     bound: int = 3
     grid_fixed: np.ndarray | None = None
+    floor_mode: str = "particle"
+
+    def __post_init__(self):
+        if self.floor_mode not in FLOOR_MODES:
+            raise ValueError(f"MPMModel.floor_mode: expected one of {FLOOR_MODES} (got {self.floor_mode!r})")
 
     @property
     def n_particles(self) -> int:
@@ -157,6 +206,7 @@ def build_model(
         model=cfg.model,
         bound=cfg.bound,
         grid_fixed=grid_fixed,
+        floor_mode=cfg.floor_mode,
     )
 
 
@@ -263,12 +313,17 @@ class MPMSolver:
     def _grid_args(self, dt):
         m = self.model
         has_floor, fz, fr = self._floor_args()
+        # "grid": nodes at or below the plane; "particle": nodes FLOOR_NODE_DEPTH cells or more
+        # below it (the half cell keeps that node layer in despite rounding)
+        node_z = fz if m.floor_mode == "grid" else fz - (FLOOR_NODE_DEPTH - 0.5) * m.dx
         return (self.grid_mv, self.grid_m, self.grid_fixed, self.grid_v, self._origin, m.dx, dt,
-                K.vec3(*self.gravity), m.bound, has_floor, fz, fr)
+                K.vec3(*self.gravity), m.bound, has_floor, node_z, fr)
 
     def _g2p_args(self, s_in, s_out, dt):
+        m = self.model
+        has_floor, fz, fr = self._floor_args()
         return (s_in, s_out, self.x, self.v, self.C, self.grid_v, self.fixed, self.x_rest,
-                self._origin, 1.0 / self.model.dx, dt)
+                self._origin, 1.0 / m.dx, dt, has_floor and m.floor_mode == "particle", fz, fr)
 
     def step(self, s_in: int, s_out: int, control: MPMControl | None = None, dt: float = 1e-3):
         """Advance slot ``s_in`` by one substep ``dt`` (s) into slot ``s_out``."""

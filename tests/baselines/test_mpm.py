@@ -1,4 +1,5 @@
-"""MLS-MPM solver physics tests (small grids; see baselines/mpm)."""
+"""MLS-MPM solver tests (small grids; see baselines/mpm): kernels vs NumPy reference, transfers,
+driver, bounds. The closed-form physics cases are in tests/physics/test_mpm_physics.py."""
 import math
 
 import numpy as np
@@ -160,31 +161,6 @@ def test_transfers_conserve_mass_and_momentum():
     np.testing.assert_allclose(gp, P0 + dt * f.sum(0), atol=1e-12 * scale)
     v1 = s.get_state(1)["v"]
     np.testing.assert_allclose((m.mass[:, None] * v1).sum(0), gp, atol=1e-12 * scale)
-
-
-def test_free_fall_matches_closed_form():
-    """Symplectic Euler (grid v += dt g, then x += dt v) gives exactly
-    x_n = x0 + v0 t + g t (t + dt) / 2, i.e. the continuum x0 + v0 t + g t^2/2 plus a
-    first-order error g t dt / 2; a rigid translation has C = 0 and F = I, so no stress."""
-    pts = cube(4, 0.1, (0.6, 0.6, 1.2))
-    m = manual_model(pts, shape=(40, 40, 40), dx=0.05)
-    s = MPMSolver(m)
-    g = np.array([0.0, 0.0, -9.81])
-    v0 = np.array([0.3, -0.2, 1.0])
-    s.set_material(1e4, 0.3)
-    s.set_control(MPMControl(g))
-    s.set_state(0, pts, np.tile(v0, (len(pts), 1)))
-    dt, n = 2e-3, 100
-    slot = 0
-    for _ in range(n):
-        s.step(slot, 1 - slot, None, dt)
-        slot = 1 - slot
-    t = n * dt
-    x = s.positions(slot)
-    exact_discrete = pts + v0 * t + 0.5 * g * t * (t + dt)
-    np.testing.assert_allclose(x, exact_discrete, atol=1e-10)
-    err = np.abs(x - (pts + v0 * t + 0.5 * g * t * t)).max()
-    assert err <= 0.5 * 9.81 * t * dt * (1 + 1e-6)
 
 
 def test_run_frames_free_fall_within_substep_error():
