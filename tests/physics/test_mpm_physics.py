@@ -234,13 +234,15 @@ def _cantilever_tip(cells_across, L_over_b=6, b=0.04, E=2.5e7):
 
 @pytest.mark.slow
 def test_cantilever_tip_converges_to_euler_bernoulli():
-    """Static cantilever under its own weight (L/b = 6, deflection ~0.5 % of L) against
-    Euler-Bernoulli: the relative error shrinks as the grid is refined (2, 3, 4 cells
-    across). It does not vanish at L/b = 6: Timoshenko shear adds ~ (b/L)^2 ~ 3 %, and the
-    clamp is a band of held grid nodes, not a plane."""
+    """Static cantilever under its own weight (L/b = 6, deflection 0.5 % of L) against
+    Euler-Bernoulli w = rho g A L^4 / (8 E I): 2 cells across is too coarse (measured -26 %,
+    the beam locks), 3 and 4 cells across are within a few % (measured +0.3 %, -1.1 %).
+    The error is not monotone past that: Timoshenko shear (+ ~ (b/L)^2 = 3 %) and the clamp, a
+    band of held grid nodes whose edge moves with the grid, are of the same size; the bound
+    is their sum."""
     errs = []
     for n in (2, 3, 4):
         w, w_eb = _cantilever_tip(n)
         errs.append(abs(w / w_eb - 1))
-    assert errs[0] > errs[1] > errs[2]
-    assert errs[2] < 0.2
+    assert errs[0] > max(errs[1], errs[2])
+    assert max(errs[1], errs[2]) < 0.05
