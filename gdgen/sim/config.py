@@ -20,11 +20,27 @@ class SolverConfig:
     substeps: int = 1               # backward-Euler steps per frame
     max_iter: int = 30              # Newton iterations cap per step
     tol: float = 1e-5               # stop: estimated RMS mass-weighted distance to the step's minimiser, x bbox diag
+    # the distance's norm: "energy", h^2 d^T A d with A the Newton model (M/h^2 + stiffness: the
+    # Newton decrement, which also sees stiff light directions); "mass", |d|_M^2 alone
+    converge_norm: str = "energy"
     stiffness_scale: float = 1.0    # s: global multiplier of every modulus
     damping: float = 0.0            # gamma (s): strain-rate (Kelvin-Voigt) damping, gamma x the elastic moduli
     stable: bool = True             # rest-stable Neo-Hookean correction (see kernels)
     project: int = 2                # 2 analytic iso eigensystem clamp (Taichi), 3 full 9x9 eigh clamp (numpy), 0 none
-    fix_rtol: float = 1e-3          # singular-value ratio above which fixed directions are removed
+    # the reduced space (gdgen.sim.system): "mass", M-orthonormal free directions chosen by
+    # parametrisation-independent generalised eigenvalues (massless directions, those whose H1
+    # norm moves less than mass_rtol of mass, dropped; directions with more than fix_fraction of
+    # their mass norm on the pinned points eliminated); "svd", the Euclidean-orthonormal basis of
+    # a singular-value cut at fix_rtol on the pinned points' rows (depends on the parametrisation;
+    # the mass matrix is used as it is, and can be numerically singular)
+    basis: str = "mass"
+    # "mass": the numerical rank of the span, singular values of its H1-normalised factor below
+    # span_rtol x the largest are dropped (the one parametrisation-dependent cut: the solver
+    # computes in the model's DOFs, which cannot resolve directions much below this)
+    span_rtol: float = 1e-8
+    mass_rtol: float = 1e-8
+    fix_fraction: float = 1e-3
+    fix_rtol: float = 1e-3          # "svd": singular-value ratio above which fixed directions are removed
     c_fix: float = 1e3              # residual fixed penalty relative to mass / h^2
     c_floor: float = 1e2            # floor penalty relative to mass / h^2
     friction_eps: float = 1e-3      # m/s, Huber velocity of the smoothed Coulomb friction
@@ -62,10 +78,24 @@ class SolverConfig:
     # since the last one.
     warp_clusters: int = 8
     warp_angle: float = 0.03
+    # energy guard: "step", every step's incremental potential must not exceed its value at Z_n
+    # by more than the Newton tolerance allows, and a rollout's mechanical energy not rise by
+    # more than its steps' Newton tolerances (gdgen.sim.integrator, gdgen.sim.rollout); "scale",
+    # only a rollout's rise above 10 x an energy scale (a blow-up guard, blind to slow gains)
+    energy_guard: str = "step"
     seed: int = 0
 
     def validate(self) -> "SolverConfig":
         """Raise ValueError naming the field when a setting is out of range; returns self."""
+        if self.energy_guard not in ("step", "scale"):
+            raise ValueError(f"SolverConfig.energy_guard must be 'step' or 'scale', got {self.energy_guard!r}")
+        if self.converge_norm not in ("energy", "mass"):
+            raise ValueError(f"SolverConfig.converge_norm must be 'energy' or 'mass', got {self.converge_norm!r}")
+        if self.basis not in ("mass", "svd"):
+            raise ValueError(f"SolverConfig.basis must be 'mass' or 'svd', got {self.basis!r}")
+        if not (0 <= self.mass_rtol < 1) or not (0 <= self.fix_fraction <= 1):
+            raise ValueError(f"SolverConfig.mass_rtol must be in [0, 1) and fix_fraction in [0, 1], got "
+                             f"{self.mass_rtol!r}, {self.fix_fraction!r}")
         if self.quasi_newton not in ("bfgs", "lbfgs"):
             raise ValueError(f"SolverConfig.quasi_newton must be 'bfgs' or 'lbfgs', got {self.quasi_newton!r}")
         if int(self.warp_clusters) < 0 or not self.warp_angle >= 0:

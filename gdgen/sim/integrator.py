@@ -88,6 +88,24 @@ class BackwardEulerNewton:
         self.stats = stats
         self._secant_carry = (None, None)  # quasi-Newton model of the last step and its key
 
+    def _check_step_energy(self, Zn, Z, e, ctx, tol2, h) -> None:
+        """What backward Euler guarantees, checked. The step minimises its incremental potential
+        E_inc (:mod:`gdgen.sim.potential`), and Z_n is a candidate: E_inc(Z_n+1) <= E_inc(Z_n), i.e.
+
+            Pi(Z_n+1) + 1/2 |V_n+1 - V_n|^2_M + D_n <= Pi(Z_n) + 1/2 |V_n|^2_M
+
+        with Pi the elastic energy minus the load's work plus the fixed and floor penalties, D_n
+        >= 0 the step's damping dissipation and friction (both 0 at Z_n). The returned iterate is
+        within the Newton tolerance of the minimiser, h^2 |Z - Z*|^2_A <= tol2 (A the Newton
+        model), so E_inc(Z) - E_inc(Z*) <~ tol2 / (2 h^2): a larger excess (plus round-off,
+        1e-10 of the totals, and the
+        elastic energy's cancellation floor, :meth:`IncrementalPotential.roundoff_energy`) means the step produced energy it cannot, and raises Diverged."""
+        e_n = self.potential.energy(Zn, ctx, order=0)[0]
+        allowed = tol2 / (2.0 * h * h) + 1e-10 * (abs(e_n) + abs(e)) + self.potential.roundoff_energy()
+        if not math.isfinite(e_n) or e - e_n > allowed:
+            raise Diverged(f"the step raised its incremental potential from {e_n:.6g} J at Z_n to {e:.6g} J "
+                           f"(allowed by the Newton tolerance: {allowed:.3g} J): energy gain")
+
     def initial_guess(self, state: State, Zpred: np.ndarray, h: float) -> np.ndarray:
         """Newton start: Z_n + h V_n, plus h (V_n - V_{n-1}) (constant-acceleration predictor)
         when the state carries V_{n-1}. Only the start changes, not the minimiser."""
@@ -104,7 +122,7 @@ class BackwardEulerNewton:
         Zn, Vn = state_in.Z, state_in.V
         ctx = pot.make_context(Zn, Vn, control.load, h)
         # Newton works in the free coordinates: gradient g (3,K) -> g B (3r,), update d -> d B^T
-        B = None if sys_.n_removed == 0 else sys_.basis
+        B = None if sys_.identity_basis else sys_.basis
         Bt = sys_.basis_t
         Mf = sys_.M_free
 
@@ -124,6 +142,9 @@ class BackwardEulerNewton:
         gr = reduced(g)
         gnorm = float(np.sqrt(gr @ gr))
         tol2 = (cfg.tol * sys_.scale_len) ** 2 * sys_.mtot  # |update|_M^2 below this: converged
+        energy_norm = cfg.converge_norm == "energy"
+        if energy_norm:  # not below what the energy resolves: 1/2 d^T A d ~ its round-off floor
+            tol2 += 2.0 * h * h * pot.roundoff_energy()
         trace = [e] if record_energy else None
         converged = False
         halvings = 0
@@ -151,7 +172,13 @@ class BackwardEulerNewton:
                 d = -gr
                 slope = -float(gr @ gr)
             d3 = d.reshape(3, -1)
-            step_m2 = float(np.vdot(d3 @ Mf, d3))  # |dZ|_M^2 (mass-weighted squared update)
+            if energy_norm:  # h^2 d^T A d (A the Newton model: M/h^2 + stiffness), the Newton decrement
+                step_m2 = -h * h * slope
+            else:
+                step_m2 = float(np.vdot(d3 @ Mf, d3))  # |dZ|_M^2 (mass-weighted squared update)
+            if not (math.isfinite(step_m2) and step_m2 >= 0):
+                raise Diverged(f"the Newton update's squared norm is {step_m2:.3g} (a mass matrix or Newton "
+                               "matrix that is not positive definite)")
             # distance of Z to the minimiser: |d| alone with an accurate matrix; with a lagged one the
             # iterates converge linearly at the observed rate rho = |d_k| / |s_(k-1)|, and the rest
             # of the path is ~|d_k| / (1 - rho) (a lagged matrix from before a large rotation gives
@@ -182,7 +209,7 @@ class BackwardEulerNewton:
                     continue
                 converged = step_m2 < 1e6 * tol2  # no decrease possible: at the minimum up to round-off
                 break
-            prev_m2 = alpha * alpha * step_m2
+            prev_m2 = alpha * alpha * step_m2 if math.isfinite(alpha * alpha * step_m2) else None
             gr_t = reduced(trial[1])
             if cfg.lbfgs > 0:
                 s_k = alpha * d
@@ -211,6 +238,8 @@ class BackwardEulerNewton:
             ext = np.abs(sys_.positions(Z) - sys_.X).max()
             if ext > cfg.max_extent * sys_.scale_len:
                 raise Diverged(f"state left {cfg.max_extent:g} x the body size (|dx| = {ext:.3g} m)")
+        if cfg.energy_guard == "step":
+            self._check_step_energy(Zn, Z, e, ctx, tol2, h)
         rec = StepStats(it, converged, e0 - e, halvings)
         self.stats.steps.append(rec)
         self._secant_carry = (hist, (hist_version, ctx.quad_key))

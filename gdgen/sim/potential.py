@@ -214,6 +214,27 @@ class IncrementalPotential:
                 H = H + H_f
         return e, g, H
 
+    def roundoff_energy(self) -> float:
+        """Round-off floor (J) of an elastic-energy difference: the energy density's terms are
+        O(modulus x strain) and cancel to O(modulus x strain^2), so a sum over the cubature points
+        carries an absolute error ~ eps sum_c vol_c (mu + |lam| + |alpha|); 1e-12 x that sum
+        (~ 1e4 eps, J)."""
+        el = self.elastic
+        mod = el.mu + np.abs(el.lam) + np.abs(el.alpha).sum(1)
+        return 1e-12 * float(self.system.cvol @ mod)
+
+    def penalty_energy(self, Z: np.ndarray, h: float) -> float:
+        """Energy (J) the fixed-point and floor penalties store at Z (3,K) for steps of h (s):
+        c_fix/(2h^2) |Z|^2_(M_fix) + c_floor/(2h^2) sum_i m_i max(0, z_f - x_iz)^2 (no friction)."""
+        e = 0.0
+        if self.system.has_pins:
+            e += 0.5 * self.cfg.c_fix / h**2 * float(np.sum((Z @ self.system.dofs.M_fix) * Z))
+        if self.floor is not None:
+            d = float(self.floor.floor.z) - self.system.positions(Z)[:, 2]
+            pen = d > 0
+            e += float(0.5 * self.cfg.c_floor / h**2 * np.sum(self.system.mass[pen] * d[pen] ** 2))
+        return e
+
     def mechanical_energy(self, Z: np.ndarray, V: np.ndarray, Fext: np.ndarray) -> float:
         """1/2 |V|^2_M + elastic energy - <F_ext, Z> (J) for Z, V (3,K) and F_ext (3,K) N; floor
         and fixed penalties excluded."""

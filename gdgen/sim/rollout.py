@@ -36,9 +36,23 @@ def simulate(solver, n_frames: int, control: Control, state0: State | None = Non
     ``state0`` (default rest) is projected onto the free directions first. Raises Diverged unless
     ``raise_diverged`` is False (then the reason is in the result).
 
-    Energy guard: backward Euler dissipates the mechanical energy E_mech = 1/2 |V|^2_M + Psi(Z) -
-    <F_ext, Z> of a conservative system; a rise by more than 10 x max(|E_mech(0)|, m |a| L)
-    (a = the load per unit mass, L the bbox diagonal) is a divergence."""
+    Energy guard (``cfg.energy_guard``). Backward Euler's step from (Z_n, V_n) satisfies, by its
+    optimality condition M (V_n+1 - V_n) / h = -grad Pi(Z_n+1) (Pi = Psi - <F_ext, Z> + the
+    fixed / floor penalties E_pen, damping and friction adding their dissipation),
+
+        E_n+1 - E_n = -1/2 |V_n+1 - V_n|^2_M - D_Pi(Z_n, Z_n+1) - (dissipation),
+
+    E = 1/2 |V|^2_M + Pi, D_Pi the Bregman divergence of Pi, >= 0 where Pi is convex along the
+    step: the total energy does not rise. E_mech = 1/2 |V|^2_M + Psi - <F_ext, Z> excludes the
+    penalties, which store E_pen >= 0, so E_mech(n) <= E_mech(0) + E_pen(0). "step": a rise
+    beyond that plus the Newton tolerance of the steps taken, n tol2 / h^2 (tol2 the
+    converged squared distance, h^2 |Z - Z*|^2_A, of :mod:`gdgen.sim.integrator`, each step's
+    potential off its minimum by <= tol2 / (2 h^2)), raises Diverged; each step's own guarantee
+    (the incremental potential below its value at Z_n) is checked by the integrator. A
+    non-convex elastic energy (buckling, near inversion) can gain up to 1/2 h^2 |V|^2_(K-) per
+    step (K- the negative part of its Hessian), which this guard also reports. "scale": a rise
+    by more than 10 x max(|E_mech(0)|, m |a| L) (a = the load per unit mass, L the bbox
+    diagonal) only."""
     sys_ = solver.system
     Fext = control.load
     Z = np.zeros((3, sys_.K)) if state0 is None else np.asarray(state0.Z, np.float64).copy()
@@ -62,6 +76,11 @@ def simulate(solver, n_frames: int, control: Control, state0: State | None = Non
     a_load = float(np.linalg.norm(np.asarray(control.gravity, float))) + f_abs / max(mtot, 1e-300)
     e_mech0 = solver.mechanical_energy(Z, V, Fext)
     e_scale = max(abs(e_mech0), mtot * a_load * sys_.scale_len, 1e-12)
+    step_guard = solver.cfg.energy_guard == "step"
+    h = float(solver.h)
+    tol2 = (solver.cfg.tol * sys_.scale_len) ** 2 * mtot
+    e_pen0 = solver.potential.penalty_energy(Z, h) if step_guard else 0.0
+    n_done = 0
     state = State(Z, V)
     reason = None
     # the dense systems are small: threaded BLAS only adds spin contention with Taichi
@@ -70,8 +89,18 @@ def simulate(solver, n_frames: int, control: Control, state0: State | None = Non
             for _ in it:
                 for _ in range(max(1, int(solver.cfg.substeps))):
                     solver.integrator.step(state, state, control, solver.h)
+                    n_done += 1
                 e_mech = solver.mechanical_energy(state.Z, state.V, Fext)
-                if not np.isfinite(e_mech) or e_mech - e_mech0 > 10.0 * e_scale:
+                if not np.isfinite(e_mech):
+                    raise Diverged(f"mechanical energy is {e_mech} J after {n_done} steps")
+                if step_guard:
+                    allowed = (e_pen0 + n_done * tol2 / h**2 + 1e-10 * (abs(e_mech0) + e_scale)
+                               + n_done * solver.potential.roundoff_energy())
+                    if e_mech - e_mech0 > allowed:
+                        raise Diverged(f"mechanical energy grew from {e_mech0:.6g} J to {e_mech:.6g} J in {n_done} "
+                                       f"steps (backward Euler allows {allowed:.3g} J: the penalties' start energy "
+                                       "and the Newton tolerance): energy gain")
+                elif e_mech - e_mech0 > 10.0 * e_scale:
                     raise Diverged(f"mechanical energy grew from {e_mech0:.3g} J to {e_mech:.3g} J "
                                    f"(scale {e_scale:.3g} J): energy blow-up")
                 Zs.append(state.Z.copy())

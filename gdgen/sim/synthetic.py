@@ -54,6 +54,29 @@ def smooth_model(points, point_volume, n_handles=8, seed=0, E=(1e5, 0, 0, 0), de
     return model_from_weights(points, w, gw, point_volume, density, E, nu)
 
 
+def gate_weights(points, w, grad_w, fixed, ramp):
+    """Weights built knowing a Dirichlet boundary: w_j -> g w_j for j >= 1 (the constant column
+    0 is kept), g(x) = S(d(x) / ramp), d the distance to the nearest ``fixed`` point, S(t) =
+    3t^2 - 2t^3 (1 for t >= 1); returns (w, grad_w) with grad (g w_j) = g grad w_j + w_j grad g.
+    Every gated column vanishes on the fixed points, so pinning them removes only the constant
+    handle's 4 directions per axis. points (N,3) m, w (N,J+1), grad_w (N,J+1,3) 1/m, fixed (N,)
+    bool, ramp (m) > 0."""
+    P = np.asarray(points, float)
+    F = P[np.asarray(fixed, bool)]
+    d2 = np.sum((P[:, None, :] - F[None]) ** 2, -1)
+    k = np.argmin(d2, 1)
+    diff = P - F[k]
+    d = np.sqrt(d2[np.arange(len(P)), k])
+    t = np.clip(d / ramp, 0.0, 1.0)
+    gt = t * t * (3 - 2 * t)
+    dg = np.where((t < 1.0)[:, None], (6 * t * (1 - t) / ramp)[:, None] * diff / np.maximum(d, 1e-300)[:, None], 0.0)
+    wg = np.array(w, float)
+    gw = np.array(grad_w, float)
+    gw[:, 1:] = gt[:, None, None] * gw[:, 1:] + wg[:, 1:, None] * dg[:, None, :]
+    wg[:, 1:] *= gt[:, None]
+    return wg, gw
+
+
 def two_cube_model(n_per_axis=8, size=0.1, E_iso=1e3, E_aniso=(1e3, 1e3, 1e7), joint=0.4, nu=0.3,
                    E_bottom=1e7, density=1000.0):
     """The appendix two-cube experiment: a bottom cube [-s,0]^3 and a top cube [0,s]^3 that

@@ -75,37 +75,54 @@ def reduced_mass_matrix(hbasis: np.ndarray, mass: np.ndarray) -> np.ndarray:
 
 @dataclass
 class FixedDOFs:
-    """Fixed-DOF removal of a reduced model.
+    """The free directions of a reduced model (the reduced space the solver integrates in).
 
-    basis (K,r): orthonormal free directions (Z = Y basis^T; identity when nothing is pinned);
-    n_removed: K - r eliminated directions; M_fix (K,K) kg: sum over pinned points of m_i h_i h_i^T
-    (the residual penalty's metric); has_pins: any pinned point or anchor; n_anchors: joint anchors."""
+    basis (K,r): free directions, Z = Y basis^T (identity when ``identity``); dual (K,r): the
+    projection onto them is Z -> (Z dual) basis^T; n_removed: directions eliminated by the pins;
+    n_massless: directions dropped as massless (``SolverConfig.basis = "mass"``), r = K -
+    n_removed - n_massless; M_fix (K,K) kg: sum over pinned points of m_i h_i h_i^T (the residual
+    penalty's metric); has_pins: any pinned point or anchor; n_anchors: joint anchors;
+    pinned_fraction (r,): for each free direction the fraction of its mass norm carried by the
+    pinned points (``basis = "mass"``; None otherwise)."""
 
     basis: np.ndarray
+    dual: np.ndarray
     n_removed: int
     M_fix: np.ndarray
     has_pins: bool
     n_anchors: int
+    n_massless: int = 0
+    identity: bool = False
+    pinned_fraction: np.ndarray | None = None
 
 
-def remove_fixed_dofs(hbasis: np.ndarray, mass: np.ndarray, fixed: np.ndarray, anchors: dict | None,
-                      fix_rtol: float) -> FixedDOFs:
-    """Eliminate the directions pinned by ``fixed`` (N,) bool sample points and ``anchors``
-    ({"points": (P,3) m, "w": (P,J+1)} or None; each pins like a sample point of mean mass with
-    the moving part's w): SVD of the rows sqrt(m_i) h_i of every pinned point, the right singular
-    vectors with singular value > ``fix_rtol`` x the largest are removed. Anchors on a hinge line
-    leave the moving part only its rotation about that line."""
-    K = hbasis.shape[1]
-    basis = np.eye(K)
-    M_fix = np.zeros((K, K))
-    n_removed = 0
-    rows = []  # sqrt(m) h_i of every pinned point: fixed sample points, then joint anchors
+def _pinned_rows(hbasis, mass, fixed, anchors):
+    """sqrt(m_i) h_i (P,K) of every pinned point: fixed sample points, then joint anchors (each of
+    the mean sample-point mass, with the moving part's weights)."""
+    rows = []
     if fixed.any():
         rows.append(hbasis[fixed] * np.sqrt(mass[fixed])[:, None])
     n_anchors = 0 if anchors is None else len(anchors["points"])
     if n_anchors:
         rows.append(point_basis(np.asarray(anchors["points"], float), np.asarray(anchors["w"], float))
                     * np.sqrt(float(mass.mean())))
+    return rows, n_anchors
+
+
+def remove_fixed_dofs(hbasis: np.ndarray, mass: np.ndarray, fixed: np.ndarray, anchors: dict | None,
+                      fix_rtol: float) -> FixedDOFs:
+    """Singular-value cut (``SolverConfig.basis = "svd"``): eliminate the directions pinned by
+    ``fixed`` (N,) bool sample points and ``anchors`` ({"points": (P,3) m, "w": (P,J+1)} or None;
+    each pins like a sample point of mean mass with the moving part's w): SVD of the rows
+    sqrt(m_i) h_i of every pinned point, the right singular vectors with singular value >
+    ``fix_rtol`` x the largest are removed; the free basis is Euclidean-orthonormal. The cut
+    depends on the parametrisation of the span (a mixing Z -> Z A changes the singular values),
+    and the reduced mass matrix is used as it is (it can be numerically singular)."""
+    K = hbasis.shape[1]
+    basis = np.eye(K)
+    M_fix = np.zeros((K, K))
+    n_removed = 0
+    rows, n_anchors = _pinned_rows(hbasis, mass, fixed, anchors)
     if rows:
         Hf = np.concatenate(rows, 0)
         _, sv, Vt = np.linalg.svd(Hf, full_matrices=True)
@@ -113,7 +130,67 @@ def remove_fixed_dofs(hbasis: np.ndarray, mass: np.ndarray, fixed: np.ndarray, a
         basis = np.ascontiguousarray(Vt[r:].T)
         n_removed = r
         M_fix = Hf.T @ Hf
-    return FixedDOFs(basis, n_removed, M_fix, bool(rows), n_anchors)
+    return FixedDOFs(basis, basis, n_removed, M_fix, bool(rows), n_anchors, identity=not rows)
+
+
+def mass_orthonormal_dofs(hbasis: np.ndarray, mass: np.ndarray, G: np.ndarray, cvol: np.ndarray,
+                          fixed: np.ndarray, anchors: dict | None, mass_rtol: float, fix_fraction: float,
+                          spacing: float, span_rtol: float = 1e-8) -> FixedDOFs:
+    """Parametrisation-independent free directions, M-orthonormal (``SolverConfig.basis = "mass"``).
+
+    Every quantity below is a generalised eigenvalue of two matrices that transform alike under a
+    re-parametrisation of the same span (Z -> Z A: M -> A^T M A, ...), so which directions are
+    kept depends on the span and the physics only, not on how the weights are mixed.
+
+    1. Massless directions. The reference metric N = M + l^2 rho D, D = sum_c vol_c G_c G_c^T
+       (the squared displacement gradient at the cubature points G (C,K,3) with volumes cvol
+       (C,) m^3), l = ``spacing`` m (the sample spacing), rho the mean density: the H1 norm of the
+       displacement field. lambda in M v = lambda N v is the fraction of a direction's H1 norm
+       that moves mass; lambda < ``mass_rtol`` (a field that strains the material while moving
+       no sample point: unresolved by the sample points) is dropped. Directions null to N within
+       round-off (1e-12 of its largest singular value) move no point and strain nothing: dropped.
+       The kept ones are M-orthonormal: B^T M B = I, so the mass matrix the solver uses is the
+       identity, positive definite whatever the conditioning of M.
+    2. Pinned directions. mu in M_fix v = mu M v, M_fix = sum over the pinned points (``fixed``
+       (N,) bool and ``anchors``, as in :func:`remove_fixed_dofs`) of m_i h_i h_i^T, is the
+       fraction of a direction's mass norm carried by the pinned points; the directions with mu
+       > ``fix_fraction`` are eliminated, the others (M-orthonormal eigenvectors) kept, the
+       pinned points' residual motion in them penalised (:mod:`gdgen.sim.potential`).
+
+    Computed from the square-root factors (SVDs of the point rows), not from M, whose
+    conditioning is the square of theirs."""
+    K = hbasis.shape[1]
+    sm = np.sqrt(mass)[:, None]
+    rho = float(mass.sum() / max(cvol.sum(), 1e-300))
+    C = G.shape[0]
+    Grows = (np.sqrt(rho * cvol)[:, None, None] * spacing * np.transpose(G, (0, 2, 1))).reshape(3 * C, K)
+    R = np.concatenate([hbasis * sm, Grows], 0)
+    _, S, Vt = np.linalg.svd(R, full_matrices=False)
+    keep = S > span_rtol * S.max()
+    T = Vt[keep].T / S[keep]                                  # (K,r1): T^T N T = I
+    _, s2, W = np.linalg.svd((hbasis * sm) @ T, full_matrices=False)  # lambda = s2^2 in [0, 1]
+    ok = s2 ** 2 > mass_rtol
+    B0 = (T @ W[ok].T) / s2[ok]                                # (K,r2): B0^T M B0 = I
+    n_massless = K - B0.shape[1]
+    rows, n_anchors = _pinned_rows(hbasis, mass, fixed, anchors)
+    M_fix = np.zeros((K, K))
+    n_removed = 0
+    frac = np.zeros(B0.shape[1])
+    basis = B0
+    if rows:
+        Hf = np.concatenate(rows, 0)
+        M_fix = Hf.T @ Hf
+        _, s3, W3 = np.linalg.svd(Hf @ B0, full_matrices=True)
+        mu = np.zeros(B0.shape[1])
+        mu[:len(s3)] = s3 ** 2                                 # mass fraction on the pins, descending
+        free = mu <= fix_fraction
+        basis = B0 @ W3[free].T
+        frac = mu[free]
+        n_removed = int((~free).sum())
+    M = (hbasis * mass[:, None]).T @ hbasis
+    basis = np.ascontiguousarray(basis)
+    return FixedDOFs(basis, np.ascontiguousarray(M @ basis), n_removed, M_fix, bool(rows), n_anchors,
+                     n_massless=n_massless, identity=False, pinned_fraction=frac)
 
 
 class ReducedSystem:
@@ -178,12 +255,23 @@ class ReducedSystem:
         self.nu = model.nu
         # fixed points: eliminate dominant directions, penalise the rest
         self.fixed = np.zeros(n, bool) if fixed is None else np.asarray(fixed, bool)
-        self.dofs = remove_fixed_dofs(self.hbasis, self.mass, self.fixed, getattr(model, "joint_anchors", None),
-                                      cfg.fix_rtol)
+        anchors = getattr(model, "joint_anchors", None)
+        if cfg.basis == "mass":
+            spacing = float(np.cbrt(vol.sum() / n))
+            self.dofs = mass_orthonormal_dofs(self.hbasis, self.mass, self.G, self.cvol, self.fixed, anchors,
+                                              cfg.mass_rtol, cfg.fix_fraction, spacing, cfg.span_rtol)
+        else:
+            self.dofs = remove_fixed_dofs(self.hbasis, self.mass, self.fixed, anchors, cfg.fix_rtol)
         # the Newton loop works in the free coordinates d (3, r): Z = d B^T, gradient g B, and the
         # update's mass norm |d B^T|_M = |d|_{B^T M B}
         self.basis_t = np.ascontiguousarray(self.basis.T)
-        self.M_free = self.M if self.n_removed == 0 else self.basis.T @ self.M @ self.basis
+        if self.dofs.identity:
+            self.M_free = self.M
+        elif cfg.basis == "mass":  # from the factor: B^T M B = (sqrt(m) h B)^T (sqrt(m) h B) = I up to round-off
+            hb = self.hbasis @ self.basis * np.sqrt(self.mass)[:, None]
+            self.M_free = hb.T @ hb
+        else:
+            self.M_free = self.basis.T @ self.M @ self.basis
         self.Q = np.kron(np.eye(3), self.basis)          # (3K,3r) I3 x basis
 
     # the fixed-DOF removal, read often
@@ -195,6 +283,15 @@ class ReducedSystem:
     @property
     def n_removed(self) -> int:
         return self.dofs.n_removed
+
+    @property
+    def n_massless(self) -> int:
+        return self.dofs.n_massless
+
+    @property
+    def identity_basis(self) -> bool:
+        """The free directions are the DOFs themselves (nothing removed, ``basis = "svd"``)."""
+        return self.dofs.identity
 
     @property
     def has_pins(self) -> bool:
@@ -214,13 +311,14 @@ class ReducedSystem:
         return np.eye(3)[None] + np.matmul(Z, self.G)
 
     def project(self, Z: np.ndarray) -> np.ndarray:
-        """Z (3,K) -> its orthogonal projection onto the free directions (fixed DOFs zeroed)."""
-        return (Z @ self.basis) @ self.basis.T
+        """Z (3,K) -> its projection onto the free directions: M-orthogonal (the nearest in kinetic
+        energy) with ``basis = "mass"``, Euclidean with ``"svd"``."""
+        return (Z @ self.dofs.dual) @ self.basis.T
 
     def to_free(self, H: np.ndarray) -> np.ndarray:
         """(3K,3K) -> (3r,3r): Q^T H Q with Q = I3 x basis (the free directions); H itself when
         nothing is removed."""
-        if self.n_removed == 0:
+        if self.dofs.identity:
             return H
         Q = self.Q
         return Q.T @ H @ Q

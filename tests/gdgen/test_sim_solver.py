@@ -489,13 +489,16 @@ def test_cached_newton_inverse_follows_a_changed_damping():
         F = s.deformation_gradients(ZH)
         M = damping_gn_numpy(F, s.elastic_term.visc, sy.axes).reshape(-1, 3, 3, 3, 3)
         H_gn = np.einsum("n,npb,nabcd,nqd->apcq", sy.cvol, sy.G, M, sy.G).reshape(3 * s.K, 3 * s.K)
-        Ar = Q.T @ (ctx.A + s.elastic_hessian(ZH) + gamma / s.h * H_gn) @ Q
+        Afull = ctx.A + s.elastic_hessian(ZH) + gamma / s.h * H_gn
+        Ar = Q.T @ Afull @ Q
         n = len(Ar)
         Ar += 1e-12 * np.trace(Ar) / n * np.eye(n)  # the solver's regularising shift
         ref = np.linalg.inv(Ar)
-        # two inverses of an SPD matrix: relative difference ~ n cond(Ar) eps
+        # two inverses of an SPD matrix: relative difference ~ n cond(Ar) eps, with the round-off of
+        # forming Q^T A Q (the free basis need not be orthonormal) amplified by |Q|^2 |A| / |Ar|
+        amp = max(1.0, np.linalg.norm(Q, 2) ** 2 * np.abs(Afull).max() / np.abs(Ar).max())
         err = np.abs(inv - ref).max() / np.abs(ref).max()
-        assert err < n * np.linalg.cond(Ar) * np.finfo(float).eps
+        assert err < n * np.linalg.cond(Ar) * np.finfo(float).eps * amp
 
 
 def test_damping_gauss_newton_hessian_matches_the_exact_one_at_the_step_start_and_is_psd():

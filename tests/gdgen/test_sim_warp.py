@@ -131,9 +131,13 @@ def test_warp_is_exact_for_a_rigid_rotation_of_the_assembled_state():
     Zr = _rotate(Z, R)
     s.elastic_term.fill_F(Zr)
     assert nm.warp()
-    fresh = s.elastic_hessian(Zr)
+    Q = np.kron(np.eye(3), s.basis)  # the free directions (M-orthonormal, not Euclidean)
+    full = s.elastic_hessian(Zr)
+    fresh = Q.T @ full @ Q
     scale = np.abs(fresh).max()
-    np.testing.assert_allclose(nm.H_free, fresh, rtol=0, atol=1e-10 * scale)
+    # round-off of Q^T H Q relative to its entries: amplified by |Q|^2 |H| / |Q^T H Q|
+    amp = max(1.0, np.linalg.norm(Q, 2) ** 2 * np.abs(full).max() / scale)
+    np.testing.assert_allclose(nm.H_free, fresh, rtol=0, atol=1e-10 * scale * amp)
     assert np.abs(unwarped - fresh).max() > 1e-2 * scale  # the rotation matters: the test has teeth
     # the same state again: no cluster has turned, nothing is re-warped (the secant pairs stay)
     v, w = nm.version, s.stats.warps
