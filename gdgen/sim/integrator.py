@@ -143,8 +143,6 @@ class BackwardEulerNewton:
         gnorm = float(np.sqrt(gr @ gr))
         tol2 = (cfg.tol * sys_.scale_len) ** 2 * sys_.mtot  # |update|_M^2 below this: converged
         energy_norm = cfg.converge_norm == "energy"
-        if energy_norm:  # not below what the energy resolves: 1/2 d^T A d ~ its round-off floor
-            tol2 += 2.0 * h * h * pot.roundoff_energy()
         trace = [e] if record_energy else None
         converged = False
         halvings = 0
@@ -207,7 +205,9 @@ class BackwardEulerNewton:
                     nm.assemble(Z, ctx.gh)
                     fresh = True
                     continue
-                converged = step_m2 < 1e6 * tol2  # no decrease possible: at the minimum up to round-off
+                # no decrease possible: at the minimum up to round-off (the predicted decrease -slope / 2
+                # below what the energy resolves, or a tiny update)
+                converged = step_m2 < 1e6 * tol2 or -slope <= 2.0 * (pot.roundoff_energy() + 1e-14 * abs(e))
                 break
             prev_m2 = alpha * alpha * step_m2 if math.isfinite(alpha * alpha * step_m2) else None
             gr_t = reduced(trial[1])

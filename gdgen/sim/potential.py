@@ -76,8 +76,16 @@ class QuadraticTerms:
         key = (h, self.cfg.c_fix, gh)
         if self._quad_key != key:
             kin, fix = self.blocks(h)
-            self._quad, self._quad_key = (kin + fix if self.system.has_pins else kin.copy()), key
-            self._A_free = self.system.to_free(self._quad)
+            sys_ = self.system
+            self._quad, self._quad_key = (kin + fix if sys_.has_pins else kin.copy()), key
+            if sys_.identity_basis or self.cfg.basis != "mass":
+                self._A_free = sys_.to_free(self._quad)
+            else:
+                # the kinetic block from the factor-based M_free (B^T M B through the explicit M
+                # loses ~ eps |M| |B|^2 when the model's mass matrix is ill-conditioned)
+                self._A_free = np.kron(np.eye(3), sys_.M_free / h**2)
+                if sys_.has_pins:
+                    self._A_free = self._A_free + sys_.to_free(fix)
         return self._quad, self._A_free, self._quad_key
 
 
@@ -217,11 +225,10 @@ class IncrementalPotential:
     def roundoff_energy(self) -> float:
         """Round-off floor (J) of an elastic-energy difference: the energy density's terms are
         O(modulus x strain) and cancel to O(modulus x strain^2), so a sum over the cubature points
-        carries an absolute error ~ eps sum_c vol_c (mu + |lam| + |alpha|); 1e-12 x that sum
-        (~ 1e4 eps, J)."""
+        carries an absolute error ~ eps sum_c vol_c (mu + |lam| + |alpha|); 64 eps x that sum (J)."""
         el = self.elastic
         mod = el.mu + np.abs(el.lam) + np.abs(el.alpha).sum(1)
-        return 1e-12 * float(self.system.cvol @ mod)
+        return 64.0 * np.finfo(float).eps * float(self.system.cvol @ mod)
 
     def penalty_energy(self, Z: np.ndarray, h: float) -> float:
         """Energy (J) the fixed-point and floor penalties store at Z (3,K) for steps of h (s):

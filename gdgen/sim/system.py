@@ -12,10 +12,23 @@ solver's lifetime; the time step, state and loads live elsewhere (:mod:`gdgen.si
 Two places hold the model's inertia and constraints, each one function:
 
 - :func:`reduced_mass_matrix`: M = sum_i m_i h_i h_i^T (K,K) over all sample points;
-- :func:`remove_fixed_dofs`: the pinned points (fixed sample points and joint anchors) as rows
-  sqrt(m_i) h_i; the directions of their span with singular values above ``fix_rtol`` of the
-  largest are eliminated exactly (the free basis B (K,r): Z = Y B^T), the remainder is
-  penalised through M_fix = sum_pinned m_i h_i h_i^T (:mod:`gdgen.sim.potential`).
+- the free directions B (K,r), Z = Y B^T, and the pinned points' metric M_fix = sum_pinned
+  m_i h_i h_i^T (pinned: fixed sample points and joint anchors), whose residual motion in the
+  free directions is penalised (:mod:`gdgen.sim.potential`). ``SolverConfig.basis = "mass"``
+  (:func:`mass_orthonormal_dofs`): B^T M B = I, directions chosen by generalised eigenvalues
+  that do not depend on how the span is parametrised (massless directions dropped, directions
+  with more than ``fix_fraction`` of their mass norm on the pinned points eliminated);
+  ``"svd"`` (:func:`remove_fixed_dofs`): a Euclidean-orthonormal B from a singular-value cut
+  (``fix_rtol``) on the rows sqrt(m_i) h_i of the pinned points, which depends on the
+  parametrisation, with M used as it is.
+
+Locking. A smooth basis built without the boundary condition has no field that vanishes on the
+pinned points and bends freely next to them, so an exact clamp removes bending with the pinned
+motion: measured on a slender cantilever (L = 0.5 m, 0.05 m square, 40x4x4 points, smooth RBF
+basis), the exact clamp (fix_fraction = 1e-12) gives 0.79 (J = 8) and 0.93 (J = 16) of the
+Euler-Bernoulli tip deflection; weights gated to vanish on the pinned points
+(:func:`gdgen.sim.synthetic.gate_weights`, ramp 2 sample spacings; the fit's
+``dirichlet_gate``) give 0.89 and 0.98 with the clamp exact to 1e-17 m.
 """
 from __future__ import annotations
 
@@ -135,7 +148,7 @@ def remove_fixed_dofs(hbasis: np.ndarray, mass: np.ndarray, fixed: np.ndarray, a
 
 def mass_orthonormal_dofs(hbasis: np.ndarray, mass: np.ndarray, G: np.ndarray, cvol: np.ndarray,
                           fixed: np.ndarray, anchors: dict | None, mass_rtol: float, fix_fraction: float,
-                          spacing: float, span_rtol: float = 1e-8) -> FixedDOFs:
+                          spacing: float, span_rtol: float = 1e-12) -> FixedDOFs:
     """Parametrisation-independent free directions, M-orthonormal (``SolverConfig.basis = "mass"``).
 
     Every quantity below is a generalised eigenvalue of two matrices that transform alike under a
@@ -257,6 +270,9 @@ class ReducedSystem:
         self.fixed = np.zeros(n, bool) if fixed is None else np.asarray(fixed, bool)
         anchors = getattr(model, "joint_anchors", None)
         if cfg.basis == "mass":
+            if not (np.isfinite(self.mass).all() and (self.mass > 0).all()):
+                raise ValueError(f"ReducedModel.mass: expected finite masses > 0 kg at every sample point "
+                                 f"(min {float(np.min(self.mass)):.3g})")
             spacing = float(np.cbrt(vol.sum() / n))
             self.dofs = mass_orthonormal_dofs(self.hbasis, self.mass, self.G, self.cvol, self.fixed, anchors,
                                               cfg.mass_rtol, cfg.fix_fraction, spacing, cfg.span_rtol)

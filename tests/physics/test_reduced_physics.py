@@ -191,7 +191,7 @@ def test_trajectory_is_independent_of_the_parametrisation():
     A = np.eye(5) + 0.6 * np.random.default_rng(7).standard_normal((5, 5))
     assert np.linalg.cond(A) < 1e2
     n = 15
-    cfg = SolverConfig(n_cubature=10**9, tol=1e-10)
+    cfg = SolverConfig(n_cubature=10**9, tol=1e-8)
     pts, removed = [], []
     for m in (model, _mixed(model, A)):
         s = ReducedSolver(m, 1 / 30, fixed=fixed, config=cfg)
@@ -247,3 +247,27 @@ def test_cantilever_tip_approaches_euler_bernoulli_as_J_grows():
         ratio[J] = (X[tip, 2].mean() - res.points[-1][tip, 2].mean()) / w_eb
     assert abs(ratio[16] - 1.0) < 0.1
     assert abs(ratio[16] - 1.0) <= abs(ratio[8] - 1.0) + 0.02
+
+
+@pytest.mark.slow
+def test_tight_tolerance_with_fresh_hessians_settles_without_a_numerical_failure():
+    """The slender J = 16 cantilever with tol = 1e-8 and a fresh Hessian every iteration (the
+    setting whose update norm, sqrt of a mass norm through a numerically indefinite reduced mass
+    matrix, failed outside the solver's error type): the M-orthonormal free directions keep the
+    update's norm positive, and the run settles at the Clapeyron energy -W / 2 like the default."""
+    model, fixed = _slender_cantilever(16)
+    s = ReducedSolver(model, 1 / 100, fixed=fixed,
+                      config=SolverConfig(n_cubature=10**9, tol=1e-8, hessian_reuse=False))
+    c = s.control(GRAV)
+    res = s.simulate(61, c)
+    W = float(np.sum(c.load * res.Z[-1]))
+    assert s.mechanical_energy(res.Z[-1], res.V[-1], c.load) == pytest.approx(-W / 2, rel=1e-2)
+
+
+def test_non_positive_masses_are_rejected_by_name():
+    X, v = lattice_box([0.1, 0.1, 0.1], [3, 3, 3])
+    model = smooth_model(X, v, 2, seed=0)
+    model.mass = model.mass.copy()
+    model.mass[0] = 0.0
+    with pytest.raises(ValueError, match="ReducedModel.mass"):
+        ReducedSolver(model, 1 / 30)
