@@ -129,6 +129,13 @@ class BackwardEulerNewton:
         def reduced(v):  # gradient in the free (non-fixed) directions
             return v.ravel() if B is None else (v @ B).ravel()
 
+        if sys_.basis.shape[1] == 0:  # every direction pinned: the body stays where the pins hold it
+            rec = StepStats(0, True, 0.0)
+            self.stats.steps.append(rec)
+            state_out.V_prev = Vn
+            state_out.Z = np.zeros_like(Zn)
+            state_out.V = np.zeros_like(Vn)
+            return rec
         Z = sys_.project(self.initial_guess(state_in, ctx.Zpred, h))
         reuse = bool(cfg.hessian_reuse)
         # Newton matrix assembled at the current Z (also when the damping changed since the last one)

@@ -271,3 +271,67 @@ def test_non_positive_masses_are_rejected_by_name():
     model.mass[0] = 0.0
     with pytest.raises(ValueError, match="ReducedModel.mass"):
         ReducedSolver(model, 1 / 30)
+
+
+def test_gated_weights_have_their_exact_gradient_and_vanish_on_the_fixed_points():
+    """gate_weights: (g w_j) with g = S(d / ramp); central differences of the gated weights at
+    points away from the nearest-fixed-point switch match grad (g w_j) = g grad w_j + w_j grad g
+    to O(step^2); every gated column is 0 on the fixed points."""
+    from gdgen.sim.synthetic import gate_weights
+
+    X, v = lattice_box([0.2, 0.05, 0.05], [8, 2, 2])
+    fixed = X[:, 0] < X[:, 0].min() + 1e-9
+    centres = X[[5, 20, 31]]
+    P = np.array([[-0.06, 0.004, -0.003], [-0.035, -0.01, 0.007], [0.02, 0.0, 0.0]])  # in and past the ramp
+    allp = np.concatenate([X, P])
+    fx = np.r_[fixed, np.zeros(len(P), bool)]
+    W, GW = rbf_weights(allp, centres, 0.05)
+    wg, gwg = gate_weights(allp, W, GW, fx, ramp=0.05)
+    assert np.abs(wg[fx, 1:]).max() == 0.0 and np.allclose(wg[:, 0], 1.0)
+    eps = 1e-6
+    for i in range(len(X), len(allp)):
+        for c in range(3):
+            d = np.zeros(3)
+            d[c] = eps
+            pts = np.stack([allp[i] + d, allp[i] - d])
+            Wp, GWp = rbf_weights(pts, centres, 0.05)
+            # the gate of a displaced point: its distance to the same fixed set
+            wp, _ = gate_weights(np.concatenate([X[fixed], pts]), np.concatenate([rbf_weights(X[fixed], centres, 0.05)[0], Wp]),
+                                 np.concatenate([rbf_weights(X[fixed], centres, 0.05)[1], GWp]),
+                                 np.r_[np.ones(fixed.sum(), bool), False, False], ramp=0.05)
+            fd = (wp[-2] - wp[-1]) / (2 * eps)
+            np.testing.assert_allclose(gwg[i, :, c], fd, rtol=1e-6, atol=1e-6 * np.abs(gwg[i]).max())
+
+
+@pytest.mark.slow
+def test_exact_clamp_bends_like_euler_bernoulli_with_a_basis_that_knows_the_boundary():
+    """Exact clamp (fix_fraction = 1e-12: every direction with more than 1e-12 of its mass norm
+    on the clamped layer is eliminated; the clamped points move < 1e-9 m). The smooth J = 16
+    basis gives 0.93 of q L^4 / (8 E I); weights gated to vanish on the clamp (ramp 2 sample
+    spacings) leave every gated column free, and the tip comes within 5 %."""
+    from gdgen.sim.synthetic import gate_weights
+
+    L, a, E, rho = 0.5, 0.05, 1e8, 1000.0
+    w_eb = rho * g * a * a * L**4 / (8 * E * a**4 / 12)
+    model, fixed = _slender_cantilever(16)
+    X = model.rest_points
+    tip = X[:, 0] > X[:, 0].max() - 1e-9
+    wg, gwg = gate_weights(X, model.w, model.grad_w, fixed, ramp=2 * L / 40)
+    ratio = {}
+    for name, m in (("smooth", model), ("gated", model_from_weights(X, wg, gwg, model.volume[0], rho, (E, 0, 0, 0)))):
+        s = ReducedSolver(m, 1 / 100, fixed=fixed, config=SolverConfig(n_cubature=10**9, fix_fraction=1e-12))
+        res = s.simulate(61, s.control(GRAV))
+        assert np.abs(res.points[-1][fixed] - X[fixed]).max() < 1e-9
+        ratio[name] = (X[tip, 2].mean() - res.points[-1][tip, 2].mean()) / w_eb
+    assert abs(ratio["smooth"] - 1) < 0.1
+    assert abs(ratio["gated"] - 1) < 0.05
+
+
+def test_a_body_pinned_everywhere_stays_at_rest():
+    """Every sample point fixed: no free direction is left (r = 0), and a step keeps the body at
+    its rest state under gravity (x = X exactly) instead of failing on an empty Newton system."""
+    model = _box(n=(3, 3, 3), J=2)
+    s = ReducedSolver(model, 1 / 30, fixed=np.ones(len(model.rest_points), bool))
+    assert s.basis.shape[1] == 0
+    res = s.simulate(4, s.control(GRAV))
+    np.testing.assert_array_equal(res.points, np.broadcast_to(model.rest_points, res.points.shape))
