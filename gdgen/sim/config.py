@@ -37,7 +37,7 @@ class SolverConfig:
     # "mass": the numerical rank of the span, singular values of its H1-normalised factor below
     # span_rtol x the largest are dropped (the one parametrisation-dependent cut: the solver
     # computes in the model's DOFs, which cannot resolve directions much below this)
-    span_rtol: float = 1e-12
+    span_rtol: float = 1e-8
     mass_rtol: float = 1e-8
     fix_fraction: float = 1e-3
     fix_rtol: float = 1e-3          # "svd": singular-value ratio above which fixed directions are removed

@@ -148,7 +148,7 @@ def remove_fixed_dofs(hbasis: np.ndarray, mass: np.ndarray, fixed: np.ndarray, a
 
 def mass_orthonormal_dofs(hbasis: np.ndarray, mass: np.ndarray, G: np.ndarray, cvol: np.ndarray,
                           fixed: np.ndarray, anchors: dict | None, mass_rtol: float, fix_fraction: float,
-                          spacing: float, span_rtol: float = 1e-12) -> FixedDOFs:
+                          spacing: float, span_rtol: float = 1e-8) -> FixedDOFs:
     """Parametrisation-independent free directions, M-orthonormal (``SolverConfig.basis = "mass"``).
 
     Every quantity below is a generalised eigenvalue of two matrices that transform alike under a
@@ -160,8 +160,12 @@ def mass_orthonormal_dofs(hbasis: np.ndarray, mass: np.ndarray, G: np.ndarray, c
        (C,) m^3), l = ``spacing`` m (the sample spacing), rho the mean density: the H1 norm of the
        displacement field. lambda in M v = lambda N v is the fraction of a direction's H1 norm
        that moves mass; lambda < ``mass_rtol`` (a field that strains the material while moving
-       no sample point: unresolved by the sample points) is dropped. Directions null to N within
-       round-off (1e-12 of its largest singular value) move no point and strain nothing: dropped.
+       no sample point: unresolved by the sample points) is dropped. Before that, the numerical
+       rank of the span: singular values of the column-equilibrated factor of N below
+       ``span_rtol`` of the largest are dropped (directions the model's DOFs cannot resolve in
+       float64; the solver computes in those DOFs, and below ~1e-8 the free-coordinate matrices
+       B^T H B lose their positive definiteness to round-off). This cut is the one step that
+       depends on the parametrisation, through its conditioning.
        The kept ones are M-orthonormal: B^T M B = I, so the mass matrix the solver uses is the
        identity, positive definite whatever the conditioning of M.
     2. Pinned directions. mu in M_fix v = mu M v, M_fix = sum over the pinned points (``fixed``
@@ -178,9 +182,12 @@ def mass_orthonormal_dofs(hbasis: np.ndarray, mass: np.ndarray, G: np.ndarray, c
     C = G.shape[0]
     Grows = (np.sqrt(rho * cvol)[:, None, None] * spacing * np.transpose(G, (0, 2, 1))).reshape(3 * C, K)
     R = np.concatenate([hbasis * sm, Grows], 0)
-    _, S, Vt = np.linalg.svd(R, full_matrices=False)
+    # columns equilibrated first: the rank cut then ignores how each DOF is scaled
+    cn = np.linalg.norm(R, axis=0)
+    D = 1.0 / np.where(cn > 0, cn, 1.0)
+    _, S, Vt = np.linalg.svd(R * D, full_matrices=False)
     keep = S > span_rtol * S.max()
-    T = Vt[keep].T / S[keep]                                  # (K,r1): T^T N T = I
+    T = D[:, None] * (Vt[keep].T / S[keep])                   # (K,r1): T^T N T = I
     _, s2, W = np.linalg.svd((hbasis * sm) @ T, full_matrices=False)  # lambda = s2^2 in [0, 1]
     ok = s2 ** 2 > mass_rtol
     B0 = (T @ W[ok].T) / s2[ok]                                # (K,r2): B0^T M B0 = I
