@@ -147,6 +147,16 @@ class LaggedNewtonMatrix:
             c, info = dpotrf(As, lower=1, clean=0, overwrite_a=1)
             if info == 0:
                 return c
+        # a free basis with a large dynamic range (an ill-conditioned model span) forms B^T H B with
+        # round-off ~ eps |H| |B|^2: clamp the eigenvalues of the (symmetrised) matrix to a floor
+        # instead (it is only the direction's matrix; every iterate is checked on the true energy)
+        lam, V = np.linalg.eigh(0.5 * (Ar + Ar.T))
+        if not np.isfinite(lam).all() or lam.max() <= 0:
+            raise Diverged(f"singular Newton system (Cholesky: LAPACK info {info}; no positive eigenvalue)")
+        lam = np.maximum(lam, 1e-8 * lam.max())
+        c, info = dpotrf((V * lam) @ V.T, lower=1, clean=0, overwrite_a=1)
+        if info == 0:
+            return c
         raise Diverged(f"singular Newton system (Cholesky: LAPACK info {info})")
 
     def inverse(self, ctx: StepContext) -> np.ndarray:

@@ -233,20 +233,22 @@ def test_slender_cantilever_settles_at_rest_with_its_static_energy():
 def test_cantilever_tip_approaches_euler_bernoulli_as_J_grows():
     """Euler-Bernoulli tip deflection under self-weight w = q L^4 / (8 E I), q = rho g A,
     I = a^4 / 12 (shear and the clamp's compliance add a few %). The static state: 60 steps of
-    dt = 1/100 s (omega h ~ 0.64, decayed to 3e-5). The smooth RBF basis approaches it as J grows:
-    within 10 % at J = 16, and J = 16 no further than J = 8."""
+    dt = 1/100 s (omega h ~ 0.64, decayed to 3e-5). The smooth RBF basis approaches it as J grows
+    (measured 0.87, 0.95, 0.97 at J = 8, 16, 32): within 10 % at J = 16, 5 % at J = 32, each J
+    no further than the one before (+ 2 % for the clamp's residual compliance)."""
     L, a, E, rho = 0.5, 0.05, 1e8, 1000.0
     w_eb = rho * g * a * a * L**4 / (8 * E * a**4 / 12)
     ratio = {}
-    for J in (8, 16):
+    for J in (8, 16, 32):
         model, fixed = _slender_cantilever(J)
         s = ReducedSolver(model, 1 / 100, fixed=fixed, config=SolverConfig(n_cubature=10**9))
         res = s.simulate(61, s.control(GRAV))
         X = s.X
         tip = X[:, 0] > X[:, 0].max() - 1e-9
         ratio[J] = (X[tip, 2].mean() - res.points[-1][tip, 2].mean()) / w_eb
-    assert abs(ratio[16] - 1.0) < 0.1
+    assert abs(ratio[16] - 1.0) < 0.1 and abs(ratio[32] - 1.0) < 0.05
     assert abs(ratio[16] - 1.0) <= abs(ratio[8] - 1.0) + 0.02
+    assert abs(ratio[32] - 1.0) <= abs(ratio[16] - 1.0) + 0.02
 
 
 @pytest.mark.slow
