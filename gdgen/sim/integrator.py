@@ -3,11 +3,15 @@
 Newton (in the free coordinates of :mod:`gdgen.sim.system`): PSD Newton matrix
 (:mod:`gdgen.sim.newton_matrix`), Cholesky factorisation (LAPACK), Armijo backtracking on the
 incremental potential (:mod:`gdgen.sim.potential`). A step stops when the estimated distance of
-the current iterate to the step's minimiser, |d|_M / (1 - rho) with d the update computed there
-and rho = |d| / |s_prev| the observed contraction (capped at 0.95; |d|_M alone at the first
+the current iterate to the step's minimiser, |d| / (1 - rho) with d the update computed there
+and rho = |d| / |s_prev| the observed contraction (capped at 0.95; |d| alone at the first
 iterate), has a mass-weighted RMS below ``tol`` (x bbox diagonal, m), or at the cap
 ``max_iter``; that iterate is returned (every returned iterate has had its energy checked).
-NaN or unbounded states raise :class:`gdcore.methods.Diverged`.
+The norm (``converge_norm``): "energy", |d|^2 = h^2 d^T A d with A the Newton model (the Newton
+decrement; it bounds the step's energy error by tol2 / (2 h^2) also in directions that are
+stiff and light), or "mass", |d|_M. NaN, unbounded states, a non-positive squared update norm
+and a step that ends above its potential at Z_n (``energy_guard = "step"``) raise
+:class:`gdcore.methods.Diverged`.
 
 Lagging (``hessian_reuse``, default): the material Hessian is kept across iterations and steps,
 reassembled when an iteration makes the gradient norm grow by ``refresh_ratio`` or a step

@@ -253,10 +253,10 @@ def test_cantilever_tip_approaches_euler_bernoulli_as_J_grows():
 
 @pytest.mark.slow
 def test_tight_tolerance_with_fresh_hessians_settles_without_a_numerical_failure():
-    """The slender J = 16 cantilever with tol = 1e-8 and a fresh Hessian every iteration (the
-    setting whose update norm, sqrt of a mass norm through a numerically indefinite reduced mass
-    matrix, failed outside the solver's error type): the M-orthonormal free directions keep the
-    update's norm positive, and the run settles at the Clapeyron energy -W / 2 like the default."""
+    """The slender J = 16 cantilever with tol = 1e-8 and a fresh Hessian every iteration: the
+    Newton loop's update norms (square roots of quadratic forms) stay positive on the
+    M-orthonormal free directions (a negative one raises Diverged), and the run settles at the
+    Clapeyron energy -W / 2 like the default."""
     model, fixed = _slender_cantilever(16)
     s = ReducedSolver(model, 1 / 100, fixed=fixed,
                       config=SolverConfig(n_cubature=10**9, tol=1e-8, hessian_reuse=False))
