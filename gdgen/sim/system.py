@@ -12,10 +12,23 @@ solver's lifetime; the time step, state and loads live elsewhere (:mod:`gdgen.si
 Two places hold the model's inertia and constraints, each one function:
 
 - :func:`reduced_mass_matrix`: M = sum_i m_i h_i h_i^T (K,K) over all sample points;
-- :func:`remove_fixed_dofs`: the pinned points (fixed sample points and joint anchors) as rows
-  sqrt(m_i) h_i; the directions of their span with singular values above ``fix_rtol`` of the
-  largest are eliminated exactly (the free basis B (K,r): Z = Y B^T), the remainder is
-  penalised through M_fix = sum_pinned m_i h_i h_i^T (:mod:`gdgen.sim.potential`).
+- the free directions B (K,r), Z = Y B^T, and the pinned points' metric M_fix = sum_pinned
+  m_i h_i h_i^T (pinned: fixed sample points and joint anchors), whose residual motion in the
+  free directions is penalised (:mod:`gdgen.sim.potential`). ``SolverConfig.basis = "mass"``
+  (:func:`mass_orthonormal_dofs`): B^T M B = I, directions chosen by generalised eigenvalues
+  that do not depend on how the span is parametrised (massless directions dropped, directions
+  with more than ``fix_fraction`` of their mass norm on the pinned points eliminated);
+  ``"svd"`` (:func:`remove_fixed_dofs`): a Euclidean-orthonormal B from a singular-value cut
+  (``fix_rtol``) on the rows sqrt(m_i) h_i of the pinned points, which depends on the
+  parametrisation, with M used as it is.
+
+Locking. A smooth basis built without the boundary condition has no field that vanishes on the
+pinned points and bends freely next to them, so an exact clamp removes bending with the pinned
+motion: measured on a slender cantilever (L = 0.5 m, 0.05 m square, 40x4x4 points, smooth RBF
+basis), the exact clamp (fix_fraction = 1e-12) gives 0.79 (J = 8) and 0.93 (J = 16) of the
+Euler-Bernoulli tip deflection; weights gated to vanish on the pinned points
+(:func:`gdgen.sim.synthetic.gate_weights`, ramp 2 sample spacings; the fit's
+``dirichlet_gate``) give 0.89 and 0.98 with the clamp exact to 1e-17 m.
 """
 from __future__ import annotations
 
@@ -75,37 +88,54 @@ def reduced_mass_matrix(hbasis: np.ndarray, mass: np.ndarray) -> np.ndarray:
 
 @dataclass
 class FixedDOFs:
-    """Fixed-DOF removal of a reduced model.
+    """The free directions of a reduced model (the reduced space the solver integrates in).
 
-    basis (K,r): orthonormal free directions (Z = Y basis^T; identity when nothing is pinned);
-    n_removed: K - r eliminated directions; M_fix (K,K) kg: sum over pinned points of m_i h_i h_i^T
-    (the residual penalty's metric); has_pins: any pinned point or anchor; n_anchors: joint anchors."""
+    basis (K,r): free directions, Z = Y basis^T (identity when ``identity``); dual (K,r): the
+    projection onto them is Z -> (Z dual) basis^T; n_removed: directions eliminated by the pins;
+    n_massless: directions dropped as massless (``SolverConfig.basis = "mass"``), r = K -
+    n_removed - n_massless; M_fix (K,K) kg: sum over pinned points of m_i h_i h_i^T (the residual
+    penalty's metric); has_pins: any pinned point or anchor; n_anchors: joint anchors;
+    pinned_fraction (r,): for each free direction the fraction of its mass norm carried by the
+    pinned points (``basis = "mass"``; None otherwise)."""
 
     basis: np.ndarray
+    dual: np.ndarray
     n_removed: int
     M_fix: np.ndarray
     has_pins: bool
     n_anchors: int
+    n_massless: int = 0
+    identity: bool = False
+    pinned_fraction: np.ndarray | None = None
 
 
-def remove_fixed_dofs(hbasis: np.ndarray, mass: np.ndarray, fixed: np.ndarray, anchors: dict | None,
-                      fix_rtol: float) -> FixedDOFs:
-    """Eliminate the directions pinned by ``fixed`` (N,) bool sample points and ``anchors``
-    ({"points": (P,3) m, "w": (P,J+1)} or None; each pins like a sample point of mean mass with
-    the moving part's w): SVD of the rows sqrt(m_i) h_i of every pinned point, the right singular
-    vectors with singular value > ``fix_rtol`` x the largest are removed. Anchors on a hinge line
-    leave the moving part only its rotation about that line."""
-    K = hbasis.shape[1]
-    basis = np.eye(K)
-    M_fix = np.zeros((K, K))
-    n_removed = 0
-    rows = []  # sqrt(m) h_i of every pinned point: fixed sample points, then joint anchors
+def _pinned_rows(hbasis, mass, fixed, anchors):
+    """sqrt(m_i) h_i (P,K) of every pinned point: fixed sample points, then joint anchors (each of
+    the mean sample-point mass, with the moving part's weights)."""
+    rows = []
     if fixed.any():
         rows.append(hbasis[fixed] * np.sqrt(mass[fixed])[:, None])
     n_anchors = 0 if anchors is None else len(anchors["points"])
     if n_anchors:
         rows.append(point_basis(np.asarray(anchors["points"], float), np.asarray(anchors["w"], float))
                     * np.sqrt(float(mass.mean())))
+    return rows, n_anchors
+
+
+def remove_fixed_dofs(hbasis: np.ndarray, mass: np.ndarray, fixed: np.ndarray, anchors: dict | None,
+                      fix_rtol: float) -> FixedDOFs:
+    """Singular-value cut (``SolverConfig.basis = "svd"``): eliminate the directions pinned by
+    ``fixed`` (N,) bool sample points and ``anchors`` ({"points": (P,3) m, "w": (P,J+1)} or None;
+    each pins like a sample point of mean mass with the moving part's w): SVD of the rows
+    sqrt(m_i) h_i of every pinned point, the right singular vectors with singular value >
+    ``fix_rtol`` x the largest are removed; the free basis is Euclidean-orthonormal. The cut
+    depends on the parametrisation of the span (a mixing Z -> Z A changes the singular values),
+    and the reduced mass matrix is used as it is (it can be numerically singular)."""
+    K = hbasis.shape[1]
+    basis = np.eye(K)
+    M_fix = np.zeros((K, K))
+    n_removed = 0
+    rows, n_anchors = _pinned_rows(hbasis, mass, fixed, anchors)
     if rows:
         Hf = np.concatenate(rows, 0)
         _, sv, Vt = np.linalg.svd(Hf, full_matrices=True)
@@ -113,7 +143,74 @@ def remove_fixed_dofs(hbasis: np.ndarray, mass: np.ndarray, fixed: np.ndarray, a
         basis = np.ascontiguousarray(Vt[r:].T)
         n_removed = r
         M_fix = Hf.T @ Hf
-    return FixedDOFs(basis, n_removed, M_fix, bool(rows), n_anchors)
+    return FixedDOFs(basis, basis, n_removed, M_fix, bool(rows), n_anchors, identity=not rows)
+
+
+def mass_orthonormal_dofs(hbasis: np.ndarray, mass: np.ndarray, G: np.ndarray, cvol: np.ndarray,
+                          fixed: np.ndarray, anchors: dict | None, mass_rtol: float, fix_fraction: float,
+                          spacing: float, span_rtol: float = 1e-8) -> FixedDOFs:
+    """Parametrisation-independent free directions, M-orthonormal (``SolverConfig.basis = "mass"``).
+
+    Every quantity below is a generalised eigenvalue of two matrices that transform alike under a
+    re-parametrisation of the same span (Z -> Z A: M -> A^T M A, ...), so which directions are
+    kept depends on the span and the physics only, not on how the weights are mixed.
+
+    1. Massless directions. The reference metric N = M + l^2 rho D, D = sum_c vol_c G_c G_c^T
+       (the squared displacement gradient at the cubature points G (C,K,3) with volumes cvol
+       (C,) m^3), l = ``spacing`` m (the sample spacing), rho the mean density: the H1 norm of the
+       displacement field. lambda in M v = lambda N v is the fraction of a direction's H1 norm
+       that moves mass; lambda < ``mass_rtol`` (a field that strains the material while moving
+       no sample point: unresolved by the sample points) is dropped. Before that, the numerical
+       rank of the span: singular values of the column-equilibrated factor of N below
+       ``span_rtol`` of the largest are dropped (directions the model's DOFs cannot resolve in
+       float64; the solver computes in those DOFs, and below ~1e-8 the free-coordinate matrices
+       B^T H B lose their positive definiteness to round-off). This cut is the one step that
+       depends on the parametrisation, through its conditioning.
+       The kept ones are M-orthonormal: B^T M B = I, so the mass matrix the solver uses is the
+       identity, positive definite whatever the conditioning of M.
+    2. Pinned directions. mu in M_fix v = mu M v, M_fix = sum over the pinned points (``fixed``
+       (N,) bool and ``anchors``, as in :func:`remove_fixed_dofs`) of m_i h_i h_i^T, is the
+       fraction of a direction's mass norm carried by the pinned points; the directions with mu
+       > ``fix_fraction`` are eliminated, the others (M-orthonormal eigenvectors) kept, the
+       pinned points' residual motion in them penalised (:mod:`gdgen.sim.potential`).
+
+    Computed from the square-root factors (SVDs of the point rows), not from M, whose
+    conditioning is the square of theirs."""
+    K = hbasis.shape[1]
+    sm = np.sqrt(mass)[:, None]
+    rho = float(mass.sum() / max(cvol.sum(), 1e-300))
+    C = G.shape[0]
+    Grows = (np.sqrt(rho * cvol)[:, None, None] * spacing * np.transpose(G, (0, 2, 1))).reshape(3 * C, K)
+    R = np.concatenate([hbasis * sm, Grows], 0)
+    # columns equilibrated first: the rank cut then ignores how each DOF is scaled
+    cn = np.linalg.norm(R, axis=0)
+    D = 1.0 / np.where(cn > 0, cn, 1.0)
+    _, S, Vt = np.linalg.svd(R * D, full_matrices=False)
+    keep = S > span_rtol * S.max()
+    T = D[:, None] * (Vt[keep].T / S[keep])                   # (K,r1): T^T N T = I
+    _, s2, W = np.linalg.svd((hbasis * sm) @ T, full_matrices=False)  # lambda = s2^2 in [0, 1]
+    ok = s2 ** 2 > mass_rtol
+    B0 = (T @ W[ok].T) / s2[ok]                                # (K,r2): B0^T M B0 = I
+    n_massless = K - B0.shape[1]
+    rows, n_anchors = _pinned_rows(hbasis, mass, fixed, anchors)
+    M_fix = np.zeros((K, K))
+    n_removed = 0
+    frac = np.zeros(B0.shape[1])
+    basis = B0
+    if rows:
+        Hf = np.concatenate(rows, 0)
+        M_fix = Hf.T @ Hf
+        _, s3, W3 = np.linalg.svd(Hf @ B0, full_matrices=True)
+        mu = np.zeros(B0.shape[1])
+        mu[:len(s3)] = s3 ** 2                                 # mass fraction on the pins, descending
+        free = mu <= fix_fraction
+        basis = B0 @ W3[free].T
+        frac = mu[free]
+        n_removed = int((~free).sum())
+    M = (hbasis * mass[:, None]).T @ hbasis
+    basis = np.ascontiguousarray(basis)
+    return FixedDOFs(basis, np.ascontiguousarray(M @ basis), n_removed, M_fix, bool(rows), n_anchors,
+                     n_massless=n_massless, identity=False, pinned_fraction=frac)
 
 
 class ReducedSystem:
@@ -178,12 +275,26 @@ class ReducedSystem:
         self.nu = model.nu
         # fixed points: eliminate dominant directions, penalise the rest
         self.fixed = np.zeros(n, bool) if fixed is None else np.asarray(fixed, bool)
-        self.dofs = remove_fixed_dofs(self.hbasis, self.mass, self.fixed, getattr(model, "joint_anchors", None),
-                                      cfg.fix_rtol)
+        anchors = getattr(model, "joint_anchors", None)
+        if cfg.basis == "mass":
+            if not (np.isfinite(self.mass).all() and (self.mass > 0).all()):
+                raise ValueError(f"ReducedModel.mass: expected finite masses > 0 kg at every sample point "
+                                 f"(min {float(np.min(self.mass)):.3g})")
+            spacing = float(np.cbrt(vol.sum() / n))
+            self.dofs = mass_orthonormal_dofs(self.hbasis, self.mass, self.G, self.cvol, self.fixed, anchors,
+                                              cfg.mass_rtol, cfg.fix_fraction, spacing, cfg.span_rtol)
+        else:
+            self.dofs = remove_fixed_dofs(self.hbasis, self.mass, self.fixed, anchors, cfg.fix_rtol)
         # the Newton loop works in the free coordinates d (3, r): Z = d B^T, gradient g B, and the
         # update's mass norm |d B^T|_M = |d|_{B^T M B}
         self.basis_t = np.ascontiguousarray(self.basis.T)
-        self.M_free = self.M if self.n_removed == 0 else self.basis.T @ self.M @ self.basis
+        if self.dofs.identity:
+            self.M_free = self.M
+        elif cfg.basis == "mass":  # from the factor: B^T M B = (sqrt(m) h B)^T (sqrt(m) h B) = I up to round-off
+            hb = self.hbasis @ self.basis * np.sqrt(self.mass)[:, None]
+            self.M_free = hb.T @ hb
+        else:
+            self.M_free = self.basis.T @ self.M @ self.basis
         self.Q = np.kron(np.eye(3), self.basis)          # (3K,3r) I3 x basis
 
     # the fixed-DOF removal, read often
@@ -195,6 +306,15 @@ class ReducedSystem:
     @property
     def n_removed(self) -> int:
         return self.dofs.n_removed
+
+    @property
+    def n_massless(self) -> int:
+        return self.dofs.n_massless
+
+    @property
+    def identity_basis(self) -> bool:
+        """The free directions are the DOFs themselves (nothing removed, ``basis = "svd"``)."""
+        return self.dofs.identity
 
     @property
     def has_pins(self) -> bool:
@@ -214,13 +334,14 @@ class ReducedSystem:
         return np.eye(3)[None] + np.matmul(Z, self.G)
 
     def project(self, Z: np.ndarray) -> np.ndarray:
-        """Z (3,K) -> its orthogonal projection onto the free directions (fixed DOFs zeroed)."""
-        return (Z @ self.basis) @ self.basis.T
+        """Z (3,K) -> its projection onto the free directions: M-orthogonal (the nearest in kinetic
+        energy) with ``basis = "mass"``, Euclidean with ``"svd"``."""
+        return (Z @ self.dofs.dual) @ self.basis.T
 
     def to_free(self, H: np.ndarray) -> np.ndarray:
         """(3K,3K) -> (3r,3r): Q^T H Q with Q = I3 x basis (the free directions); H itself when
         nothing is removed."""
-        if self.n_removed == 0:
+        if self.dofs.identity:
             return H
         Q = self.Q
         return Q.T @ H @ Q
