@@ -16,7 +16,7 @@ for; otherwise it says, in one line, which file is wrong and why. Every file is 
 through :func:`gdcore.io.atomic_path`, so an interrupted write leaves the previous file or
 none, never half of one, and a file damaged later fails its checksum.
 
-:class:`EntryLock` (``fcntl.flock`` on ``methods/<tag>/.lock``) serialises the runs that use
+:meth:`Entry.lock` (``fcntl.flock`` on ``methods/<tag>/.lock``) serialises the runs that use
 one entry: a second run waits, then finds the finished entry.
 """
 from __future__ import annotations

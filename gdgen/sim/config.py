@@ -54,7 +54,7 @@ class SolverConfig:
     # ``refresh_iter`` iterations (and again at 2x, ...). Use ~0.5 for plain modified Newton
     # (lbfgs = 0). J = 8 / 1000 points, 30 damped steps, warp_clusters = 0: 0.9 -> 5.4 iterations +
     # 0.33 Hessians per step, 2.0 with refresh_iter 10 -> 6.4 + 0.07, about 1.5x faster
-    # (docs/results/benchmark_sim.md)
+    # (docs/decisions.md)
     refresh_ratio: float = 2.0
     refresh_iter: int = 10
     # Newton start from a constant-acceleration extrapolation when the State carries the previous
@@ -67,7 +67,7 @@ class SolverConfig:
     # limited-memory form is used, as the floor's Hessian changes every iteration). "bfgs" is the
     # faster one without warping (long-lived matrices, many pairs); with warping a matrix lives ~1
     # step, the pairs are few (the two are then the same matrix) and the explicit inverse (potri,
-    # ~5 solves) does not pay (docs/results/benchmark_sim.md)
+    # ~5 solves) does not pay (docs/decisions.md)
     quasi_newton: str = "lbfgs"
     # pairs of the limited-memory form; 0: no secant updates at all (plain modified Newton)
     lbfgs: int = 16

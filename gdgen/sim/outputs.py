@@ -1,7 +1,7 @@
 """Writing simulation results: sample points (observation HDF5 + .npy), mesh vertices, 3DGS
 PLY sequences (Sigma' = F Sigma F^T) and an Open3D snapshot.
 
-Every file is written atomically (``scenes.observation.atomic_path``)."""
+Every file is written atomically (:func:`gdcore.io.atomic_path`)."""
 from __future__ import annotations
 
 import dataclasses

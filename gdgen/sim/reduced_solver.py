@@ -26,7 +26,7 @@ or step by step, newton-style::
 
 Cost: ``scripts/benchmark_sim.py`` (a clamped bar released from rest, gamma = 0.01 s): ~3.5
 Newton iterations per step over the 30-step release transient with warping against ~6.4
-without (see ``docs/results/benchmark_sim.md`` for steps/s).
+without (see ``docs/decisions.md``; ``scripts/benchmark_sim.py`` measures them for steps/s).
 """
 from __future__ import annotations
 
