@@ -25,7 +25,7 @@ import os
 from pathlib import Path
 
 from gdcore.comparison import paper_tables, results_markdown
-from gdcore.io import atomic_path
+from gdcore.io import write_text_atomic  # noqa: F401  (re-exported for scripts/report.py)
 from gdcore.methods import method_names
 
 BEGIN = "<!-- results:begin -->"
@@ -228,14 +228,3 @@ def replace_marked(text: str, block: str, *, name: str = "the file") -> str:
     if j < i:
         raise ReportError(f"{name}: expected '{BEGIN}' before '{END}'")
     return text[:i + len(BEGIN)] + "\n" + block.rstrip("\n") + "\n" + text[j:]
-
-
-def write_text_atomic(path: str | os.PathLike, text: str) -> None:
-    tmp, commit = atomic_path(path)
-    try:
-        Path(tmp).write_text(text)
-        commit()
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise

@@ -32,6 +32,7 @@ import json
 import os
 import re
 import sys
+import time
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,8 +41,10 @@ from typing import Callable, Sequence
 import numpy as np
 
 from gdcore.comparison import SEGMENTS, parse_variant, run_comparison
-from gdcore.io import atomic_path
+from gdcore.io import atomic_path, write_json_atomic, write_text_atomic
 from gdcore.methods import method_names
+from gdcore.provenance import run_provenance
+from gdcore.report import header, provenance
 
 #: failure kinds, in table order
 FAILURE_KINDS = ("Diverged", "NotApplicable", "crash")
@@ -289,10 +292,12 @@ def failure_list(scenes: dict) -> list[dict]:
 def run_suite(suite: str | Suite, methods: list[str], out_dir: str | os.PathLike, *,
               families: Sequence[str] | None = None, limit: int | None = None, seed: int = 0, arch: str = "cpu",
               preset: str = "default", force: bool = False, variants: list[tuple[str, str, dict]] | None = None,
-              progress: bool = True) -> dict:
+              progress: bool = True, snapshots: bool = True, command: list[str] | str | None = None) -> dict:
     """Run ``methods`` (plus ``variants``, see :func:`gdcore.comparison.parse_variant`) on the
     selected scenes of ``suite``; write DIR/suite.json (after every scene), suite.md and
-    suite_ratios.png; returns the suite.json record. ``force`` recomputes cached methods.
+    suite_ratios.png; returns the suite.json record. ``force`` recomputes cached methods;
+    ``snapshots=False`` skips each scene's snapshots.png; ``command`` is recorded in the
+    record's ``provenance`` (default: this process's command line).
 
     A scene that cannot be built or run is listed under ``scene_errors`` (its methods never
     ran, so it counts for none of them) and the suite goes on."""
@@ -305,7 +310,9 @@ def run_suite(suite: str | Suite, methods: list[str], out_dir: str | os.PathLike
     rows = list(dict.fromkeys(list(methods) + [v[0] for v in (variants or [])]))
     record: dict = {"suite": src.name, "families": list(families) if families else None, "limit": limit,
                     "methods": rows, "seed": seed, "preset": preset, "arch": arch, "rule": RULE,
-                    "n_selected": len(specs), "complete": False, "scenes": {}, "scene_errors": {}}
+                    "n_selected": len(specs), "complete": False, "scenes": {}, "scene_errors": {},
+                    "provenance": run_provenance(command)}
+    t0 = time.perf_counter()
     for i, spec in enumerate(specs):
         d = scene_dir(out, spec.name)
         if progress:
@@ -313,51 +320,30 @@ def run_suite(suite: str | Suite, methods: list[str], out_dir: str | os.PathLike
         try:
             path = write_scene_input(src.load(spec.name, force=False), d / "scene.h5")
             res = run_comparison(str(path), list(methods), d, seed=seed, arch=arch, preset=preset, force=force,
-                                 progress=progress, variants=variants)
+                                 progress=progress, variants=variants, snapshots=snapshots, command=command)
             record["scenes"][spec.name] = scene_record(spec, res, path)
         except KeyboardInterrupt:
             raise
         except Exception as e:  # one broken scene must not cost the others
             record["scene_errors"][spec.name] = f"{type(e).__name__}: {' '.join(str(e).split())}"
         _finish(record)
-        write_json(out / "suite.json", record)
+        write_json_atomic(out / "suite.json", record)
     record["complete"] = True
-    write_json(out / "suite.json", record)
-    write_text(out / "suite.md", suite_markdown(record))
+    record["provenance"]["wall_s"] = time.perf_counter() - t0
+    write_json_atomic(out / "suite.json", record)
+    write_text_atomic(out / "suite.md", suite_markdown(record))
     try:
         plot_ratios(record, out / "suite_ratios.png")
         record["chart"] = str(out / "suite_ratios.png")
     except Exception as e:  # a report artefact: record why it is missing
         record["chart"] = f"not rendered: {type(e).__name__}: {e}"
-    write_json(out / "suite.json", record)
+    write_json_atomic(out / "suite.json", record)
     return record
 
 
 def _finish(record: dict) -> None:
     record["aggregates"] = aggregate(record["scenes"], record["methods"])
     record["failures"] = failure_list(record["scenes"])
-
-
-def write_json(path: Path, data: dict) -> None:
-    tmp, commit = atomic_path(path)
-    with open(tmp, "w") as f:
-        json.dump(data, f, indent=2, allow_nan=False, default=_json_default)
-    commit()
-
-
-def _json_default(o):
-    if isinstance(o, (np.integer, np.floating, np.bool_)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"{type(o).__name__} is not JSON serialisable")
-
-
-def write_text(path: Path, text: str) -> None:
-    tmp, commit = atomic_path(path)
-    with open(tmp, "w") as f:
-        f.write(text)
-    commit()
 
 
 # --------------------------------------------------------------------------- report
@@ -386,8 +372,10 @@ def suite_markdown(record: dict) -> str:
     sel = ", ".join(record["families"]) if record.get("families") else "all families"
     lim = f", first {record['limit']}" if record.get("limit") else ""
     lines = [f"# Suite {record['suite']}: {len(scenes)} scenes ({sel}{lim}), seed {record['seed']}, "
-             f"preset {record['preset']}", "",
-             f"Rule: {record['rule']}", "",
+             f"preset {record['preset']}", ""]
+    if isinstance(record.get("provenance"), dict) and "wall_s" in record["provenance"]:
+        lines += [header([provenance({**record, "methods": {}})]), ""]
+    lines += [f"Rule: {record['rule']}", "",
              "Cells: median / worst ratio (k ok: the scenes with a prediction, which the median and worst run over; "
              "f failed: counted beside them).", ""]
     if record["scene_errors"]:
@@ -520,6 +508,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--arch", default="cpu", help="Taichi arch: cpu (default), cuda, vulkan, ...")
     p.add_argument("--quick", action="store_true", help="tiny budgets (smoke test; numbers are not the paper's)")
     p.add_argument("--force", action="store_true", help="recompute methods whose results are cached")
+    p.add_argument("--no-snapshots", action="store_true", help="skip each scene's snapshots.png (faster)")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     p.add_argument("--variant", action="append", default=[], metavar="TAG=METHOD:JSON",
                    help="an extra row: METHOD with config overrides (as compare.py --scene; repeatable)")
@@ -540,7 +529,7 @@ def main(argv=None) -> int:
         variants = [parse_variant(v) for v in args.variant]
         rec = run_suite(args.suite, methods, out, families=families, limit=args.limit, seed=args.seed,
                         arch=args.arch, preset="quick" if args.quick else "default", force=args.force,
-                        variants=variants)
+                        variants=variants, snapshots=not args.no_snapshots)
     except ValueError as e:  # bad input: one line
         if args.debug:
             raise

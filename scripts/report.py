@@ -4,15 +4,18 @@
     python scripts/report.py docs/results/data/cabinet_default --out docs/results/cabinet_default.md
     python scripts/report.py docs/results/data/tables_default --tables --out docs/results/tables_default.md
     python scripts/report.py docs/results/data/cabinet_default --readme README.md
+    python scripts/report.py --suite docs/results/data/zoo_quick/suite.json --out docs/results/zoo_quick.md
 
 A path is a results.json, a directory holding one, or a directory whose subdirectories hold one
 each (sorted). Without --tables every scene gets its own table; with --tables the scenes form the
 paper's Table 1 / Table 2 / new-force / fit-time tables. --readme rewrites the part of that file
-between '<!-- results:begin -->' and '<!-- results:end -->'. Outputs are written atomically.
+between '<!-- results:begin -->' and '<!-- results:end -->'. --suite renders a suite.json
+(``compare.py --suite``) as its distribution tables. Outputs are written atomically.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -24,6 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="report.py", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("paths", nargs="+", metavar="RESULTS", help="results.json files or directories holding them")
+    p.add_argument("--suite", action="store_true", help="the paths are suite.json files (compare.py --suite)")
     p.add_argument("--tables", action="store_true",
                    help="the paper's methods x scenes tables instead of one table per scene")
     p.add_argument("--methods", default=None,
@@ -38,6 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     a = build_parser().parse_args(argv)
     try:
+        if a.suite:
+            return _suite_report(a)
         results = [load_results(f) for f in results_files(a.paths)]
         methods = [m.strip() for m in a.methods.split(",") if m.strip()] if a.methods else None
 
@@ -65,6 +71,24 @@ def main(argv=None) -> int:
     except ReportError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    return 0
+
+
+def _suite_report(a) -> int:
+    from gdcore.suite import suite_markdown
+
+    docs = []
+    for f in a.paths:
+        try:
+            docs.append(suite_markdown(json.loads(Path(f).read_text())))
+        except (OSError, ValueError, KeyError) as e:
+            raise ReportError(f"{f}: expected a suite.json written by compare.py --suite ({type(e).__name__}: {e})") from None
+    doc = (f"# {a.title}\n\n" if a.title else "") + "\n".join(docs)
+    if a.out:
+        write_text_atomic(a.out, doc)
+        print(f"wrote {a.out}")
+    else:
+        sys.stdout.write(doc)
     return 0
 
 

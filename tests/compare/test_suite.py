@@ -228,7 +228,19 @@ def test_resume_reuses_the_cache_and_gives_the_same_table(suite_run):
         assert s["methods"][FLAKY]["cached"] is (name != "tiny/slide-crash")
         assert (out / name / "methods" / "test_suite_Half" / "result.json").exists()
     assert second["aggregates"] == first["aggregates"] and second["failures"] == first["failures"]
-    assert (out / "suite.md").read_text() == first_md
+    # the same tables; only the provenance header (date, wall time) belongs to the run
+    def tables(md):
+        return [ln for ln in md.splitlines() if not ln.startswith(("Date:", "Wall time:"))]
+
+    assert tables((out / "suite.md").read_text()) == tables(first_md)
+
+
+def test_the_suite_records_its_provenance(suite_run):
+    out, first, first_md, second = suite_run
+    prov = json.loads((out / "suite.json").read_text())["provenance"]
+    assert set(prov) >= {"command", "commit", "dirty", "version", "date", "machine", "wall_s"}
+    assert prov["wall_s"] > 0
+    assert f"Machine: {prov['machine']}" in (out / "suite.md").read_text()
 
 
 def test_selection_by_family_and_limit():
