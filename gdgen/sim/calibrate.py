@@ -78,6 +78,12 @@ class CalibConfig:
     # zoo pile-bullet-s0 scene, default preset: calibration 52 -> 136 s, continuation loss
     # 0.074 -> 0.065; cabinet, quick preset: fit 36 -> 40 s, future L2 0.049 -> 0.038
     joint: bool = True
+    # the same refinement in the continuation calibration (calibrate_continuation, 8 damping
+    # candidates): off by default for its cost. Cabinet, quick preset: future L2 0.0492 (off) vs
+    # 0.0379 (on) for a continuation calibration of 1.2 s vs 7.8 s; zoo door-hinge-z-limit-s1,
+    # quick preset on the loaded 2-core machine: 4.8 s (sequential) vs 54 s, future Chamfer
+    # 2.5e-4 vs 1.5e-4
+    joint_future: bool = False
     joint_decades: float = 0.1      # half-width (decades of s) of a profile's Brent bracket
     joint_xtol: float = 1e-3        # Brent tolerance on log10 s
     joint_max_eval: int = 20        # cap on rollouts per Brent search (it stops at joint_xtol first, ~10)
@@ -338,6 +344,7 @@ def calibrate_continuation(model, scene, solver_cfg: SolverConfig, calib: CalibC
     calib = calib or CalibConfig()
     if main is not None:  # search +-1 decade around the main calibration, cheaper
         calib = replace(calib, decades=1.0, n_grid=max(3, calib.n_grid // 2 + 1), n_golden=max(1, calib.n_golden // 2))
+    calib = replace(calib, joint=calib.joint and calib.joint_future)
     return calibrate(model, scene, solver_cfg, calib, start=obs.n_frames // 2,
                      damping_grid=tuple(calib.damping_grid) + (3.0, 10.0, 30.0),
                      center_scale=None if main is None else main["stiffness_scale"])

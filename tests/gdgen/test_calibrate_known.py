@@ -118,3 +118,16 @@ def test_calibration_recovers_known_stiffness_and_damping(s_rel, gamma_dt, joint
     assert np.isfinite(cal["loss"])
     assert err <= bound
     assert cal["damping"] == pytest.approx(gamma_star, abs=1e-12 * DT)
+
+
+@pytest.mark.parametrize("joint_future", [False, True])
+def test_continuation_refines_jointly_only_when_asked(joint_future):
+    """calibrate_continuation runs the joint (s, gamma) profiles only with joint_future (its
+    eight damping candidates make them costly); with it off the sequential search runs alone."""
+    from gdgen.sim.calibrate import calibrate_continuation
+
+    model, scene, s_star, gamma_star = _observed(0.4, 0.3)
+    calib = CalibConfig(n_grid=5, n_golden=2, joint_future=joint_future)
+    cal = calibrate_continuation(model, scene, SOLVER, calib)
+    assert np.isfinite(cal["loss"])
+    assert (cal["profiles"] > 0) is joint_future
