@@ -32,15 +32,25 @@ def test_reduced_solver_lame_is_the_reference():
     np.testing.assert_array_equal(alpha, materials.fibre_moduli(Ea, 0.3))
 
 
-def test_torch_energy_lame_matches_the_reference():
+def test_reference_on_torch_tensors():
+    """The fit's Torch energy (gdgen.fit.energy) calls the reference on tensors: the values
+    are the NumPy ones (the same IEEE operations) and autograd gives d mu / d E = 1 / (2 (1 + nu)),
+    d lam / d E = nu / ((1 + nu) (1 - 2 nu)) (both linear in E)."""
     import torch
-    from gdgen.fit.energy import lame
 
     for nu in (0.0, 0.3, 0.45):
-        mu, lam = lame(torch.tensor(E, dtype=torch.float64), nu)
+        Et = torch.tensor(E, dtype=torch.float64, requires_grad=True)
+        mu, lam = materials.lame(Et, nu)
         ref_mu, ref_lam = materials.lame(E, nu)
-        np.testing.assert_allclose(mu.numpy(), ref_mu, rtol=1e-15)
-        np.testing.assert_allclose(lam.numpy(), ref_lam, rtol=1e-15)
+        np.testing.assert_array_equal(mu.detach().numpy(), ref_mu)
+        np.testing.assert_array_equal(lam.detach().numpy(), ref_lam)
+        (dmu,) = torch.autograd.grad(mu.sum(), Et)
+        (dlam,) = torch.autograd.grad(lam.sum(), Et)
+        np.testing.assert_allclose(dmu.numpy(), 1.0 / (2.0 * (1.0 + nu)), rtol=1e-15)
+        np.testing.assert_allclose(dlam.numpy(), nu / ((1.0 + nu) * (1.0 - 2.0 * nu)), rtol=1e-15)
+    mu, lam = materials.lame(torch.tensor(2.6, dtype=torch.float64), 0.3)
+    assert abs(mu.item() - 1.0) < 1e-15  # E/(2(1+nu)) = 2.6/2.6
+    assert abs(lam.item() - 2.6 * 0.3 / (1.3 * 0.4)) < 1e-15
 
 
 def test_mpm_kernel_twin_matches_the_reference():

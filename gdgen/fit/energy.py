@@ -3,10 +3,11 @@
     W_total = mu/2 (tr C - 3) + lambda/2 (det F - 1)^2 + sum_k alpha_k/2 (a_k^T C a_k - 1)^2
 
 with C = F^T F, mu = E_iso / (2(1+nu)), lambda = E_iso nu / ((1+nu)(1-2nu)),
-alpha_k = E_k / (2(1+nu)), a_k the (unit) anisotropy axes (rows of ``axes``; world axes by
-default, a parameter so later work can learn them). Units: E in Pa gives W in J/m^3; the fit
-passes E~ = E / E_scale so W is W / E_scale (dimensionless), which keeps the loss weights of
-the appendix balanced.
+alpha_k = E_k / (2(1+nu)) (:func:`gdcore.materials.lame` and
+:func:`gdcore.materials.fibre_moduli`), a_k the (unit) anisotropy axes (rows of ``axes``;
+world axes by default, a parameter so later work can learn them). Units: E in Pa gives W in
+J/m^3; the fit passes E~ = E / E_scale so W is W / E_scale (dimensionless), which keeps the
+loss weights of the appendix balanced.
 
 Every term vanishes under a rotation F = R (tr C = 3, det F = 1, a^T C a = |a|^2 = 1).
 The paper's form is not stress-free at F = I (dW/dF = mu I there) and goes *negative* under
@@ -21,17 +22,14 @@ from __future__ import annotations
 
 import torch
 
+from gdcore.materials import fibre_moduli, lame
+
 
 def det3(F: torch.Tensor) -> torch.Tensor:
     """det F (...) of (...,3,3) by the cofactor expansion (cheaper than LU for 3x3 batches)."""
     return (F[..., 0, 0] * (F[..., 1, 1] * F[..., 2, 2] - F[..., 1, 2] * F[..., 2, 1])
             - F[..., 0, 1] * (F[..., 1, 0] * F[..., 2, 2] - F[..., 1, 2] * F[..., 2, 0])
             + F[..., 0, 2] * (F[..., 1, 0] * F[..., 2, 1] - F[..., 1, 1] * F[..., 2, 0]))
-
-
-def lame(E_iso: torch.Tensor, nu: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """(mu, lambda) in the units of E_iso."""
-    return E_iso / (2 * (1 + nu)), E_iso * nu / ((1 + nu) * (1 - 2 * nu))
 
 
 def energy_terms(F: torch.Tensor, E: torch.Tensor, nu: float, axes: torch.Tensor,
@@ -45,7 +43,7 @@ def energy_terms(F: torch.Tensor, E: torch.Tensor, nu: float, axes: torch.Tensor
     trC = (F**2).sum((-1, -2))  # tr F^T F
     J = det3(F)
     mu, lam = lame(E[..., 0], nu)
-    alpha = E[..., 1:] / (2 * (1 + nu))
+    alpha = fibre_moduli(E[..., 1:], nu)
     # I4_k = a_k^T C a_k = |F a_k|^2
     Fa = torch.einsum("...ij,kj->...ki", F, axes.to(F.dtype))
     I4 = (Fa**2).sum(-1)
@@ -73,7 +71,7 @@ def piola(F: torch.Tensor, E: torch.Tensor, nu: float, axes: torch.Tensor,
     (d tr C / dF = 2F, d det F / dF = J F^{-T}, d (a^T C a) / dF = 2 F a a^T).
     """
     mu, lam = lame(E[..., 0], nu)
-    alpha = E[..., 1:] / (2 * (1 + nu))
+    alpha = fibre_moduli(E[..., 1:], nu)
     J = torch.linalg.det(F)
     FinvT = torch.linalg.inv(F).transpose(-1, -2)
     a = axes.to(F.dtype)

@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 import torch
 
-from gdgen.fit.energy import energy_density, energy_terms, lame, piola
+from gdcore.materials import lame
+from gdgen.fit.energy import energy_density, energy_terms, piola
 from gdgen.fit.handles import deform_with_F, quat_to_matrix
 
 AXES = torch.eye(3, dtype=torch.float64)
@@ -84,12 +85,6 @@ def test_analytic_piola_matches_autograd():
     (P_auto,) = torch.autograd.grad(W, F)
     P = piola(F.detach(), E, 0.35, axes)
     np.testing.assert_allclose(P.numpy(), P_auto.numpy(), rtol=1e-10, atol=1e-12)
-
-
-def test_lame_closed_form():
-    mu, lam = lame(torch.tensor(2.6, dtype=D), 0.3)
-    assert abs(mu.item() - 1.0) < 1e-15  # E/(2(1+nu)) = 2.6/2.6
-    assert abs(lam.item() - 2.6 * 0.3 / (1.3 * 0.4)) < 1e-15
 
 
 def test_stable_variant_rigid_zero_and_rest_stress_free():
