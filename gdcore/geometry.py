@@ -1,5 +1,5 @@
-"""Point-set geometry shared by the scene loaders, the methods and the metric: nearest-neighbour
-distances and spacing (SciPy's cKDTree, imported on first use).
+"""Point-set geometry shared by the scene loaders, the methods and the metric: k nearest
+neighbours, nearest-neighbour distances and spacing (SciPy's cKDTree, imported on first use).
 
 Distances are in the points' units (m for scenes)."""
 from __future__ import annotations
@@ -7,25 +7,35 @@ from __future__ import annotations
 import numpy as np
 
 
+def knn(query: np.ndarray, points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` nearest rows of ``points`` (K,3), 1 <= k <= K, for each row of ``query`` (M,3),
+    nearest first: distances (M,k) and indices (M,k) into ``points``.
+
+    With ``query`` = ``points`` every point's own index comes first (distance 0; for an exact
+    duplicate either copy can come first); drop column 0 for "the k - 1 nearest others"."""
+    from scipy.spatial import cKDTree
+
+    pts, q = np.asarray(points, float), np.asarray(query, float)
+    if not 1 <= k <= len(pts):
+        raise ValueError(f"knn: k must be in [1, {len(pts)}] (the number of points), got {k}")
+    d, i = cKDTree(pts).query(q, k=k)
+    return np.asarray(d, float).reshape(len(q), k), np.asarray(i, np.int64).reshape(len(q), k)
+
+
 def nearest(query: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """For each row of ``query`` (M,3): the distance (M,) to its nearest row of ``points`` (K,3)
     and that row's index (M,) int."""
-    from scipy.spatial import cKDTree
-
-    d, i = cKDTree(np.asarray(points, float)).query(np.asarray(query, float), k=1)
-    return np.asarray(d, float), np.asarray(i, np.int64)
+    d, i = knn(query, points, 1)
+    return d[:, 0], i[:, 0]
 
 
 def nn_distances(points: np.ndarray) -> np.ndarray:
     """Distance (N,) from each of ``points`` (N,3), N >= 2, to its nearest *other* point
     (0 for an exact duplicate)."""
-    from scipy.spatial import cKDTree
-
     pts = np.asarray(points, float)
     if len(pts) < 2:
         raise ValueError(f"nn_distances: at least 2 points are needed, got {len(pts)}")
-    d, _ = cKDTree(pts).query(pts, k=2)
-    return d[:, 1]
+    return knn(pts, pts, 2)[0][:, 1]
 
 
 def median_spacing(points: np.ndarray) -> float:

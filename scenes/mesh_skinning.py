@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gdcore.geometry import knn, median_spacing
+
 
 @dataclass
 class MeshSkinning:
@@ -38,8 +40,6 @@ class MeshSkinning:
     @classmethod
     def fit(cls, rest_points: np.ndarray, vertices: np.ndarray, k: int = 8, mode: str = "affine") -> "MeshSkinning":
         """Skin ``vertices`` (V,3) m to ``rest_points`` (N,3) m via their k nearest samples."""
-        from scipy.spatial import cKDTree
-
         x = np.asarray(rest_points, float)
         v = np.asarray(vertices, float)
         if x.ndim != 2 or x.shape[1] != 3 or len(x) < 2:
@@ -49,11 +49,9 @@ class MeshSkinning:
         if mode not in ("affine", "rigid"):
             raise ValueError(f"MeshSkinning.fit: mode must be 'affine' or 'rigid', got {mode!r}")
         k = int(min(max(k, 1), len(x)))
-        tree = cKDTree(x)
-        d, idx = tree.query(v, k=k)
-        d, idx = d.reshape(len(v), k), idx.reshape(len(v), k)
-        dnn, _ = tree.query(x, k=2)
-        spacing = np.median(dnn[:, 1][dnn[:, 1] > 0]) if (dnn[:, 1] > 0).any() else 1.0
+        d, idx = knn(v, x, k)
+        spacing = median_spacing(x)
+        spacing = spacing if np.isfinite(spacing) else 1.0
         h = 0.5 * spacing
         w = 1.0 / (d**2 + h**2)
         w /= w.sum(1, keepdims=True)

@@ -1,7 +1,8 @@
 """gdcore.geometry: nearest-neighbour distances and spacing on sets with known answers."""
 import numpy as np
+import pytest
 
-from gdcore.geometry import median_spacing, nearest, nn_distances
+from gdcore.geometry import knn, median_spacing, nearest, nn_distances
 
 
 def test_grid_spacing_and_duplicates():
@@ -21,3 +22,22 @@ def test_nearest_matches_brute_force():
     D = np.linalg.norm(q[:, None] - p[None], axis=-1)
     np.testing.assert_array_equal(i, D.argmin(1))
     np.testing.assert_allclose(d, D.min(1), rtol=1e-12)
+
+
+def test_knn_matches_brute_force_sorted_and_self_first():
+    rng = np.random.default_rng(1)
+    q, p = rng.normal(size=(30, 3)), rng.normal(size=(12, 3))
+    D = np.linalg.norm(q[:, None] - p[None], axis=-1)
+    for k in (1, 5, 12):
+        d, i = knn(q, p, k)
+        assert d.shape == i.shape == (30, k) and i.dtype == np.int64
+        np.testing.assert_array_equal(i, np.argsort(D, 1)[:, :k])  # random points: no ties
+        np.testing.assert_allclose(d, np.take_along_axis(D, i, 1), rtol=1e-12)
+        assert (np.diff(d, axis=1) >= 0).all()
+    d, i = knn(p, p, 3)
+    np.testing.assert_array_equal(i[:, 0], np.arange(len(p)))  # each point is its own nearest
+    assert (d[:, 0] == 0).all()
+    np.testing.assert_array_equal(d[:, 1], nn_distances(p))
+    for k in (0, 13):
+        with pytest.raises(ValueError, match="knn: k must be in"):
+            knn(q, p, k)

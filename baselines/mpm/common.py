@@ -19,6 +19,7 @@ import numpy as np
 
 from baselines.mpm.config import MPMConfig
 from baselines.mpm.mls_mpm import MPMControl, MPMModel, MPMSolver, build_model, run_frames
+from gdcore.geometry import knn
 from gdcore.methods import NotApplicable
 
 
@@ -58,11 +59,9 @@ def _lsq_gradient(X: np.ndarray, Y: np.ndarray, k: int, reg: float = 1e-6) -> np
     normal matrices, which pulls unconstrained directions to the identity (for Y = x) and
     is negligible where the neighbourhood spans 3D.
     """
-    from scipy.spatial import cKDTree
-
     N = len(X)
     k = int(min(max(k, 4), N))
-    _, idx = cKDTree(X).query(X, k=k)
+    idx = knn(X, X, k)[1]  # column 0: the point itself (dX = dY = 0, no contribution)
     dX = X[idx] - X[:, None]  # (N,k,3)
     dY = Y[idx] - Y[:, None]
     r2 = (dX**2).sum(-1)

@@ -17,7 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.spatial import cKDTree
+
+from gdcore.geometry import knn
 
 
 def _voxel_representatives(pts: np.ndarray, voxel: float) -> np.ndarray:
@@ -110,7 +111,7 @@ def make_springs(anchors: np.ndarray, k: int, radius: float):
     if A < 2:
         return np.zeros((0, 2), np.int64), np.zeros(0)
     kk = min(k + 1, A)
-    d, nb = cKDTree(anchors).query(anchors, k=kk)
+    d, nb = knn(anchors, anchors, kk)
     pairs = []
     for i in range(A):
         for r in range(1, kk):
@@ -128,9 +129,7 @@ def make_binding(rest_points: np.ndarray, anchor_idx: np.ndarray, k_bind: int, v
     pts = np.asarray(rest_points, float)
     anchors = pts[anchor_idx]
     kk = int(min(k_bind, len(anchors)))
-    d, nb = cKDTree(anchors).query(pts, k=kk)
-    d = d.reshape(len(pts), kk)
-    nb = nb.reshape(len(pts), kk)
+    d, nb = knn(pts, anchors, kk)
     eps = 1e-3 * voxel  # an anchor's own point binds (almost) only to it
     w = 1.0 / (d + eps)
     w /= w.sum(1, keepdims=True)

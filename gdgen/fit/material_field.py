@@ -26,15 +26,15 @@ import torch
 from torch import nn
 from torch.nn import functional as Fn
 
+from gdcore.geometry import knn
+
 
 def knn_indices(points: np.ndarray, k: int) -> np.ndarray:
-    """(N,k) indices of the k nearest neighbours of each point, excluding itself."""
-    from scipy.spatial import cKDTree
-
+    """(N,k) indices of the k nearest neighbours of each point, excluding itself (k capped at
+    N - 1; :func:`gdcore.geometry.knn`)."""
     pts = np.asarray(points, float)
     k = min(k, len(pts) - 1)
-    _, idx = cKDTree(pts).query(pts, k=k + 1)
-    return idx[:, 1:]
+    return knn(pts, pts, k + 1)[1][:, 1:]
 
 
 def lsq_gradient_operator(points: np.ndarray, idx: np.ndarray) -> np.ndarray:

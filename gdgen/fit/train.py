@@ -33,6 +33,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
+from gdcore.geometry import median_spacing
 from gdgen.fit.anchors import anchor_weights, detect_joint
 from gdgen.fit.config import FitConfig
 from gdgen.fit.eigenmodes import EigenmodeField, evaluate
@@ -242,10 +243,7 @@ def _apply_dirichlet(field_net, scene, cfg: FitConfig) -> None:
         rest = np.asarray(scene.rest_points, float)
         ramp = 0.0
         if cfg.dirichlet_ramp > 0:  # in median nearest-neighbour spacings of the sample points
-            from scipy.spatial import cKDTree
-
-            nn = cKDTree(rest).query(rest, k=2)[0][:, 1]
-            ramp = cfg.dirichlet_ramp * float(np.median(nn))
+            ramp = cfg.dirichlet_ramp * median_spacing(rest)
         field_net.set_dirichlet(rest, fixed, ramp)
 
 
