@@ -40,7 +40,7 @@ class FitConfig:
     knn: int = 20  # K of the least-squares gradient and of the local attention
     attn_dim: int = 32
     attn_layers: int = 2  # local-kNN + global attention blocks
-    n_global_anchors: int = 256  # keys/values of the global attention (seeded subset)
+    n_global_keys: int = 256  # key points (keys/values) of the global attention (seeded subset)
     E_scale: float = 1e5  # Pa: E = exp(net) * E_scale, = E_scale at init
     nu: float = 0.3
     stable: bool = True  # stable Neo-Hookean correction -mu(J-1) (see gdgen.fit.energy); False = paper's form
@@ -122,7 +122,7 @@ class FitConfig:
         def bad(name, expected):  # noqa: E306
             raise ValueError(f"FitConfig.{name}: expected {expected} (got {getattr(self, name)!r})")
 
-        for name in ("n_handles", "mlp_layers", "mlp_width", "knn", "attn_dim", "n_global_anchors", "wprev_every",
+        for name in ("n_handles", "mlp_layers", "mlp_width", "knn", "attn_dim", "n_global_keys", "wprev_every",
                      "batch_points", "batch_frames", "cubature_points", "chamfer_points", "threads"):
             v = getattr(self, name, 1)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -159,7 +159,7 @@ class FitConfig:
             cfg = FitConfig(
                 n_handles=4, mlp_layers=4, mlp_width=32, attn_layers=1, attn_dim=16,
                 steps_stage1=150, steps_stage2=60, steps_notraj=100, batch_points=256,
-                cubature_points=128, batch_frames=4, chamfer_points=256, n_global_anchors=64,
+                cubature_points=128, batch_frames=4, chamfer_points=256, n_global_keys=64,
                 wprev_every=10, lr=1e-2,
             )
         else:

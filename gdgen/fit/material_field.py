@@ -10,8 +10,8 @@ reads the eigenmodes, it does not reshape them):
 - W_prev (5): per-term energy densities of the previous epoch, log-scaled (uniform at start).
 
 These [w, var, g, |g|, W_prev] form the key/value. Each block combines a local attention over
-the K nearest neighbours and a global attention over a fixed (seeded) anchor subset, with
-the per-point query refined residually. A final linear layer + exp gives positive
+the K nearest neighbours and a global attention over a fixed (seeded) subset of key points,
+with the per-point query refined residually. A final linear layer + exp gives positive
 E~ = E / E_scale (log-parameterised), initialised at 1 (uniform stiffness).
 
 Ablations (appendix table): ``no_w`` drops w and its variance, ``no_g`` drops g and |g|,
@@ -70,14 +70,15 @@ class _AttnBlock(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(3 * d, d), nn.ELU(), nn.Linear(d, d))
         self.d = d
 
-    def forward(self, h, feat, nbr, anchors):
-        """h (B,d) queries of B points; feat (N,d_feat); nbr (B,K) neighbour ids; anchors (S,)."""
+    def forward(self, h, feat, nbr, key_ids):
+        """h (B,d) queries of B points; feat (N,d_feat); nbr (B,K) neighbour ids; key_ids (S,)
+        ids of the global attention's key points."""
         d = self.d
         kl, vl = self.kv_local(feat[nbr]).split(d, -1)  # (B,K,d)
         ql = self.q_local(h)
         a = torch.softmax((kl @ ql[:, :, None]).squeeze(-1) / math.sqrt(d), -1)
         loc = (a[..., None] * vl).sum(1)
-        kg, vg = self.kv_global(feat[anchors]).split(d, -1)  # (S,d)
+        kg, vg = self.kv_global(feat[key_ids]).split(d, -1)  # (S,d)
         ag = torch.softmax(self.q_global(h) @ kg.T / math.sqrt(d), -1)
         glo = ag @ vg
         return h + self.mlp(torch.cat([h, loc, glo], -1))
@@ -122,13 +123,14 @@ class MaterialField(nn.Module):
             return torch.zeros(len(w), 0, dtype=w.dtype, device=w.device)
         return torch.cat(parts, -1)
 
-    def forward(self, xn: torch.Tensor, feat: torch.Tensor, nbr: torch.Tensor, anchors: torch.Tensor) -> torch.Tensor:
+    def forward(self, xn: torch.Tensor, feat: torch.Tensor, nbr: torch.Tensor, key_ids: torch.Tensor) -> torch.Tensor:
         """E~ (B,4) at B query points with normalised positions xn (B,3), neighbour ids
-        nbr (B,K) into the N-point feature table feat (N,d_feat), global anchors (S,)."""
+        nbr (B,K) into the N-point feature table feat (N,d_feat), ids key_ids (S,) of the
+        global attention's key points."""
         h = self.embed(xn)
         if self.attention:
             for blk in self.blocks:
-                h = blk(h, feat, nbr, anchors)
+                h = blk(h, feat, nbr, key_ids)
         # log-parameterised: Adam steps change E multiplicatively, so E can spread over
         # decades (rigid vs soft regions) in a few hundred steps (softplus grows only linearly)
         out = torch.exp(self.head(h).clamp(-30.0, 30.0))

@@ -22,6 +22,9 @@ from gdgen.fit.material_field import MaterialField
 FORMAT = "gdgen-fit"
 FORMAT_VERSION = 1
 
+#: FitConfig fields stored under an earlier name in model files: {stored name: field}
+_CONFIG_RENAMES = {"n_global_anchors": "n_global_keys"}
+
 
 def _plain(v):
     """JSON-like copy (numpy -> lists/floats) for info/losses/config."""
@@ -103,6 +106,9 @@ def load_model(path, scene=None):
             f"{path}: model was fitted to scene '{d['scene_name']}' (fingerprint {d['fingerprint']}), "
             f"not to scene '{scene.name}' (fingerprint {scene.fingerprint()}); refit it for this scene")
     cfg_d = dict(d["config"])
+    for old, new in _CONFIG_RENAMES.items():
+        if old in cfg_d and new not in cfg_d:
+            cfg_d[new] = cfg_d.pop(old)
     cfg_d["axes"] = tuple(tuple(r) for r in cfg_d["axes"])
     cfg = FitConfig(**cfg_d)
     fa = d["field"]["arch"]

@@ -317,8 +317,8 @@ class _Sampler:
 
 
 class _MaterialInputs:
-    """The material net's per-epoch inputs: kNN graph, least-squares gradient operator, global
-    attention anchors, and the features (w, d w / d x~, local variance, W_prev) refreshed each
+    """The material net's per-epoch inputs: kNN graph, least-squares gradient operator, the
+    global attention's key points, and the features (w, d w / d x~, local variance, W_prev) refreshed each
     epoch from the current field and moduli (detached)."""
 
     def __init__(self, setup: FitSetup, cfg: FitConfig, field_net, handles: _Handles, n_frames: int):
@@ -327,7 +327,7 @@ class _MaterialInputs:
         knn = knn_indices(s.rest, cfg.knn)
         self.nbr = torch.as_tensor(knn)
         self.Lop = torch.as_tensor(lsq_gradient_operator(s.xn.double().numpy(), knn), dtype=s.dtype)
-        self.anchors = torch.randperm(s.n_points, generator=s.gen)[:min(cfg.n_global_anchors, s.n_points)]
+        self.key_ids = torch.randperm(s.n_points, generator=s.gen)[:min(cfg.n_global_keys, s.n_points)]
         self.Wprev = torch.zeros(s.n_points, 5, dtype=s.dtype)  # log-scaled per-term energy: uniform at start
         self.feat = None
 
@@ -351,12 +351,12 @@ class _MaterialInputs:
 
     def moduli(self, material, ids: torch.Tensor) -> torch.Tensor:
         """E~ (len(ids),4) at the sample points ``ids``."""
-        return material(self.s.xn[ids], self.feat, self.nbr[ids], self.anchors)
+        return material(self.s.xn[ids], self.feat, self.nbr[ids], self.key_ids)
 
     def moduli_all(self, material, chunk: int = 4096) -> torch.Tensor:
         """E~ (N,4) at every sample point, in chunks."""
         xn = self.s.xn
-        out = [material(xn[s:s + chunk], self.feat, self.nbr[s:s + chunk], self.anchors)
+        out = [material(xn[s:s + chunk], self.feat, self.nbr[s:s + chunk], self.key_ids)
                for s in range(0, len(xn), chunk)]
         return torch.cat(out)
 

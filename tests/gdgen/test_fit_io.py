@@ -1,6 +1,7 @@
 """Saved + loaded GDGen models reproduce predictions bit-for-bit; wrong scenes are refused."""
 import numpy as np
 import pytest
+import torch
 
 from gdgen.fit import FitConfig, fit_gdgen, load_model, save_model
 from gdgen.fit.handles import handles_to_z
@@ -44,6 +45,20 @@ def test_save_load_bit_for_bit(fitted, tmp_path):
     for k in ("w", "grad_w", "E", "volume", "mass", "rest_points", "axes"):
         assert np.array_equal(getattr(a, k), getattr(b, k)), k
     assert back.config == res.config and back.kinematic_fit == res.kinematic_fit
+
+
+def test_config_field_stored_under_its_earlier_name_loads(fitted, tmp_path):
+    """A model file whose config names the global attention's key count n_global_anchors (the
+    field's earlier name) loads, with that value in FitConfig.n_global_keys."""
+    sc, res = fitted
+    path = tmp_path / "m.pt"
+    save_model(path, res, sc)
+    d = torch.load(path, weights_only=True)
+    d["config"]["n_global_anchors"] = d["config"].pop("n_global_keys")
+    torch.save(d, path)
+    back = load_model(path, sc)
+    assert back.config == res.config and back.config.n_global_keys == res.config.n_global_keys
+    assert np.array_equal(res.E, back.E)
 
 
 def test_joint_anchors_survive_save_load(fitted, tmp_path):
