@@ -268,7 +268,7 @@ def run_mpm(run: Run, n_frames: int) -> None:
 
 
 def run_spring(run: Run, n_frames: int) -> None:
-    from baselines.spring_mass.binding import make_springs
+    from baselines.spring_mass.network import make_springs
     from baselines.spring_mass.solver import SpringMassSolver, SpringSystem
 
     X, vol, h, fixed = body()

@@ -1,8 +1,8 @@
 #!/usr/bin/env python
 """Spring-mass solver throughput: substeps per second vs number of springs.
 
-For each anchor count, builds a voxel-anchor spring network inside a unit-ish box (k
-nearest-anchor springs, as the Spring-Gaus baseline does), and times on the current Taichi
+For each node count, builds a voxel-node spring network inside a unit-ish box (k
+nearest-node springs, as the Spring-Gaus baseline does), and times on the current Taichi
 arch (``--arch``, default cpu):
 
 - forward: the one-launch fused kernel (``_run``), no tape;
@@ -14,7 +14,7 @@ arch (``--arch``, default cpu):
 Reports wall-clock and process CPU time per substep (the CPU figure is what counts on a
 shared machine). Writes a JSON table with ``--out`` (atomically).
 
-    python scripts/benchmark_spring.py --anchors 100 300 1000 --frames 10 --substeps 32
+    python scripts/benchmark_spring.py --nodes 100 300 1000 --frames 10 --substeps 32
 """
 from __future__ import annotations
 
@@ -31,13 +31,13 @@ def _timed(fn):
     return time.perf_counter() - t0, time.process_time() - c0
 
 
-def bench(n_anchors: int, frames: int, substeps: int, k: int, seed: int, autodiff: bool) -> dict:
-    from baselines.spring_mass.binding import make_anchors, make_springs
+def bench(n_nodes: int, frames: int, substeps: int, k: int, seed: int, autodiff: bool) -> dict:
+    from baselines.spring_mass.network import make_nodes, make_springs
     from baselines.spring_mass.solver import SpringMassSolver, SpringSystem
 
     rng = np.random.default_rng(seed)
-    pts = rng.uniform([0, 0, 0.5], [0.4, 0.2, 0.7], size=(max(4 * n_anchors, 200), 3))
-    idx, voxel = make_anchors(pts, n_anchors, 0.0, seed)
+    pts = rng.uniform([0, 0, 0.5], [0.4, 0.2, 0.7], size=(max(4 * n_nodes, 200), 3))
+    idx, voxel = make_nodes(pts, n_nodes, 0.0, seed)
     X0 = pts[idx]
     springs, L0 = make_springs(X0, k, 2.5 * voxel)
     A = len(X0)
@@ -52,7 +52,7 @@ def bench(n_anchors: int, frames: int, substeps: int, k: int, seed: int, autodif
     sol.simulate(*args[:6], 2, 1 / 30, n_sub=2)  # compile both variants and the adjoint
     sol.simulate(*args[:6], 2, 1 / 30, n_sub=2, store=True)
     sol.backward(np.zeros((2, A, 3)))
-    out = {"anchors": A, "springs": int(len(springs)), "substeps": S}
+    out = {"nodes": A, "springs": int(len(springs)), "substeps": S}
     w, c = _timed(lambda: sol.simulate(*args, n_sub=substeps))
     out["forward_substeps_per_s"] = S / w
     out["forward_cpu_us_per_substep"] = 1e6 * c / S
@@ -77,10 +77,10 @@ def bench(n_anchors: int, frames: int, substeps: int, k: int, seed: int, autodif
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--anchors", type=int, nargs="+", default=[100, 300, 1000, 3000])
+    ap.add_argument("--nodes", type=int, nargs="+", default=[100, 300, 1000, 3000])
     ap.add_argument("--frames", type=int, default=10)
     ap.add_argument("--substeps", type=int, default=32, help="substeps per frame")
-    ap.add_argument("--k", type=int, default=10, help="springs per anchor (k nearest)")
+    ap.add_argument("--k", type=int, default=10, help="springs per node (k nearest)")
     ap.add_argument("--arch", default=None, help="taichi arch (cpu, cuda, ...)")
     ap.add_argument("--no-autodiff", action="store_true", help="skip the per-substep autodiff timing")
     ap.add_argument("--seed", type=int, default=0)
@@ -92,10 +92,10 @@ def main(argv=None):
     rows = []
     from tqdm import tqdm
 
-    for n in tqdm(a.anchors, desc="benchmark", disable=not sys.stderr.isatty()):
+    for n in tqdm(a.nodes, desc="benchmark", disable=not sys.stderr.isatty()):
         r = bench(n, a.frames, a.substeps, a.k, a.seed, not a.no_autodiff)
         rows.append(r)
-        print(f"anchors {r['anchors']:6d} springs {r['springs']:7d}  fwd {r['forward_substeps_per_s']:9.0f}/s "
+        print(f"nodes {r['nodes']:6d} springs {r['springs']:7d}  fwd {r['forward_substeps_per_s']:9.0f}/s "
               f"({r['forward_cpu_us_per_substep']:.1f} us cpu)  fwd+tape {r['forward_tape_substeps_per_s']:9.0f}/s  "
               f"bwd {r['backward_substeps_per_s']:9.0f}/s ({r['backward_cpu_us_per_substep']:.1f} us cpu)"
               + (f"  autodiff f+b {r['autodiff_fwd_bwd_substeps_per_s']:7.0f}/s" if "autodiff_fwd_bwd_substeps_per_s" in r

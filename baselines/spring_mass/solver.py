@@ -1,10 +1,10 @@
-"""Taichi spring-mass solver: anchors, springs, binding, symplectic Euler, autodiff.
+"""Taichi spring-mass solver: nodes, springs, symplectic Euler, autodiff.
 
-Model (SI units, z up). A anchors with rest positions ``X0`` (A,3) m and masses ``m`` (A,) kg
+Model (SI units, z up). A nodes with rest positions ``X0`` (A,3) m and masses ``m`` (A,) kg
 are joined by E springs (a,b) with rest length ``L0`` (E,) m. Spring e has stiffness
 ``k_e = exp((theta_k[a] + theta_k[b]) / 2)`` N/m and a dashpot
-``c_e = exp((theta_c[a] + theta_c[b]) / 2)`` N s/m (per-anchor log parameters, geometric mean
-per spring). The force on anchor a from spring e (d = x_b - x_a, n = d/|d|) is
+``c_e = exp((theta_c[a] + theta_c[b]) / 2)`` N s/m (per-node log parameters, geometric mean
+per spring). The force on node a from spring e (d = x_b - x_a, n = d/|d|) is
 
     f_e = (k_e (|d| - L0_e) + c_e (v_b - v_a) . n) n,         f_b = -f_e.
 
@@ -12,8 +12,8 @@ Time integration is semi-implicit (symplectic) Euler with ``n_sub`` substeps per
 
     v' = (v + h (f(x, v) + f_ext) / m + h g) * exp(-drag h),    x' = x + h v'.
 
-Pinned anchors keep x = X0, v = 0. An optional ground plane z = floor_z (only compiled in
-when the scene has a floor) stops penetration: an anchor whose predicted z falls below it
+Pinned nodes keep x = X0, v = 0. An optional ground plane z = floor_z (only compiled in
+when the scene has a floor) stops penetration: a node whose predicted z falls below it
 with v_z < 0 gets v_z <- -e v_z (restitution e) and its tangential velocity reduced by a
 Coulomb impulse mu (1 + e) |v_z| (clamped at zero); its position moves with the old
 velocity up to the time of impact toi = (floor_z - z) / v_z and with the new one for the
@@ -34,16 +34,16 @@ differentiates it with Taichi's reverse-mode autodiff (``_substep.grad`` in reve
 what ``ti.ad.Tape`` does). The tests check the two against each other and against central
 finite differences. The loss gradient w.r.t. the recorded frame positions is injected at
 the frame substeps, so any loss computable in NumPy (L2, Chamfer) can drive it; the chain
-rule to the per-anchor log parameters, dL/dtheta_a = sum_{e ni a} k_e/2 dL/dk_e, is done
+rule to the per-node log parameters, dL/dtheta_a = sum_{e ni a} k_e/2 dL/dk_e, is done
 on the host. Memory: x, v, f (S+1, A, 3) f64, i.e. about 72 S A bytes (S = frames *
 substeps per frame) for the fused path, twice that with Taichi autodiff (gradient arrays).
 
-Public API (used directly, without a Scene or fitting; SI units, A anchors, E springs):
+Public API (used directly, without a Scene or fitting; SI units, A nodes, E springs):
 ``SpringSystem(rest (A,3) m, mass (A,) kg, pinned (A,) bool, springs (E,2) int,
-rest_len (E,) m)`` (``binding.make_springs`` builds k-nearest springs), ``Contact(z m,
+rest_len (E,) m)`` (``network.make_springs`` builds k-nearest springs), ``Contact(z m,
 friction, restitution)`` or None, ``SpringMassSolver(system, contact, drag 1/s)`` and
 ``simulate(theta_k (A,), theta_c (A,), x0 (A,3) m, v0 (A,3) m/s, gravity (3,) m/s^2,
-fext (A,3) N, n_frames, frame_dt s, n_sub) -> (X, V) (n_frames, A, 3)`` with per-anchor log
+fext (A,3) N, n_frames, frame_dt s, n_sub) -> (X, V) (n_frames, A, 3)`` with per-node log
 stiffness / log damping (a uniform stiffness k: ``theta_k = log(k)`` everywhere);
 ``system.energy(...)`` (J); :func:`lattice_young_modulus` converts a lattice's spring
 stiffness to a continuum Young's modulus.
@@ -79,7 +79,7 @@ _ND_I2 = ti.types.ndarray(dtype=ti.i32, ndim=2)
 
 @ti.func
 def _spring_force(xa, xb, va, vb, L0, k, c):
-    """Force on anchor a (N) of one spring k (N/m) + dashpot c (N s/m)."""
+    """Force on node a (N) of one spring k (N/m) + dashpot c (N s/m)."""
     d = xb - xa
     length = ti.sqrt(d.dot(d) + 1e-30)
     n = d / length
@@ -88,7 +88,7 @@ def _spring_force(xa, xb, va, vb, L0, k, c):
 
 @ti.func
 def _advance(xo, vo, fj, im, gx, gy, gz, h, drag_factor, floor_z, friction, restitution, has_floor: ti.template()):
-    """One symplectic Euler update of one anchor -> (x', v'); im = 1/m (0 = pinned)."""
+    """One symplectic Euler update of one node -> (x', v'); im = 1/m (0 = pinned)."""
     xn = xo
     vn = ti.Vector([0.0, 0.0, 0.0])
     if im > 0.0:
@@ -217,7 +217,7 @@ def _adjoint(
                 gv2[src, j] = ti.Vector([0.0, 0.0, 0.0])
                 if s % n_sub == 0:
                     gx2[src, j] = GX[s // n_sub, j]
-            # --- adjoint of the anchor update
+            # --- adjoint of the node update
             for j in range(A):
                 gxn = gx2[dst, j]
                 gvn = gv2[dst, j]
@@ -298,7 +298,7 @@ def _adjoint(
 
 def lattice_young_modulus(k: float, a: float, shells: int = 3) -> float:
     """Young's modulus E_[100] (Pa) along a lattice axis of a simple-cubic lattice (spacing a,
-    m) whose anchors are joined by springs of stiffness k (N/m) to their first ``shells``
+    m) whose nodes are joined by springs of stiffness k (N/m) to their first ``shells``
     neighbour shells (1: the 6 edges, 2: + 12 face diagonals, 3: + 8 body diagonals).
 
     Bond sums (Cauchy-Born): C_ijkl = 1/(2 a^3) sum_b k |r_b|^2 n_i n_j n_k n_l, giving
@@ -313,7 +313,7 @@ def lattice_young_modulus(k: float, a: float, shells: int = 3) -> float:
 @dataclass
 class SpringSystem:
     """Static spring network. rest (A,3) m, mass (A,) kg, pinned (A,) bool,
-    springs (E,2) int anchor pairs, rest_len (E,) m."""
+    springs (E,2) int node pairs, rest_len (E,) m."""
 
     rest: np.ndarray
     mass: np.ndarray
@@ -322,7 +322,7 @@ class SpringSystem:
     rest_len: np.ndarray
 
     @property
-    def n_anchors(self) -> int:
+    def n_nodes(self) -> int:
         return len(self.rest)
 
     @property
@@ -335,10 +335,10 @@ class SpringSystem:
         return np.exp(0.5 * (theta_k[a] + theta_k[b])), np.exp(0.5 * (theta_c[a] + theta_c[b]))
 
     def max_rates(self, theta_k, theta_c):
-        """(omega_max bound rad/s, gamma_max 1/s) over free anchors (Gershgorin)."""
+        """(omega_max bound rad/s, gamma_max 1/s) over free nodes (Gershgorin)."""
         k, c = self.spring_params(theta_k, theta_c)
-        ks = np.zeros(self.n_anchors)
-        cs = np.zeros(self.n_anchors)
+        ks = np.zeros(self.n_nodes)
+        cs = np.zeros(self.n_nodes)
         for col in (0, 1):
             np.add.at(ks, self.springs[:, col], k)
             np.add.at(cs, self.springs[:, col], c)
@@ -352,7 +352,7 @@ class SpringSystem:
         """Total mechanical energy (J) of states x, v (..., A, 3): kinetic + spring +
         gravity (-m g.x) + constant external force potential (-F.x). Dissipation (dashpots,
         drag, friction, inelastic floor) only lowers it."""
-        k, _ = self.spring_params(theta_k, np.zeros(self.n_anchors))
+        k, _ = self.spring_params(theta_k, np.zeros(self.n_nodes))
         d = x[..., self.springs[:, 1], :] - x[..., self.springs[:, 0], :]
         ext = np.linalg.norm(d, axis=-1) - self.rest_len
         ke = 0.5 * np.einsum("a,...ai->...", self.mass, v * v)
@@ -392,7 +392,7 @@ class SpringMassSolver:
         self.min_substeps = int(min_substeps)
         self.max_substeps = int(max_substeps)
         self.max_halvings = int(max_halvings)
-        A = system.n_anchors
+        A = system.n_nodes
         self._ends = ti.ndarray(ti.i32, shape=(max(system.n_springs, 1), 2))
         self._rest_len = ti.ndarray(ti.f64, shape=(max(system.n_springs, 1),))
         if system.n_springs:
@@ -421,10 +421,10 @@ class SpringMassSolver:
         return int(min(max(n, self.min_substeps), self.max_substeps))
 
     def local_rates(self, theta_k, theta_c):
-        """Per-anchor rate bound omega_j + gamma_j (1/s): sqrt(2 sum k / m_j) + 2 sum c / m_j."""
+        """Per-node rate bound omega_j + gamma_j (1/s): sqrt(2 sum k / m_j) + 2 sum c / m_j."""
         k, c = self.sys.spring_params(theta_k, theta_c)
-        ks = np.zeros(self.sys.n_anchors)
-        cs = np.zeros(self.sys.n_anchors)
+        ks = np.zeros(self.sys.n_nodes)
+        cs = np.zeros(self.sys.n_nodes)
         for col in (0, 1):
             np.add.at(ks, self.sys.springs[:, col], k)
             np.add.at(cs, self.sys.springs[:, col], c)
@@ -433,7 +433,7 @@ class SpringMassSolver:
         return r
 
     def project_stable(self, theta_k, theta_c, frame_dt: float, iters: int = 20):
-        """Lower the log parameters of anchors whose local rate needs more than
+        """Lower the log parameters of nodes whose local rate needs more than
         ``max_substeps`` (k by the squared excess, c by the excess) until all fit."""
         tk = np.array(theta_k, float)
         tc = np.array(theta_c, float)
@@ -450,7 +450,7 @@ class SpringMassSolver:
 
     def max_log_stiffness(self, frame_dt: float) -> float:
         """Largest uniform log k (N/m) that stays stable at ``max_substeps`` (no damping)."""
-        deg = np.zeros(self.sys.n_anchors)
+        deg = np.zeros(self.sys.n_nodes)
         for col in (0, 1):
             np.add.at(deg, self.sys.springs[:, col], 1.0)
         free = ~self.sys.pinned
@@ -485,14 +485,14 @@ class SpringMassSolver:
                  n_sub: int | None = None, store: bool = False, fused: bool = True):
         """Integrate ``n_frames - 1`` frame intervals from (x0, v0) (A,3) m, m/s.
 
-        gravity (3,) m/s^2, fext (A,3) N constant external force per anchor.
+        gravity (3,) m/s^2, fext (A,3) N constant external force per node.
         Returns (X, V): (n_frames, A, 3) positions (m) and velocities (m/s), frame 0 = x0.
         ``store=True`` keeps every substep for :meth:`backward`. The substep count is
         ``n_sub`` or the stable choice; it is recorded in ``self.last_substeps``.
         ``fused=False`` launches the per-substep autodiff kernel instead of the one-launch
         :func:`_run` (same arithmetic; used for Taichi-autodiff gradients and as a check).
         """
-        A = self.sys.n_anchors
+        A = self.sys.n_nodes
         n_sub = int(n_sub or self.stable_substeps(theta_k, theta_c, frame_dt))
         h = frame_dt / n_sub
         S = (n_frames - 1) * n_sub
@@ -557,7 +557,7 @@ class SpringMassSolver:
         if self._tape is None:
             raise RuntimeError("backward() needs a preceding simulate(..., store=True)")
         x, v, f, S, n_sub, n_frames, args, fused = self._tape
-        A = self.sys.n_anchors
+        A = self.sys.n_nodes
         dL_dX = np.asarray(dL_dX, np.float64).reshape(n_frames, A, 3)
         if fused:
             GX = self._buffer("GX", (n_frames, A))
@@ -572,7 +572,7 @@ class SpringMassSolver:
             _adjoint(x, v, f, GX, gx2, gv2, gf, gks, gcs, S, n_sub, args["ends"], args["rest_len"], args["ks"],
                      args["cs"], args["inv_mass"], args["gx"], args["gy"], args["gz"], args["h"],
                      args["drag_factor"], args["floor_z"], args["friction"], args["restitution"], args["has_floor"])
-            return self._to_anchor(gks.to_numpy(), gcs.to_numpy())
+            return self._to_node(gks.to_numpy(), gcs.to_numpy())
         gx = np.zeros((S + 1, A, 3))
         gx[::n_sub] = dL_dX
         x.grad.from_numpy(gx)
@@ -582,12 +582,12 @@ class SpringMassSolver:
             arr.grad.fill(0.0)
         for s in reversed(range(S)):
             _substep.grad(x, v, f, s, s + 1, s, *self._pack(args))
-        return self._to_anchor(self._ks.grad.to_numpy(), self._cs.grad.to_numpy())
+        return self._to_node(self._ks.grad.to_numpy(), self._cs.grad.to_numpy())
 
-    def _to_anchor(self, gk_e, gc_e):
+    def _to_node(self, gk_e, gc_e):
         """Chain rule k_e = exp((theta_a + theta_b)/2): dL/dtheta_a = sum_{e ni a} k_e/2 dL/dk_e."""
-        ga = np.zeros(self.sys.n_anchors)
-        gb = np.zeros(self.sys.n_anchors)
+        ga = np.zeros(self.sys.n_nodes)
+        gb = np.zeros(self.sys.n_nodes)
         E = self._n_springs
         if E:
             k, c = self._last_kc

@@ -2,14 +2,15 @@
 
 What the original does (Zhong et al., "Reconstruction and Simulation of Elastic Objects
 with Spring-Mass 3D Gaussians", ECCV 2024): it reconstructs the object as 3D Gaussians from
-multi-view video, samples *anchor* points (voxel down-sampling plus random points) inside
-it, connects each anchor to its k nearest anchors by springs whose rest lengths come from
-the first frame, binds every Gaussian kernel to nearby anchors by inverse-distance weights,
-and simulates the anchors with a differentiable spring-mass integrator (semi-implicit
-Euler with substeps, gravity, damping, ground collision with friction). The per-anchor
-spring stiffness (and damping, plus a few global physical parameters) is learned by
-back-propagating a *rendering* loss through the simulation and the Gaussian rasteriser;
-when the simulation blows up it retries with a halved substep.
+multi-view video, samples the nodes of a spring network (its "anchor" points: voxel
+down-sampling plus random points) inside it, connects each node to its k nearest nodes by
+springs whose rest lengths come from the first frame, skins every Gaussian kernel to nearby
+nodes by inverse-distance weights, and simulates the nodes with a differentiable
+spring-mass integrator (semi-implicit Euler with substeps, gravity, damping, ground
+collision with friction). The per-node spring stiffness (and damping, plus a few global
+physical parameters) is learned by back-propagating a *rendering* loss through the
+simulation and the Gaussian rasteriser; when the simulation blows up it retries with a
+halved substep.
 
 What we changed, and why: every method in this comparison is supervised by the same 3D
 sample points rather than by images (the paper adapted all baselines to 3D point
@@ -18,17 +19,17 @@ scenes these are the splat centres; splat covariances are not deformed), (2) the
 rendering loss is replaced by the mean squared point displacement to the tracked observed
 frames (normalised by the rest bbox diagonal squared; Chamfer distance when the
 observation is untracked), (3) there is no appearance optimisation, (4) the scene's given
-per-point masses are distributed to anchors through the binding instead of a uniform
-density, (5) anchors bound mostly to the scene's ``fixed`` points are pinned, and the floor
+per-point masses are distributed to nodes through the skinning weights instead of a uniform
+density, (5) nodes skinned mostly to the scene's ``fixed`` points are pinned, and the floor
 (friction from the scene, restitution from the config) exists only if the scene has one,
 (6) the stiffness is initialised by a coarse 1-D search over a global log-stiffness
-before Adam refines per-anchor log-stiffness and log-damping (the original starts from a
+before Adam refines per-node log-stiffness and log-damping (the original starts from a
 hand-set value per dataset). The simulator is our Taichi implementation
 (:mod:`baselines.spring_mass.solver`), differentiated with Taichi reverse-mode autodiff.
 
 Rollouts: ``observed`` from rest under the observed gravity; ``novel`` from rest under the
-novel gravity and force (per-point forces pushed to anchors by the binding transpose);
-``future``: anchor positions at the last three observed frames from the binding's
+novel gravity and force (per-point forces pushed to nodes by the skinning transpose);
+``future``: node positions at the last three observed frames from the skinning's
 Tikhonov-regularised least-squares inverse, velocity from the second-order backward
 difference (3 x_T - 4 x_{T-1} + x_{T-2}) / (2 dt); then simulated forward. For untracked
 observations (no correspondence to invert) the future starts from the fitted model's own
@@ -38,7 +39,7 @@ Limits (inherent to an explicit spring-mass model, stated so the table can be re
 stiffness is bounded by the substep budget (``max_substeps`` per frame with
 h = cfl * 2 / (omega + gamma)), so rigid and articulated objects are approximated by the
 stiffest stable springs and sag/wobble; kNN springs may join separate bodies closer than
-``spring_radius`` voxels; points follow interpolated anchor *displacements* (no local
+``spring_radius`` voxels; points follow interpolated node *displacements* (no local
 rotation), which is exact for translations and approximate for large rotations.
 """
 from __future__ import annotations
@@ -52,18 +53,18 @@ import numpy as np
 from gdcore.methods import Diverged, Fitted, NotApplicable, check_rollout
 from gdcore.metrics import chamfer_and_grad
 
-from .binding import Binding, make_anchors, make_binding, make_springs
+from .network import NodeSkinning, make_nodes, make_skinning, make_springs
 
 
 @dataclass
 class SpringGausConfig:
-    n_anchors: int = 300  # target number of voxel anchors
-    random_anchor_frac: float = 0.1  # extra random anchors, fraction of the voxel anchors
-    k_springs: int = 10  # springs per anchor (k nearest anchors)
+    n_nodes: int = 300  # target number of voxel nodes
+    random_node_frac: float = 0.1  # extra random nodes, fraction of the voxel nodes
+    k_springs: int = 10  # springs per node (k nearest nodes)
     spring_radius: float = 2.5  # max spring rest length, in voxel sizes
-    k_bind: int = 6  # anchors per sample point
-    pin_fraction: float = 0.5  # anchors with more binding weight on fixed points are pinned
-    min_anchor_mass_frac: float = 0.2  # anchor mass floor, fraction of the median anchor mass
+    k_skin: int = 6  # nodes per sample point
+    pin_fraction: float = 0.5  # nodes with more skinning weight on fixed points are pinned
+    min_node_mass_frac: float = 0.2  # node mass floor, fraction of the median node mass
     restitution: float = 0.2  # floor restitution (friction comes from the scene)
     drag: float = 0.0  # velocity drag 1/s
     damping_ratio: float = 0.05  # initial dashpot damping ratio c = 2 zeta sqrt(k m)
@@ -84,7 +85,7 @@ class SpringGausConfig:
     progress: bool = False  # force the tqdm bar even when stderr is not a TTY
 
 
-QUICK = dict(n_anchors=60, random_anchor_frac=0.1, k_springs=8, grid_points=4, iters=6, max_substeps=24,
+QUICK = dict(n_nodes=60, random_node_frac=0.1, k_springs=8, grid_points=4, iters=6, max_substeps=24,
              max_fit_seconds=5.0)
 
 
@@ -120,14 +121,14 @@ def _check_config(c: SpringGausConfig) -> None:
         return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and (
             v > lo if strict else v >= lo)
 
-    for name, lo in (("n_anchors", 2), ("k_springs", 1), ("k_bind", 1), ("grid_points", 1), ("min_substeps", 1),
+    for name, lo in (("n_nodes", 2), ("k_springs", 1), ("k_skin", 1), ("grid_points", 1), ("min_substeps", 1),
                      ("iters", 0), ("max_halvings", 0)):
         chk(name, is_int(getattr(c, name, lo), lo), f"an integer >= {lo}")
     chk("max_substeps", is_int(c.max_substeps, max(1, c.min_substeps)), f"an integer >= min_substeps ({c.min_substeps})")
     chk("loss", getattr(c, "loss", "auto") in ("auto", "l2", "chamfer"), "'auto', 'l2' or 'chamfer'")
     for name in ("lr", "cfl", "spring_radius", "max_fit_seconds", "grid_span"):
         chk(name, is_num(getattr(c, name, 1.0), 0), "a finite number > 0")
-    for name in ("random_anchor_frac", "drag", "damping_ratio", "grad_clip", "lsq_damp", "min_anchor_mass_frac"):
+    for name in ("random_node_frac", "drag", "damping_ratio", "grad_clip", "lsq_damp", "min_node_mass_frac"):
         chk(name, is_num(getattr(c, name, 0.0), 0, strict=False), "a finite number >= 0")
     for name in ("pin_fraction", "restitution"):
         chk(name, is_num(getattr(c, name, 0.0), 0, strict=False) and getattr(c, name, 0.0) <= 1, "a number in [0, 1]")
@@ -135,34 +136,34 @@ def _check_config(c: SpringGausConfig) -> None:
 
 @dataclass
 class SpringGausModel:
-    """Fitted payload: the spring network, its binding and the learned log parameters."""
+    """Fitted payload: the spring network, its skinning and the learned log parameters."""
 
     system: object  # solver.SpringSystem
-    binding: Binding
+    skinning: NodeSkinning
     theta_k: np.ndarray  # (A,) log N/m
     theta_c: np.ndarray  # (A,) log N s/m
     config: SpringGausConfig
     fingerprint: str
-    end_state: tuple | None = None  # (x, v) anchors at the end of the fitted observed rollout
+    end_state: tuple | None = None  # (x, v) nodes at the end of the fitted observed rollout
 
 
 def build_system(scene, cfg: SpringGausConfig, seed: int):
-    """(SpringSystem, Binding) for a scene: anchors, springs, binding, masses, pins."""
+    """(SpringSystem, NodeSkinning) for a scene: nodes, springs, skinning, masses, pins."""
     from .solver import SpringSystem
 
     P0 = scene.rest_points
-    idx, voxel = make_anchors(P0, cfg.n_anchors, cfg.random_anchor_frac, seed)
-    binding = make_binding(P0, idx, cfg.k_bind, voxel)
+    idx, voxel = make_nodes(P0, cfg.n_nodes, cfg.random_node_frac, seed)
+    skinning = make_skinning(P0, idx, cfg.k_skin, voxel)
     X0 = P0[idx]
     springs, L0 = make_springs(X0, cfg.k_springs, cfg.spring_radius * voxel)
-    W = binding.weights
-    # anchor mass = sum_i w_ij m_i (total mass preserved), floored so no anchor is weightless
+    W = skinning.weights
+    # node mass = sum_i w_ij m_i (total mass preserved), floored so no node is weightless
     mass = W.T @ scene.mass
-    mass = np.maximum(mass, cfg.min_anchor_mass_frac * float(np.median(mass)))
+    mass = np.maximum(mass, cfg.min_node_mass_frac * float(np.median(mass)))
     wsum = np.asarray(W.sum(0)).ravel()
     fixed_frac = (W.T @ scene.fixed.astype(float)) / np.maximum(wsum, 1e-300)
     pinned = (fixed_frac > cfg.pin_fraction) | scene.fixed[idx]
-    return SpringSystem(X0, mass, pinned, springs, L0), binding
+    return SpringSystem(X0, mass, pinned, springs, L0), skinning
 
 
 class _Adam:
@@ -191,11 +192,11 @@ class SpringGausMethod:
     @staticmethod
     def budget_sweep():
         """(label, overrides) from cheap to expensive for scripts/benchmark.py: spring count
-        (anchors) x Adam iterations x substep cap (which bounds the fittable stiffness)."""
-        return [("a100-it15-s40", {"n_anchors": 100, "iters": 15, "max_substeps": 40}),
-                ("a200-it30-s80", {"n_anchors": 200, "iters": 30, "max_substeps": 80}),
-                ("a300-it60-s160", {}),
-                ("a600-it60-s160", {"n_anchors": 600})]
+        (nodes) x Adam iterations x substep cap (which bounds the fittable stiffness)."""
+        return [("n100-it15-s40", {"n_nodes": 100, "iters": 15, "max_substeps": 40}),
+                ("n200-it30-s80", {"n_nodes": 200, "iters": 30, "max_substeps": 80}),
+                ("n300-it60-s160", {}),
+                ("n600-it60-s160", {"n_nodes": 600})]
 
     # ------------------------------------------------------------------ helpers
     @staticmethod
@@ -210,7 +211,7 @@ class SpringGausMethod:
 
     @staticmethod
     def _points(model: SpringGausModel, scene, X):
-        P = model.binding.points(scene.rest_points, X, model.system.rest)
+        P = model.skinning.points(scene.rest_points, X, model.system.rest)
         P[..., scene.fixed, :] = scene.rest_points[scene.fixed]
         return P
 
@@ -223,9 +224,9 @@ class SpringGausMethod:
         if scene.fixed.all():
             raise NotApplicable("every point is fixed: nothing to simulate")
         t_start = time.perf_counter()
-        system, binding = build_system(scene, cfg, seed)
+        system, skinning = build_system(scene, cfg, seed)
         solver = self._solver(system, scene, cfg)
-        A = system.n_anchors
+        A = system.n_nodes
         loss_kind = cfg.loss if cfg.loss != "auto" else ("l2" if obs.tracked else "chamfer")
         if loss_kind == "l2" and not obs.tracked:
             raise NotApplicable("l2 loss needs tracked observations (use loss='chamfer')")
@@ -233,14 +234,14 @@ class SpringGausMethod:
         T = obs.n_frames
         dt = float(scene.dt)
         g = np.asarray(obs.gravity, float)
-        fext = binding.weights.T @ obs.external_force(scene.n_points)
+        fext = skinning.weights.T @ obs.external_force(scene.n_points)
         X0 = system.rest
         V0 = np.zeros_like(X0)
         fixed = scene.fixed
 
         def loss_grad(X):
             """Loss over frames 1..T-1 and dL/dX (T, A, 3)."""
-            P = self._points(SpringGausModel(system, binding, None, None, cfg, ""), scene, X)
+            P = self._points(SpringGausModel(system, skinning, None, None, cfg, ""), scene, X)
             G = np.zeros_like(P)
             if loss_kind == "l2":
                 R = P[1:] - obs.points[1:]
@@ -254,8 +255,8 @@ class SpringGausMethod:
                     vals.append(v_)
                     G[t] = g_ / (T - 1)
                 val = float(np.mean(vals))
-            G[:, fixed] = 0.0  # reported at rest: no dependence on the anchors
-            return val, binding.pull_back(G)
+            G[:, fixed] = 0.0  # reported at rest: no dependence on the nodes
+            return val, skinning.pull_back(G)
 
         # bounds of the log parameters: stiffness must stay stable at max_substeps
         th_hi = solver.max_log_stiffness(dt)
@@ -304,7 +305,7 @@ class SpringGausMethod:
         if best[1] is None:
             raise Diverged("spring_gaus: every initial stiffness diverged")
         theta_k, theta_c = solver.project_stable(np.full(A, best[1]), damping_for(np.full(A, best[1])), dt)
-        # 2) Adam on per-anchor log-stiffness and log-damping
+        # 2) Adam on per-node log-stiffness and log-damping
         lr = cfg.lr
         opt_k, opt_c = _Adam(lr), _Adam(lr)
         n_worse = 0
@@ -362,7 +363,7 @@ class SpringGausMethod:
         if scene.floor is None:
             skipped.append("no floor contact (scene has no floor)")
         if not system.pinned.any():
-            skipped.append("no pinned anchors (scene has no fixed points)")
+            skipped.append("no pinned nodes (scene has no fixed points)")
         if scene.representation == "gaussians":
             skipped.append("no covariance update (splat centres only, as the point supervision)")
         else:
@@ -372,15 +373,15 @@ class SpringGausMethod:
             loss=loss_kind, final_loss=float(best_loss), initial_loss=float(history[0]) if history else float(best_loss),
             grid_log_k=[float(v) for v in grid], grid_losses=[float(v) for v in grid_losses],
             loss_history=[float(v) for v in history], iters_run=len(history), final_lr=float(lr),
-            n_anchors=int(A), n_springs=int(system.n_springs), n_pinned=int(system.pinned.sum()),
-            voxel=float(binding.voxel), substeps_per_frame=int(solver.last_substeps or 0),
+            n_nodes=int(A), n_springs=int(system.n_springs), n_pinned=int(system.pinned.sum()),
+            voxel=float(skinning.voxel), substeps_per_frame=int(solver.last_substeps or 0),
             stiffness_median=float(np.median(k_e)), stiffness_min=float(k_e.min()) if len(k_e) else 0.0,
             stiffness_max=float(k_e.max()) if len(k_e) else 0.0, damping_median=float(np.median(c_e)) if len(c_e) else 0.0,
             fit_time_s=float(fit_time), config=asdict(cfg), skipped=skipped,
-            anchor_mass_total=float(system.mass.sum()), scene_mass_total=float(scene.total_mass),
+            node_mass_total=float(system.mass.sum()), scene_mass_total=float(scene.total_mass),
             tape_bytes=int(72 * ((T - 1) * int(solver.last_substeps or 0) + 1) * A),  # x, v, f per substep (f64)
         )
-        model = SpringGausModel(system, binding, theta_k, theta_c, cfg, scene.fingerprint(), (X[-1], V[-1]))
+        model = SpringGausModel(system, skinning, theta_k, theta_c, cfg, scene.fingerprint(), (X[-1], V[-1]))
         return Fitted(self.name, model, info)
 
     # ------------------------------------------------------------------ rollout
@@ -394,7 +395,7 @@ class SpringGausMethod:
         cfg = model.config
         system = model.system
         solver = self._solver(system, scene, cfg)
-        fext = model.binding.weights.T @ seg.external_force(scene.n_points)
+        fext = model.skinning.weights.T @ seg.external_force(scene.n_points)
         g = np.asarray(seg.gravity, float)
         X0 = system.rest
         dt = float(scene.dt)
@@ -412,15 +413,15 @@ class SpringGausMethod:
         return check_rollout(self._points(model, scene, X), scene, segment)
 
     def future_start(self, model: SpringGausModel, scene):
-        """Anchor state (x, v) (A,3) at the last observed frame (see the module docstring)."""
+        """Node state (x, v) (A,3) at the last observed frame (see the module docstring)."""
         obs = scene.observed
         dt = float(scene.dt)
-        system, binding = model.system, model.binding
+        system, skinning = model.system, model.skinning
         if not obs.tracked:
             return model.end_state
         damp = model.config.lsq_damp
         T = obs.n_frames
-        xs = [binding.invert(scene.rest_points, obs.points[T - 1 - i], system.rest, damp) for i in range(min(3, T))]
+        xs = [skinning.invert(scene.rest_points, obs.points[T - 1 - i], system.rest, damp) for i in range(min(3, T))]
         x = xs[0]
         if T >= 3:
             v = (3 * xs[0] - 4 * xs[1] + xs[2]) / (2 * dt)  # O(dt^2) backward difference

@@ -19,9 +19,9 @@ def _beam_scene(n=300, T=12, T2=6, T3=8, seed=0, untracked=False):
     pts = rng.uniform([0, 0, 0.5], [0.4, 0.1, 0.6], size=(n, 3))
     fixed = pts[:, 0] < 0.05
     sc = make_scene("beam", "points", pts, fixed=fixed, density=500.0)
-    s, b = build_system(sc, make_config({"n_anchors": 120}), seed=99)
+    s, b = build_system(sc, make_config({"n_nodes": 120}), seed=99)
     sol = SpringMassSolver(s, None, max_substeps=400)
-    tk = np.full(s.n_anchors, sol.max_log_stiffness(sc.dt) - 6)
+    tk = np.full(s.n_nodes, sol.max_log_stiffness(sc.dt) - 6)
     tc = np.log(2 * 0.1 * np.sqrt(np.exp(tk) * np.median(s.mass)))
     X, _ = sol.simulate(tk, tc, s.rest, 0 * s.rest, G, 0 * s.rest, T + T2, sc.dt)
     P = b.points(pts, X, s.rest)
@@ -99,7 +99,7 @@ def test_seeded_and_deterministic(beam):
     c = m.fit(beam, cfg, seed=4)
     np.testing.assert_array_equal(a.payload.theta_k, b.payload.theta_k)
     np.testing.assert_array_equal(m.rollout(a, beam, "observed"), m.rollout(b, beam, "observed"))
-    assert not np.array_equal(a.payload.binding.anchor_idx, c.payload.binding.anchor_idx)
+    assert not np.array_equal(a.payload.skinning.node_idx, c.payload.skinning.node_idx)
 
 
 def test_untracked_observations_use_chamfer():
@@ -139,7 +139,7 @@ def test_floor_scene_and_errors(beam, fitted):
     assert not any("floor" in s for s in f.info["skipped"])
     r = m.rollout(f, sc, "observed")
     assert np.isfinite(r).all()
-    # anchors (the simulated bodies) never go below the plane, even long after landing
+    # nodes (the simulated bodies) never go below the plane, even long after landing
     p = f.payload
     X, _ = m._solver(p.system, sc, p.config).simulate_safe(p.theta_k, p.theta_c, p.system.rest, 0 * p.system.rest, G,
                                                            0 * p.system.rest, 40, sc.dt, sc.bbox_diag)
@@ -149,7 +149,7 @@ def test_floor_scene_and_errors(beam, fitted):
 
 def test_recovers_known_stiffness():
     # system identification: observations made by the fitted model class itself (same
-    # anchors/springs, uniform stiffness k_true, damping ratio 0.05) must be explained by a
+    # nodes/springs, uniform stiffness k_true, damping ratio 0.05) must be explained by a
     # stiffness close to k_true. The coarse search has 1 log-unit spacing and Adam refines it.
     rng = np.random.default_rng(7)
     pts = rng.uniform([0, 0, 0.5], [0.3, 0.06, 0.56], size=(200, 3))
@@ -158,7 +158,7 @@ def test_recovers_known_stiffness():
     s, b = build_system(sc, make_config(cfg), seed=0)
     sol = SpringMassSolver(s, None, max_substeps=make_config(cfg).max_substeps)
     th_true = sol.max_log_stiffness(sc.dt) - 4.0
-    tk = np.full(s.n_anchors, th_true)
+    tk = np.full(s.n_nodes, th_true)
     tc = np.log(2 * 0.05 * np.sqrt(np.exp(tk) * np.median(s.mass)))
     T = 20
     X, _ = sol.simulate(tk, tc, s.rest, 0 * s.rest, G, 0 * s.rest, T, sc.dt)
@@ -174,7 +174,7 @@ def test_recovers_known_stiffness():
 def test_adjoint_and_taichi_autodiff_fits_agree(beam):
     # the fit's gradient path is interchangeable: Taichi autodiff of the substep kernel and the
     # hand-written adjoint give the same Adam trajectory (to round-off)
-    cfg = {"preset": "quick", "iters": 3, "grid_points": 2, "n_anchors": 30}
+    cfg = {"preset": "quick", "iters": 3, "grid_points": 2, "n_nodes": 30}
     a = SpringGausMethod().fit(beam, {**cfg, "gradient": "adjoint"}, seed=0)
     b = SpringGausMethod().fit(beam, {**cfg, "gradient": "autodiff"}, seed=0)
     np.testing.assert_allclose(a.info["loss_history"], b.info["loss_history"], rtol=1e-9)

@@ -1,9 +1,9 @@
 """Tests of the Taichi spring-mass solver (baselines/spring_mass/solver.py): kernels, contact,
-gradients, binding. The closed-form physics cases are in tests/physics/test_spring_physics.py."""
+gradients, skinning. The closed-form physics cases are in tests/physics/test_spring_physics.py."""
 import numpy as np
 import pytest
 
-from baselines.spring_mass.binding import make_anchors, make_binding, make_springs
+from baselines.spring_mass.network import make_nodes, make_skinning, make_springs
 from baselines.spring_mass.solver import Contact, SpringMassSolver, SpringSystem
 from gdcore.methods import Diverged
 
@@ -73,11 +73,11 @@ def _cube_system(n_side=3, spacing=0.05, z0=0.3, mass=0.01):
 
 
 def test_floor_dropped_body_comes_to_rest():
-    # A damped cube dropped from 0.3 m: no anchor ever goes below the plane, it comes to
+    # A damped cube dropped from 0.3 m: no node ever goes below the plane, it comes to
     # rest on it (kinetic energy a tiny fraction of the released m g h) and friction stops
     # an initial sideways slide.
     sys_ = _cube_system()
-    A = sys_.n_anchors
+    A = sys_.n_nodes
     sol = SpringMassSolver(sys_, Contact(z=0.0, friction=0.5, restitution=0.3))
     tk = np.full(A, np.log(200.0))
     tc = np.full(A, np.log(0.3))
@@ -95,7 +95,7 @@ def test_floor_dropped_body_comes_to_rest():
     assert X[-1, :, 0].mean() < X0[-1, :, 0].mean() - 0.05
 
 
-def test_pinned_anchors_stay_put():
+def test_pinned_nodes_stay_put():
     rng = np.random.default_rng(3)
     pinned = np.array([True, False, True, False, False, False])
     sys_ = _complete_system(6, rng, pinned=pinned)
@@ -148,28 +148,28 @@ def test_gradient_vs_finite_differences(floor):
     np.testing.assert_allclose(gc, gc2, rtol=1e-10, atol=1e-14 * scale)
 
 
-def test_binding_partition_of_unity_and_rest():
+def test_skinning_partition_of_unity_and_rest():
     rng = np.random.default_rng(5)
     pts = rng.uniform(size=(400, 3)) * [0.3, 0.2, 0.1]
-    idx, voxel = make_anchors(pts, 40, 0.1, seed=0)
+    idx, voxel = make_nodes(pts, 40, 0.1, seed=0)
     assert len(np.unique(idx)) == len(idx)
-    b = make_binding(pts, idx, 6, voxel)
+    b = make_skinning(pts, idx, 6, voxel)
     np.testing.assert_allclose(np.asarray(b.weights.sum(1)).ravel(), 1.0, atol=1e-14)
     assert (b.weights.data > 0).all()
     X0 = pts[idx]
     np.testing.assert_array_equal(b.points(pts, X0, X0), pts)  # exact at rest
-    # partition of unity: a rigid translation of the anchors translates every point
+    # partition of unity: a rigid translation of the nodes translates every point
     shift = np.array([0.1, -0.2, 0.3])
     np.testing.assert_allclose(b.points(pts, X0 + shift, X0), pts + shift, atol=1e-14)
-    # an anchor's own point binds (almost) only to it
+    # a node's own point is skinned (almost) only to it
     own = np.asarray(b.weights[idx, np.arange(len(idx))]).ravel()
     assert own.min() > 0.9
-    # least-squares inverse recovers anchor displacements that generated the points
+    # least-squares inverse recovers node displacements that generated the points
     U = rng.normal(size=X0.shape) * 0.01
     P = b.points(pts, X0 + U, X0)
     np.testing.assert_allclose(b.invert(pts, P, X0, damp=1e-8), X0 + U, atol=1e-6)
     # seeded
-    idx2, _ = make_anchors(pts, 40, 0.1, seed=0)
+    idx2, _ = make_nodes(pts, 40, 0.1, seed=0)
     np.testing.assert_array_equal(idx, idx2)
 
 
@@ -177,7 +177,7 @@ def test_divergence_recovery_and_diverged():
     # far too few substeps for the stiffness: the run blows up, is detected, and recovered by
     # halving the substep; with no halvings allowed it raises Diverged.
     sys_ = _cube_system()
-    A = sys_.n_anchors
+    A = sys_.n_nodes
     tk = np.full(A, np.log(2000.0))
     tc = np.full(A, np.log(1e-3))
     x0 = sys_.rest * 1.05
@@ -194,7 +194,7 @@ def test_divergence_recovery_and_diverged():
 
 
 def test_gradient_through_bounces_time_of_impact():
-    # A mass on a spring hanging from a pinned anchor bounces on the floor several times. With
+    # A mass on a spring hanging from a pinned node bounces on the floor several times. With
     # the time-of-impact contact the discrete positions are continuous in the stiffness, so
     # the pathwise gradient of a loss on the whole trajectory matches central differences
     # (without it the collision step jumps between substeps and the gradient misses

@@ -20,7 +20,7 @@ shells, which is what the cantilever case compares with Euler-Bernoulli.
 import numpy as np
 import pytest
 
-from baselines.spring_mass.binding import make_springs
+from baselines.spring_mass.network import make_springs
 from baselines.spring_mass.solver import Contact, SpringMassSolver, SpringSystem, lattice_young_modulus
 
 G = np.array([0.0, 0.0, -9.81])
@@ -28,7 +28,7 @@ NO_DAMPING = -80.0  # log dashpot (N s/m): c = 1.8e-35, i.e. none
 
 
 def lattice(shape, a, origin=(0.0, 0.0, 0.0), rho=1000.0, shells=3, pinned=None):
-    """Simple-cubic lattice of nx x ny x nz anchors spaced a (m), each of mass rho a^3 (kg), with
+    """Simple-cubic lattice of nx x ny x nz nodes spaced a (m), each of mass rho a^3 (kg), with
     springs to the first ``shells`` neighbour shells (1: edges, 2: + face diagonals, 3: + body
     diagonals)."""
     axes = [np.arange(n) * a for n in shape]
@@ -41,8 +41,8 @@ def lattice(shape, a, origin=(0.0, 0.0, 0.0), rho=1000.0, shells=3, pinned=None)
 
 
 def uniform(system, k, c=None):
-    """Per-anchor log parameters giving every spring stiffness k (N/m) and dashpot c (N s/m)."""
-    A = system.n_anchors
+    """Per-node log parameters giving every spring stiffness k (N/m) and dashpot c (N s/m)."""
+    A = system.n_nodes
     return np.full(A, np.log(k)), np.full(A, NO_DAMPING if c is None else np.log(c))
 
 
@@ -53,7 +53,7 @@ def test_free_fall_is_the_discrete_closed_form():
     sys_ = lattice((3, 3, 3), 0.05)
     sol = SpringMassSolver(sys_, None)
     tk, tc = uniform(sys_, 100.0, 0.1)
-    A = sys_.n_anchors
+    A = sys_.n_nodes
     v0 = np.tile([0.3, -0.2, 1.0], (A, 1))
     dt, n_sub, T = 1 / 30, 7, 31
     X, V = sol.simulate(tk, tc, sys_.rest, v0, G, np.zeros((A, 3)), T, dt, n_sub=n_sub)
@@ -73,7 +73,7 @@ def test_linear_and_angular_momentum_are_conserved():
     round-off (see module docstring), while the body deforms and spins."""
     rng = np.random.default_rng(0)
     sys_ = lattice((4, 3, 3), 0.05)
-    A = sys_.n_anchors
+    A = sys_.n_nodes
     sol = SpringMassSolver(sys_, None)
     tk, tc = uniform(sys_, 200.0, 0.05)
     x0 = sys_.rest + 0.005 * rng.normal(size=(A, 3))
@@ -98,7 +98,7 @@ def test_energy_bounded_without_damping():
     below w h, and halving h halves it (first order)."""
     rng = np.random.default_rng(1)
     sys_ = lattice((3, 3, 2), 0.05)
-    A = sys_.n_anchors
+    A = sys_.n_nodes
     sol = SpringMassSolver(sys_, None)
     tk = np.log(rng.uniform(20, 60, A))
     tc = np.full(A, NO_DAMPING)
@@ -120,7 +120,7 @@ def test_energy_bounded_without_damping():
 
 
 def test_pendulum_small_amplitude_period():
-    """A bob (m) on a stiff spring from a pinned anchor, released at theta0 = 0.05 rad: period
+    """A bob (m) on a stiff spring from a pinned node, released at theta0 = 0.05 rad: period
     T = 2 pi sqrt(l/g) (1 + theta0^2/16) with l = L0 + m g / k the statically stretched
     length. Left over: the spring-pendulum coupling (stretch changes with the swing, relative
     size (w_p / w_s)^2 = m g / (k l) ~ 1e-4 here), the integrator's period bias (w_s h)^2/24 on
@@ -154,14 +154,14 @@ def test_pendulum_small_amplitude_period():
 @pytest.mark.parametrize("floor_z", [0.0, -0.3])
 def test_floor_rest_height_and_no_penetration(floor_z):
     """A damped 10 cm lattice cube dropped from 5 cm above the plane comes to rest on it: no
-    anchor is ever below the plane (the contact clamps z), and at rest the lowest anchors are
+    node is ever below the plane (the contact clamps z), and at rest the lowest nodes are
     on it within 2 % of the size, the top at the static height H - (compression under its
     own weight) within 2 % of H. Compression of a column under its own weight:
     rho g H^2 / (2 E) with the lattice modulus E = 2.7 k / a (3 shells), 0.2 % of H here."""
     a, n = 0.025, 5
     H = a * (n - 1)
     sys_ = lattice((n, n, n), a, origin=(0.0, 0.0, floor_z + 0.05))
-    A = sys_.n_anchors
+    A = sys_.n_nodes
     k = 2000.0
     tk, tc = uniform(sys_, k, 0.5)
     sol = SpringMassSolver(sys_, Contact(z=floor_z, friction=0.5, restitution=0.0))
@@ -176,7 +176,7 @@ def test_floor_rest_height_and_no_penetration(floor_z):
 
 
 def _hang(k, n=6, m=0.05, a=0.05, c=20.0):
-    """A chain of n free masses m (kg) below a pinned anchor, springs k (N/m) and dashpots c
+    """A chain of n free masses m (kg) below a pinned node, springs k (N/m) and dashpots c
     (N s/m), released at rest length under gravity for T = 4 s. Returns (tip drop below its
     rest position, closed form, T, slowest decay rate): spring j (counted from the tip) carries
     j m g, so it stretches j m g / k and the tip drops delta = m g n (n + 1) / (2 k) (exact:
@@ -211,14 +211,14 @@ def _cantilever_tip(n_thick, L_over_b=8, b=0.04, E=3e6, rho=100.0, shells=3):
     """Static tip deflection (m) of a lattice cantilever under gravity and its Euler-Bernoulli
     value w = rho g A L^4 / (8 E I) = 3 rho g L^4 / (2 E b^2), E the lattice modulus.
 
-    n_thick anchors across, spacing a = b / n_thick: each anchor stands for a cube a^3, so the
+    n_thick nodes across, spacing a = b / n_thick: each node stands for a cube a^3, so the
     cross-section is b x b and the mass rho b^2 per length; the root layer is pinned and the
     free length L = L_over_b b runs from it to the tip layer. Relaxed with velocity drag at
     1.5 x the fundamental bending frequency (no effect on the equilibrium)."""
     a = b / n_thick
     nx = L_over_b * n_thick + 1
     sys_ = lattice((nx, n_thick, n_thick), a, rho=rho, shells=shells, pinned=lambda r: r[:, 0] < 0.5 * a)
-    A = sys_.n_anchors
+    A = sys_.n_nodes
     k = E * a / lattice_young_modulus(1.0, 1.0, shells)
     L = a * (nx - 1)
     I = b**4 / 12
@@ -235,8 +235,8 @@ def _cantilever_tip(n_thick, L_over_b=8, b=0.04, E=3e6, rho=100.0, shells=3):
 def test_cantilever_tip_converges_to_euler_bernoulli():
     """Lattice cantilever (L/b = 8, tip deflection ~1 % of L) against Euler-Bernoulli
     w = rho g A L^4 / (8 E I) with the lattice modulus: the error shrinks at first order as the
-    lattice is refined (3, 5, 8 anchors across: measured +98 %, +47 %, +26 %, i.e. about
-    2.5 a / b). The lattice beam is softer: its surface anchors miss the bonds of the bulk
+    lattice is refined (3, 5, 8 nodes across: measured +98 %, +47 %, +26 %, i.e. about
+    2.5 a / b). The lattice beam is softer: its surface nodes miss the bonds of the bulk
     (and bending is carried by the outer fibres), an O(a / b) defect of any finite spring
     lattice; Timoshenko shear adds ~ (b / L)^2 = 1.6 %."""
     ns = (3, 5, 8)

@@ -256,7 +256,7 @@ def test_method_rejects_nonsense_config(method, config, word):
 @pytest.mark.parametrize("method,config", [("gdgen", {"fit": {"n_handles": 0}}),
                                            ("gdgen", {"fit": {"steps_stage1": -5}}),
                                            ("physgaussian", {"n_grid": -3}), ("spring_gaus", {"iters": -1}),
-                                           ("spring_gaus", {"n_anchors": 0})])
+                                           ("spring_gaus", {"n_nodes": 0})])
 def test_method_rejects_nonsense_budgets(method, config):
     from gdcore.methods import get_method
 

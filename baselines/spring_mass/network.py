@@ -1,12 +1,13 @@
-"""Anchors, springs and point-to-anchor binding for the spring-mass baseline (NumPy/SciPy).
+"""The spring network of the spring-mass baseline and the skinning of the sample points to its
+nodes (NumPy/SciPy).
 
-- anchors: voxel down-sampling of the rest points (one representative per occupied voxel:
+- nodes: voxel down-sampling of the rest points (one representative per occupied voxel:
   the point nearest the voxel's centroid; voxel size bisected to hit a target count) plus a
-  seeded random subset of the remaining points (Spring-Gaus's "voxel + random" anchors).
-  Anchors are sample points, so ``anchor_idx`` indexes ``rest_points``.
-- springs: each anchor to its k nearest anchors with rest length <= ``radius`` (m); pairs
+  seeded random subset of the remaining points (Spring-Gaus's "voxel + random" nodes).
+  Nodes are sample points, so ``node_idx`` indexes ``rest_points``.
+- springs: each node to its k nearest nodes with rest length <= ``radius`` (m); pairs
   de-duplicated; rest lengths from the rest state.
-- binding: each point to its ``k_bind`` nearest anchors with normalised inverse-distance
+- skinning: each point to its ``k_skin`` nearest nodes with normalised inverse-distance
   weights w_ij = (1/(d_ij + eps)) / sum_l (1/(d_il + eps)); displacements are interpolated,
   p_i = P0_i + sum_j w_ij (x_j - X0_j), so weights sum to one and points are reproduced
   exactly at rest.
@@ -55,23 +56,23 @@ def voxel_size_for(pts: np.ndarray, target: int, iters: int = 30) -> float:
 
 
 @dataclass
-class Binding:
-    """anchor_idx (A,) indices into the rest points; weights: sparse (N, A) rows sum to 1;
+class NodeSkinning:
+    """node_idx (A,) indices into the rest points; weights: sparse (N, A) rows sum to 1;
     voxel (m) the down-sampling voxel size."""
 
-    anchor_idx: np.ndarray
+    node_idx: np.ndarray
     weights: sp.csr_matrix
     voxel: float
 
     def points(self, rest_points: np.ndarray, X: np.ndarray, X0: np.ndarray) -> np.ndarray:
-        """Point positions (..., N, 3) m from anchor positions X (..., A, 3)."""
+        """Point positions (..., N, 3) m from node positions X (..., A, 3)."""
         D = np.asarray(X) - X0
         if D.ndim == 2:
             return rest_points + self.weights @ D
         return rest_points[None] + np.stack([self.weights @ d for d in D])
 
     def pull_back(self, dL_dP: np.ndarray) -> np.ndarray:
-        """Chain rule through the binding: dL/dX (..., A, 3) = W^T dL/dP."""
+        """Chain rule through the skinning: dL/dX (..., A, 3) = W^T dL/dP."""
         G = np.asarray(dL_dP)
         Wt = self.weights.T.tocsr()
         if G.ndim == 2:
@@ -79,8 +80,8 @@ class Binding:
         return np.stack([Wt @ g for g in G])
 
     def invert(self, rest_points: np.ndarray, P: np.ndarray, X0: np.ndarray, damp: float) -> np.ndarray:
-        """Least-squares anchor positions (A,3) for observed points P (N,3):
-        argmin_u |W u - (P - P0)|^2 + damp^2 |u|^2, X = X0 + u (Tikhonov keeps anchors that few
+        """Least-squares node positions (A,3) for observed points P (N,3):
+        argmin_u |W u - (P - P0)|^2 + damp^2 |u|^2, X = X0 + u (Tikhonov keeps nodes that few
         points see near rest)."""
         from scipy.sparse.linalg import lsqr
 
@@ -90,10 +91,10 @@ class Binding:
         return X0 + U
 
 
-def make_anchors(rest_points: np.ndarray, n_voxel_anchors: int, random_frac: float, seed: int):
-    """(anchor_idx (A,), voxel (m)): voxel representatives + a seeded random subset."""
+def make_nodes(rest_points: np.ndarray, n_voxel_nodes: int, random_frac: float, seed: int):
+    """(node_idx (A,), voxel (m)): voxel representatives + a seeded random subset."""
     pts = np.asarray(rest_points, float)
-    target = int(min(max(n_voxel_anchors, 1), len(pts)))
+    target = int(min(max(n_voxel_nodes, 1), len(pts)))
     voxel = voxel_size_for(pts, target)
     idx = _voxel_representatives(pts, voxel)
     rest = np.setdiff1d(np.arange(len(pts)), idx)
@@ -104,14 +105,14 @@ def make_anchors(rest_points: np.ndarray, n_voxel_anchors: int, random_frac: flo
     return idx, voxel
 
 
-def make_springs(anchors: np.ndarray, k: int, radius: float):
-    """(springs (E,2) int with a<b, rest_len (E,) m): k-nearest-anchor springs no longer
-    than ``radius``; every anchor keeps at least its nearest neighbour."""
-    A = len(anchors)
+def make_springs(nodes: np.ndarray, k: int, radius: float):
+    """(springs (E,2) int with a<b, rest_len (E,) m): k-nearest-node springs no longer
+    than ``radius``; every node keeps at least its nearest neighbour."""
+    A = len(nodes)
     if A < 2:
         return np.zeros((0, 2), np.int64), np.zeros(0)
     kk = min(k + 1, A)
-    d, nb = knn(anchors, anchors, kk)
+    d, nb = knn(nodes, nodes, kk)
     pairs = []
     for i in range(A):
         for r in range(1, kk):
@@ -120,18 +121,18 @@ def make_springs(anchors: np.ndarray, k: int, radius: float):
                 pairs.append((min(a, b), max(a, b)))
     springs = np.unique(np.array(pairs, np.int64), axis=0)
     springs = springs[springs[:, 0] != springs[:, 1]]
-    L0 = np.linalg.norm(anchors[springs[:, 1]] - anchors[springs[:, 0]], axis=1)
+    L0 = np.linalg.norm(nodes[springs[:, 1]] - nodes[springs[:, 0]], axis=1)
     return springs, L0
 
 
-def make_binding(rest_points: np.ndarray, anchor_idx: np.ndarray, k_bind: int, voxel: float) -> Binding:
-    """Normalised inverse-distance binding of every point to its ``k_bind`` nearest anchors."""
+def make_skinning(rest_points: np.ndarray, node_idx: np.ndarray, k_skin: int, voxel: float) -> NodeSkinning:
+    """Normalised inverse-distance skinning of every point to its ``k_skin`` nearest nodes."""
     pts = np.asarray(rest_points, float)
-    anchors = pts[anchor_idx]
-    kk = int(min(k_bind, len(anchors)))
-    d, nb = knn(pts, anchors, kk)
-    eps = 1e-3 * voxel  # an anchor's own point binds (almost) only to it
+    nodes = pts[node_idx]
+    kk = int(min(k_skin, len(nodes)))
+    d, nb = knn(pts, nodes, kk)
+    eps = 1e-3 * voxel  # a node's own point is skinned (almost) only to it
     w = 1.0 / (d + eps)
     w /= w.sum(1, keepdims=True)
-    W = sp.csr_matrix((w.ravel(), (np.repeat(np.arange(len(pts)), kk), nb.ravel())), shape=(len(pts), len(anchors)))
-    return Binding(np.asarray(anchor_idx), W, float(voxel))
+    W = sp.csr_matrix((w.ravel(), (np.repeat(np.arange(len(pts)), kk), nb.ravel())), shape=(len(pts), len(nodes)))
+    return NodeSkinning(np.asarray(node_idx), W, float(voxel))
