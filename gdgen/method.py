@@ -90,6 +90,25 @@ def solver_and_calib_configs(cfg: ReducedMethodConfig):
     return replace(sc, **cfg.solver), replace(cc, **cfg.calib)
 
 
+def solver_overrides(*cals: dict) -> dict:
+    """The SolverConfig fields the rollouts of the calibrations ``cals`` need (their
+    ``"solver_overrides"``, set when a calibration fell back to a more robust solver, see
+    :func:`gdgen.sim.calibrate.calibrate`; later calibrations win)."""
+    out = {}
+    for c in cals:
+        out.update(c.get("solver_overrides") or {})
+    return out
+
+
+def calibrated_solver_config(solver_cfg, cal: dict, *under: dict):
+    """``solver_cfg`` for rollouts under the calibration ``cal``: its stiffness scale and damping
+    and the solver settings its rollouts need (:func:`solver_overrides`). ``under``: the
+    calibrations ``cal`` ran on top of (a continuation calibration on the main one's
+    settings), whose overrides apply first."""
+    return replace(solver_cfg, stiffness_scale=cal["stiffness_scale"], damping=cal["damping"],
+                   **solver_overrides(*under, cal))
+
+
 def fit_reduced(name: str, scene, model, cfg: ReducedMethodConfig, info: dict, seed: int) -> Fitted:
     """Calibrate a ReducedModel on the scene's observed window and package the Fitted."""
     from gdgen.sim.calibrate import calibrate
@@ -108,17 +127,14 @@ def fit_reduced(name: str, scene, model, cfg: ReducedMethodConfig, info: dict, s
             from gdgen.sim.calibrate import calibrate_continuation
 
             # on the solver settings the main calibration's rollouts need (its fallback's)
-            cal_future = calibrate_continuation(model, scene, replace(solver_cfg, **cal.get("solver_overrides", {})),
+            cal_future = calibrate_continuation(model, scene, replace(solver_cfg, **solver_overrides(cal)),
                                                 calib_cfg, main=cal)
     else:
         cal = {"stiffness_scale": cfg.stiffness_scale, "damping": cfg.damping, "loss": float("nan")}
         skipped.append("no calibration (disabled or no observed window)")
     # a calibration that fell back to a more robust solver names the settings its rollouts need
-    future_cfg = solver_cfg if cal_future is None else replace(
-        solver_cfg, stiffness_scale=cal_future["stiffness_scale"], damping=cal_future["damping"],
-        **{**cal.get("solver_overrides", {}), **cal_future.get("solver_overrides", {})})
-    solver_cfg = replace(solver_cfg, stiffness_scale=cal["stiffness_scale"], damping=cal["damping"],
-                         **cal.get("solver_overrides", {}))
+    future_cfg = None if cal_future is None else calibrated_solver_config(solver_cfg, cal_future, cal)
+    solver_cfg = calibrated_solver_config(solver_cfg, cal)
     if cal_future is None:
         future_cfg = solver_cfg
     from gdgen.sim.calibrate import make_solver

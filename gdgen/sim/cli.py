@@ -4,8 +4,10 @@
 Loads a model written by ``gdgen fit`` (:func:`gdgen.fit.load_model`), the scene it was
 fitted to (``--scene``, default the model's scene name), calibrates the global stiffness
 scale and damping on the scene's observed window (unless ``--stiffness-scale`` is given or
-the scene has none), simulates from the rest state under the given gravity (m/s^2) and
-total force (N, split equally over the ``--on`` points) and writes the outputs of
+the scene has none; when that search had to fall back to a more robust solver, the
+simulation uses the settings it names, :func:`gdgen.method.calibrated_solver_config`),
+simulates from the rest state under the given gravity (m/s^2) and total force (N, split
+equally over the ``--on`` points) and writes the outputs of
 :func:`gdgen.sim.outputs.write_outputs` to ``--out``.
 """
 from __future__ import annotations
@@ -56,7 +58,8 @@ def run(args) -> int:
     import numpy as np
 
     from gdgen.fit import load_model
-    from gdgen.method import ReducedMethodConfig, solver_and_calib_configs
+    from gdgen.method import (ReducedMethodConfig, calibrated_solver_config, solver_and_calib_configs,
+                              solver_overrides)
     from gdgen.sim.calibrate import calibrate, make_solver
     from gdgen.sim.outputs import write_outputs
     from scenes.resolve import load_scene
@@ -81,13 +84,13 @@ def run(args) -> int:
         cal = calibrate(model, scene, solver_cfg, calib_cfg)
         print(f"  s = {cal['stiffness_scale']:.4g}, damping = {cal['damping']:.4g} s, "
               f"loss {cal['loss']:.4g} ({cal['evaluations']} rollouts, {cal['time_s']:.1f} s)")
+        if cal.get("fallback"):  # the rollouts need the more robust solver the search fell back to
+            print(f"  calibration fallback: {cal['fallback']}; simulating with {solver_overrides(cal)}")
     else:
         cal = {"stiffness_scale": 1.0, "damping": args.damping or 0.0, "loss": float("nan")}
     if args.damping is not None:
         cal["damping"] = args.damping
-    from dataclasses import replace
-
-    solver_cfg = replace(solver_cfg, stiffness_scale=cal["stiffness_scale"], damping=cal["damping"])
+    solver_cfg = calibrated_solver_config(solver_cfg, cal)
     solver = make_solver(model, scene, solver_cfg)
     gravity = np.asarray(args.gravity if args.gravity is not None else scene.gravity, float)
     forces = None
@@ -102,6 +105,7 @@ def run(args) -> int:
     summary = {"scene": scene.name, "frames": n_frames, "gravity": gravity.tolist(),
                "force": None if args.force is None else list(args.force), "on": args.on,
                "stiffness_scale": cal["stiffness_scale"], "damping_s": cal["damping"],
+               "calibration_fallback": cal.get("fallback"), "solver_overrides": solver_overrides(cal),
                "newton": solver.newton_summary(), "time_s": time.perf_counter() - t0, "outputs": written}
     from gdcore.io import write_json_atomic
 

@@ -144,3 +144,19 @@ def test_robust_solver_fallback_on_inexact_newton_steps(drop):
     solver = make_solver(model, scene, cfg)
     res = solver.simulate(scene.observed.n_frames, solver.control(scene.gravity))
     assert np.isfinite(res.points).all()
+
+
+def test_calibrated_solver_config_applies_scale_damping_and_the_overrides():
+    """The one place a calibration becomes rollout settings (fit_reduced and `gdgen simulate`):
+    (s, gamma) from the calibration, its solver_overrides on top, those of the calibrations it
+    ran on (``under``) first, so the later calibration's win; no overrides, no change."""
+    from gdgen.method import calibrated_solver_config
+
+    main = {"stiffness_scale": 2.0, "damping": 0.01, "solver_overrides": {"substeps": 4, "max_iter": 12}}
+    cont = {"stiffness_scale": 3.0, "damping": 0.02, "solver_overrides": {"substeps": 8}}
+    c = calibrated_solver_config(SOLVER, main)
+    assert (c.stiffness_scale, c.damping, c.substeps, c.max_iter) == (2.0, 0.01, 4, 12)
+    c = calibrated_solver_config(SOLVER, cont, main)
+    assert (c.stiffness_scale, c.damping, c.substeps, c.max_iter) == (3.0, 0.02, 8, 12)
+    c = calibrated_solver_config(SOLVER, {"stiffness_scale": 1.5, "damping": 0.0, "loss": float("nan")})
+    assert c == replace(SOLVER, stiffness_scale=1.5, damping=0.0)

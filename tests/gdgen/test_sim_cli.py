@@ -65,3 +65,45 @@ def test_gaussian_outputs_follow_deformation_gradient(tmp_path):
     want = F @ g.covariances @ F.T
     # PLY stores float32 log-scales and quaternions: compare at float32 precision
     np.testing.assert_allclose(g1.covariances, want, rtol=1e-4, atol=1e-4 * np.abs(want).max())
+
+
+def test_simulate_cli_uses_the_solver_a_calibration_fell_back_to(tmp_path, monkeypatch):
+    """A calibration whose search fell back to a more robust solver names the settings its
+    (s, gamma) needs in ``solver_overrides``; `gdgen simulate` simulates with them, as the
+    comparison method does (gdgen.method.calibrated_solver_config). Here the calibration is
+    replaced by one that fell back to 3 backward-Euler substeps per frame: 4 frames then take
+    3 x 3 Newton-solved steps instead of 3."""
+    fit = pytest.importorskip("gdgen.fit")
+    import gdgen.sim.calibrate as calibrate_mod
+    from gdgen.cli import main
+    from scenes.observation import read_observation, write_observation
+    from scenes.scene import Segment
+
+    X, v = lattice_box([0.2, 0.05, 0.05], [8, 2, 2])
+    obs = Segment(time=np.arange(4) / 30.0, gravity=np.array([0.0, 0.0, -9.81]), points=np.stack([X] * 4))
+    scene = make_scene("clibar", "points", X, volume=np.full(len(X), v), fixed=X[:, 0] < X[:, 0].min() + 1e-9,
+                       observed=obs)
+    h5 = tmp_path / "bar.h5"
+    write_observation(h5, scene)
+    scene = read_observation(h5)
+    res = fit.fit_eigenmodes_geometry_only(scene, {"preset": "quick", "steps_notraj": 5}, seed=0, progress=False)
+    model_path = tmp_path / "bar.pt"
+    fit.save_model(model_path, res, scene)
+    calls = []
+
+    def fell_back(model, scene_, solver_cfg, calib_cfg):
+        calls.append(solver_cfg.substeps)
+        return {"stiffness_scale": 1.0, "damping": 0.0, "loss": 0.01, "evaluations": 1, "time_s": 0.0,
+                "fallback": "every candidate diverged; robust solver (3 substeps per frame)",
+                "solver_overrides": {"substeps": 3 * solver_cfg.substeps}}
+
+    monkeypatch.setattr(calibrate_mod, "calibrate", fell_back)
+    out = tmp_path / "sim"
+    assert main(["simulate", str(model_path), "--scene", str(h5), "--frames", "4", "--out", str(out),
+                 "--no-snapshot", "--preset", "quick"]) == 0
+    assert calls == [1]  # the calibration ran (on the plain solver: one step per frame)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["newton"]["steps"] == 3 * 3
+    assert summary["solver_overrides"] == {"substeps": 3}
+    assert summary["calibration_fallback"].startswith("every candidate diverged")
+    assert np.isfinite(np.load(out / "points.npy")).all()
