@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gdcore.io import atomic_path
+from gdcore.io import atomic_path, write_text_atomic
 from gdcore.provenance import describe_code_change
 
 try:
@@ -182,15 +182,7 @@ class Entry:
         rec = {k: v for k, v in rec.items() if k not in ("record_sha256", "cached", "cache_miss")}
         rec = json.loads(canonical_json(rec))  # exactly what reads back
         rec["record_sha256"] = hashlib.sha256(canonical_json(rec).encode()).hexdigest()
-        tmp, commit = atomic_path(self.result)
-        try:
-            with open(tmp, "w") as f:
-                f.write(json.dumps(rec, indent=2, sort_keys=True))
-            commit()
-        except BaseException:
-            if os.path.exists(tmp):
-                os.remove(tmp)
-            raise
+        write_text_atomic(self.result, json.dumps(rec, indent=2, sort_keys=True))
         return rec
 
     def clear(self) -> None:

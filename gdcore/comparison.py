@@ -563,18 +563,12 @@ snapshots.png is a report artefact: when it cannot be rendered the run prints a 
 the exit code still reflects the table."""
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="compare.py", epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Fit every method on a scene's observed window, roll each out (reconstruction, future, novel force) "
-                    "as a physics simulation, and score all with one metric (Chamfer / rest bbox diagonal), timed.")
-    p.add_argument("--scene", required=True,
-                   help="a registry name (e.g. cabinet), 'all' (the paper's eight table scenes), or a path to an "
-                        "observation HDF5 file")
+def add_run_arguments(p: argparse.ArgumentParser, out_default: str) -> None:
+    """The flags a comparison run and a suite run share (``compare.py --scene`` / ``--suite``)."""
     p.add_argument("--methods", default=",".join(method_names()),
                    help=f"comma-separated subset of {','.join(method_names())} (default: all); an out-of-tree method "
                         "can be given as package.module:Factory")
-    p.add_argument("--out", default=None, help="output directory (default runs/<scene>/)")
+    p.add_argument("--out", default=None, help=f"output directory (default {out_default})")
     p.add_argument("--seed", type=int, default=0, help="seed for every stochastic step (default 0)")
     p.add_argument("--arch", default="cpu", help="Taichi arch: cpu (default), cuda, vulkan, ...")
     p.add_argument("--quick", action="store_true", help="tiny budgets (smoke test; numbers are not the paper's)")
@@ -584,6 +578,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--variant", action="append", default=[], metavar="TAG=METHOD:JSON",
                    help="an extra row: METHOD with config overrides, e.g. "
                         "'gdgen+gate=gdgen:{\"fit\": {\"dirichlet_gate\": true}}' (repeatable)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="compare.py", epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Fit every method on a scene's observed window, roll each out (reconstruction, future, novel force) "
+                    "as a physics simulation, and score all with one metric (Chamfer / rest bbox diagonal), timed.")
+    p.add_argument("--scene", required=True,
+                   help="a registry name (e.g. cabinet), 'all' (the paper's eight table scenes), or a path to an "
+                        "observation HDF5 file")
+    add_run_arguments(p, out_default="runs/<scene>/")
     return p
 
 

@@ -40,7 +40,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from gdcore.comparison import SEGMENTS, parse_variant, run_comparison
+from gdcore.comparison import SEGMENTS, add_run_arguments, parse_variant, run_comparison
 from gdcore.io import atomic_path, write_json_atomic, write_text_atomic
 from gdcore.methods import method_names
 from gdcore.provenance import run_provenance
@@ -500,18 +500,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"a suite name ({', '.join(suite_names())}) or package.module:attr naming a gdcore.suite.Suite")
     p.add_argument("--families", default=None, help="comma-separated families to run (default: all)")
     p.add_argument("--limit", type=int, default=None, help="run only the first N selected scenes (suite order)")
-    p.add_argument("--methods", default=",".join(method_names()),
-                   help=f"comma-separated subset of {','.join(method_names())} (default: all); an out-of-tree method "
-                        "can be given as package.module:Factory")
-    p.add_argument("--out", default=None, help="output directory (default runs/suite-<suite>/)")
-    p.add_argument("--seed", type=int, default=0, help="seed of every method's stochastic steps (default 0)")
-    p.add_argument("--arch", default="cpu", help="Taichi arch: cpu (default), cuda, vulkan, ...")
-    p.add_argument("--quick", action="store_true", help="tiny budgets (smoke test; numbers are not the paper's)")
-    p.add_argument("--force", action="store_true", help="recompute methods whose results are cached")
-    p.add_argument("--no-snapshots", action="store_true", help="skip each scene's snapshots.png (faster)")
-    p.add_argument("--debug", action="store_true", help="show tracebacks")
-    p.add_argument("--variant", action="append", default=[], metavar="TAG=METHOD:JSON",
-                   help="an extra row: METHOD with config overrides (as compare.py --scene; repeatable)")
+    add_run_arguments(p, out_default="runs/suite-<suite>/")
     return p
 
 
