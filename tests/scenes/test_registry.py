@@ -21,13 +21,6 @@ CHEAP = ["two_cube_articulated", "two_cube_discontinuum", "two_cube_soft", "cabi
 SOFT = ["duck", "torus"]
 
 
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    with pytest.MonkeyPatch.context() as mp:
-        d = tmp_path_factory.mktemp("gdgen_cache")
-        mp.setenv("GDGEN_CACHE", str(d))
-        yield d
-
 
 def _rigid_within(points: np.ndarray, sel: np.ndarray, k: int = 60) -> float:
     """Max relative change of pairwise distances among (a subset of) the selected points."""

@@ -25,13 +25,6 @@ SOLREF_TIME = 0.02
 FLOOR_TOL = {"pile-bullet": 2e-3, "soft-solid": 5e-3, "soft-on-rigid": 5e-3}
 
 
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    with pytest.MonkeyPatch.context() as mp:
-        d = tmp_path_factory.mktemp("gdgen_cache")
-        mp.setenv("GDGEN_CACHE", str(d))
-        yield d
-
 
 def _first(family: str):
     return next(z for z in zoo_scenes() if z.family == family)
