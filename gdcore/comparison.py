@@ -116,7 +116,7 @@ def run_worker(method: str, scene_spec: str, out_dir: str, seed: int, arch: str,
     returns its result record with their checksums (``files``); the caller commits the record as
     the entry's result.json. ``tag`` names the output folder (several configs of one method)."""
     from gdcore.methods import Diverged, NotApplicable, check_rollout, get_method
-    from gdcore.runtime import ensure_init
+    from gdcore.runtime import compile_seconds, ensure_init
 
     ensure_init(arch)
     scene = load_scene(scene_spec)
@@ -127,9 +127,12 @@ def run_worker(method: str, scene_spec: str, out_dir: str, seed: int, arch: str,
     preds: dict[str, np.ndarray] = {}
     try:
         m = get_method(method)
-        t0 = time.perf_counter()
+        c_start = compile_seconds()[0]
+        t0, c0 = time.perf_counter(), c_start
         fitted = m.fit(scene, dict(config), seed)
-        rec["fit_time_s"] = time.perf_counter() - t0
+        c1 = compile_seconds()[0]
+        # times without Taichi's kernel compilation (reported on its own: compile_time_s)
+        rec["fit_time_s"] = time.perf_counter() - t0 - (c1 - c0)
         rec["info"] = fitted.info
         for name in SEGMENTS:
             seg = scene.segment(name)
@@ -137,7 +140,7 @@ def run_worker(method: str, scene_spec: str, out_dir: str, seed: int, arch: str,
                 continue
             if name == "future" and scene.observed is None:
                 continue
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), compile_seconds()[0]
             try:
                 p = check_rollout(m.rollout(fitted, scene, name), scene, name)
             except NotApplicable as e:
@@ -148,7 +151,7 @@ def run_worker(method: str, scene_spec: str, out_dir: str, seed: int, arch: str,
                 rec["segments"][name] = {"status": "failed", "reason": f"{type(e).__name__}: {e}",
                                          "diverged": isinstance(e, Diverged)}
                 continue
-            dt = time.perf_counter() - t0
+            dt = time.perf_counter() - t0 - (compile_seconds()[0] - c0)
             preds[name] = p
             rec["segments"][name] = {"status": "ok", "rollout_time_s": dt, **score_segment(p, seg, scene.bbox_diag)}
     except NotApplicable as e:
@@ -163,6 +166,8 @@ def run_worker(method: str, scene_spec: str, out_dir: str, seed: int, arch: str,
         write_npz_atomic(entry.path(entry.npz), preds)  # for snapshots
         written = [entry.h5, entry.npz]
     rec["files"] = entry.file_records(written)  # hashed from disk: what a later run checks
+    if "fit_time_s" in rec:
+        rec["compile_time_s"] = compile_seconds()[0] - c_start
     rec["peak_rss_mb"] = _peak_rss_mb()
     return rec
 
@@ -477,7 +482,7 @@ def results_markdown(results: dict) -> str:
              f"frames {results['frames']}, seed {results['seed']}, preset {results['preset']}", "",
              "Chamfer (x1, coordinates / rest bbox diagonal) of physics rollouts; L2 = mean tracked distance / diagonal.", ""]
     hdr = ["method"] + [f"{s} CD" for s in segs] + [f"{s} L2" for s in segs] + \
-          ["kinematic-fit CD", "fit s", "rollout s", "peak RSS MB", "code", "cached"]
+          ["kinematic-fit CD", "compile s", "fit s", "rollout s", "peak RSS MB", "code", "cached"]
     lines += ["| " + " | ".join(hdr) + " |", "|" + "---|" * len(hdr)]
     for name, tr in results["trivial"].items():
         row = [f"*{name}*"]
@@ -485,13 +490,14 @@ def results_markdown(results: dict) -> str:
             for s in segs:
                 v = tr.get(s, {}).get(metric)
                 row.append("-" if v is None else f"{v:.4f}")
-        row += ["-", "0", "0", "-", "-", "-"]
+        row += ["-", "0", "0", "0", "-", "-", "-"]
         lines.append("| " + " | ".join(row) + " |")
     notes = _Notes()
     for m, rec in results["methods"].items():
         row = [m] + [_cell(rec, s, "chamfer", notes) for s in segs] + [_cell(rec, s, "l2", notes) for s in segs]
         kin = (rec.get("info") or {}).get("kinematic_fit") if rec.get("status") == "ok" else None
         row.append(f"{kin['chamfer']:.4f}" if isinstance(kin, dict) and "chamfer" in kin else "-")
+        row.append(f"{rec['compile_time_s']:.1f}" if "compile_time_s" in rec else "-")
         row.append(f"{rec['fit_time_s']:.1f}" if "fit_time_s" in rec else "-")
         rt = [s.get("rollout_time_s", 0.0) for s in rec.get("segments", {}).values() if s.get("status") == "ok"]
         row.append(f"{sum(rt):.1f}" if rt else "-")
@@ -534,12 +540,14 @@ def paper_tables(all_results: list[dict], methods: list[str]) -> str:
         for m in methods:
             out.append(f"| {m} | " + " | ".join(_cell(r["methods"].get(m), seg, "chamfer", notes) for r in all_results) + " |")
         out += [""] + notes.lines() + [""]
-    out += ["### Fit time (s) / peak RSS (MB)", "", "| method | " + " | ".join(scenes) + " |", "|---|" + "---|" * len(scenes)]
+    out += ["### Compile time (s) / fit time without compile (s) / peak RSS (MB)", "", "| method | " + " | ".join(scenes) + " |", "|---|" + "---|" * len(scenes)]
     for m in methods:
         cells = []
         for r in all_results:
             rec = r["methods"].get(m, {})
-            cells.append(f"{rec['fit_time_s']:.1f} / {rec.get('peak_rss_mb', 0):.0f}" if "fit_time_s" in rec else "-")
+            comp = f"{rec['compile_time_s']:.1f}" if "compile_time_s" in rec else "-"
+            cells.append(f"{comp} / {rec['fit_time_s']:.1f} / {rec.get('peak_rss_mb', 0):.0f}" if "fit_time_s" in rec
+                         else "-")
         out.append(f"| {m} | " + " | ".join(cells) + " |")
     return "\n".join(out) + "\n"
 

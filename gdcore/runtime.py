@@ -10,10 +10,16 @@ f32 for speed declare it on their fields explicitly.
 from __future__ import annotations
 
 import os
+import time
 
 os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
 
 _ARCH: str | None = None
+
+#: Taichi compile time of this process: [seconds, specialisations] (see :func:`compile_seconds`)
+_COMPILE = [0.0, 0]
+_LAUNCHED: set[int] = set()  # ids of the compiled kernels (C++ objects, kept alive by Taichi) launched once
+_CLOCK_ON = False
 
 
 def planned_arch() -> str:
@@ -38,6 +44,7 @@ def ensure_init(arch: str | None = None):
             kwargs["cpu_max_num_threads"] = int(os.environ["GDGEN_TI_THREADS"])
         ti.init(arch=getattr(ti, arch), default_fp=ti.f64, offline_cache=True, log_level=ti.WARN, **kwargs)
         _ARCH = arch
+        _install_compile_clock()
     elif arch != _ARCH:
         raise RuntimeError(f"Taichi already initialised on '{_ARCH}', cannot switch to '{arch}' in one process")
     return ti
@@ -46,6 +53,64 @@ def ensure_init(arch: str | None = None):
 def current_arch() -> str | None:
     """The initialised arch, or None before :func:`ensure_init`."""
     return _ARCH
+
+
+def compile_seconds() -> tuple[float, int]:
+    """(seconds, count) of Taichi kernel compilations in this process so far.
+
+    A kernel specialisation (one kernel, one set of template arguments, forward or adjoint) is
+    compiled on its first launch: Python AST -> Taichi IR (``Kernel.materialize``), then the
+    backend compile (LLVM, or a load from the offline cache when it has the kernel). The clock
+    adds the time of that materialisation and of the first launch of each specialisation (which
+    includes one execution of the kernel: negligible next to a compile, the cost of not
+    reaching into the backend). A warm offline cache makes these seconds the cache-load time.
+    Later launches are not counted. Zero before :func:`ensure_init`, or if this Taichi's
+    internals differ from the ones the clock wraps (taichi 1.7.x, pinned).
+    """
+    return _COMPILE[0], _COMPILE[1]
+
+
+def _add_compile(seconds: float, count: int = 1) -> None:
+    _COMPILE[0] += seconds
+    _COMPILE[1] += count
+
+
+def _install_compile_clock() -> None:
+    """Wrap ``Kernel.materialize`` and ``Kernel.launch_kernel`` (once per process) to time
+    first launches; see :func:`compile_seconds`."""
+    global _CLOCK_ON
+    if _CLOCK_ON:
+        return
+    try:
+        from taichi.lang.kernel_impl import Kernel
+    except ImportError:
+        return
+    if not (hasattr(Kernel, "materialize") and hasattr(Kernel, "launch_kernel")):
+        return
+    materialize, launch_kernel = Kernel.materialize, Kernel.launch_kernel
+
+    def timed_materialize(self, key=None, args=None, arg_features=None):
+        if key is not None and key in self.compiled_kernels:
+            return materialize(self, key, args, arg_features)
+        t0 = time.perf_counter()
+        try:
+            return materialize(self, key, args, arg_features)
+        finally:
+            _add_compile(time.perf_counter() - t0, count=0)  # counted at its first launch
+
+    def timed_launch(self, t_kernel, *args):
+        if id(t_kernel) in _LAUNCHED:
+            return launch_kernel(self, t_kernel, *args)
+        _LAUNCHED.add(id(t_kernel))
+        t0 = time.perf_counter()
+        try:
+            return launch_kernel(self, t_kernel, *args)
+        finally:
+            _add_compile(time.perf_counter() - t0)
+
+    Kernel.materialize = timed_materialize
+    Kernel.launch_kernel = timed_launch
+    _CLOCK_ON = True
 
 
 class PreparedLaunch:
@@ -105,7 +170,11 @@ class PreparedLaunch:
             else:
                 raise TypeError(f"argument {i}: unsupported annotation {ann}")
         prog = impl.get_runtime().prog
+        first = id(t_kernel) not in _LAUNCHED
+        _LAUNCHED.add(id(t_kernel))
+        t0 = time.perf_counter()
         self._compiled = prog.compile_kernel(prog.config(), prog.get_device_caps(), t_kernel)
+        _add_compile(time.perf_counter() - t0, count=int(first))  # the compile if first (else a lookup)
         self._prog = prog
         self._ctx = ctx
 

@@ -15,16 +15,28 @@ Arrays (all float64, SI units):
   ``fixed`` (N,) i32, ``x_rest`` (N,) vec3 m;
 - grid (nx,ny,nz): ``grid_mv`` vec3 momentum [kg m/s], ``grid_m`` mass [kg], ``grid_v``
   vec3 velocity [m/s], ``grid_fixed`` i32 (nodes held at zero velocity by fixed particles);
+- P2G scratch: ``R`` (N,) mat3 polar factor, ``mom`` (N,) vec3 kg m/s, ``affine`` (N,) mat3 kg/s
+  (see :func:`p2g_stress`); G2P scratch: ``v_g`` (N,) vec3 m/s, ``C_g`` (N,) mat3 1/s
+  (see :func:`g2p_gather`);
 - material ``E`` (1,) Pa and ``nu`` (1,): ndarrays so Taichi autodiff accumulates dL/dE, dL/dnu.
 
-The substep is ``p2g`` -> ``grid_update`` -> ``g2p``; each kernel only reads arrays it does
-not write (Taichi's autodiff rule), so ``kernel.grad(...)`` of each is exact once the grid
-has been recomputed (difftaichi's recompute-in-backward scheme). Forward substeps on the CPU
-use ``p2g_binned`` instead of ``clear_grid`` + ``p2g``: the same sums, scattered without
-atomics (particles binned, bins coloured); it is not differentiable and never used backward.
+The substep is P2G -> ``grid_update`` -> G2P. P2G is ``p2g_deform`` (F update),
+``polar_factor`` (fixed corotated only), ``p2g_stress`` (stress and what each particle
+scatters) and ``p2g_scatter`` (the B-spline scatter onto the grid); G2P is ``g2p_gather`` (the
+interpolation) and ``g2p_advect`` (position update, particle boundary conditions). Each kernel
+only reads arrays it does not write (Taichi's autodiff rule), so ``kernel.grad(...)`` of each
+is exact once the grid has been recomputed (difftaichi's recompute-in-backward scheme); the
+polar factor's adjoint is the closed form :func:`polar_adjoint`. Forward substeps on the CPU
+scatter with ``bin_particles`` + ``p2g_scatter_colour`` (one launch per colour) instead of
+``clear_grid`` + ``p2g_scatter``: the same sums without atomics; never used backward.
 
-Out-of-bounds safety: particle positions are clamped into the grid interior in ``g2p``
-(velocity component into the wall zeroed), and ``p2g``/``g2p`` additionally clamp the
+Kernels are small and the stencil loops of differentiated kernels are not unrolled, on
+purpose: Taichi's compile time grows much faster than a kernel's size, its reverse mode's
+most, and every fresh machine pays it (the fused P2G's reverse mode did not finish compiling
+in 9 minutes; see docs/decisions.md).
+
+Out-of-bounds safety: particle positions are clamped into the grid interior in ``g2p_advect``
+(velocity component into the wall zeroed), and the scatter and the gather additionally clamp the
 stencil base index, so no write can leave the grid even for NaN or huge positions.
 """
 
@@ -40,6 +52,7 @@ mat3 = ti.types.matrix(3, 3, ti.f64)
 PV = ti.types.ndarray(dtype=vec3, ndim=2)  # (slots, N) vec3
 PM = ti.types.ndarray(dtype=mat3, ndim=2)  # (slots, N) mat3
 CV = ti.types.ndarray(dtype=vec3, ndim=1)  # (N,) vec3
+CM = ti.types.ndarray(dtype=mat3, ndim=1)  # (N,) mat3
 CS = ti.types.ndarray(dtype=ti.f64, ndim=1)  # (N,) or (1,) scalars
 CI = ti.types.ndarray(dtype=ti.i32, ndim=1)  # (N,) ints
 GV = ti.types.ndarray(dtype=vec3, ndim=3)  # grid vec3
@@ -80,8 +93,8 @@ def polar_rotation(F):
 
     R_{k+1} = (g R_k + R_k^{-T} / g) / 2, g = (|R_k^{-1}|_F / |R_k|_F)^(1/2).
 
-    Used instead of ``ti.svd`` because Taichi's 3D SVD has no reverse-mode autodiff; the
-    same function runs forward and backward, so gradients are exact for this stress. For
+    Forward only (:func:`polar_factor`); the gradient through R is the closed form
+    :func:`polar_adjoint`, exact at convergence. For
     det F < 0 it returns the improper orthogonal factor (det R = -1); the volume term of
     the energy then pushes the element back. Near-singular F (|det F| < 1e-12) gives R = I.
     """
@@ -102,96 +115,206 @@ def polar_rotation(F):
 
 
 @ti.func
-def kirchhoff_stress(F, mu, lam, model: ti.template()):
+def kirchhoff_stress(F, R, mu, lam, model: ti.template()):
     """Kirchhoff stress tau = P F^T (Pa) of an isotropic hyperelastic model.
 
     fixed corotated (Stomakhin et al. 2012): psi = mu |F - R|^2 + lam/2 (J-1)^2,
         tau = 2 mu (F - R) F^T + lam (J - 1) J I, with F = R S the polar decomposition
-        (R from :func:`polar_rotation`);
+        (R from :func:`polar_factor`, passed in);
     Neo-Hookean: psi = mu/2 (tr F^T F - 3) - mu log J + lam/2 log^2 J,
-        tau = mu (F F^T - I) + lam log(J) I.
+        tau = mu (F F^T - I) + lam log(J) I (R unused).
     """
     J = F.determinant()
     eye = ti.Matrix.identity(ti.f64, 3)
     tau = ti.Matrix.zero(ti.f64, 3, 3)
     if ti.static(model == FIXED_COROTATED):
-        R = polar_rotation(F)
         tau = 2.0 * mu * (F - R) @ F.transpose() + lam * (J - 1.0) * J * eye
     else:
         tau = mu * (F @ F.transpose() - eye) + lam * ti.log(ti.max(J, J_MIN)) * eye
     return tau
 
 
-@ti.func
-def particle_p2g(p, s_in, s_out, x: ti.template(), v: ti.template(), C: ti.template(), F: ti.template(),
-                 mass: ti.template(), vol: ti.template(), fext: ti.template(), mu, lam, origin, inv_dx, dt, n,
-                 model: ti.template()):
-    """Per-particle part of P2G: writes F[s_out, p] = (I + dt C) F[s_in, p]; returns the stencil
-    ``base``, ``fx`` = X/dx - base, APIC momentum ``mom`` = m v + dt f and ``affine`` =
-    -dt V 4/dx^2 tau + m C (the scatter is done by the caller)."""
-    Xp = (x[s_in, p] - origin) * inv_dx
-    base = stencil_base(Xp, n)
-    fx = Xp - ti.cast(base, ti.f64)
-    new_F = (ti.Matrix.identity(ti.f64, 3) + dt * C[s_in, p]) @ F[s_in, p]
-    F[s_out, p] = new_F
-    tau = kirchhoff_stress(new_F, mu, lam, model)
-    affine = (-dt * vol[p] * 4.0 * inv_dx * inv_dx) * tau + mass[p] * C[s_in, p]
-    mom = mass[p] * v[s_in, p] + dt * fext[p]
-    return base, fx, mom, affine
+@ti.kernel
+def polar_factor(s: ti.i32, F: PM, R_out: CM):
+    """R_out[p] = the orthogonal polar factor of F[s, p] (:func:`polar_rotation`). Forward only:
+    its adjoint is the closed form :func:`polar_adjoint`, not Taichi's reverse mode of the
+    Newton iteration (whose compile takes minutes)."""
+    for p in range(R_out.shape[0]):
+        R_out[p] = polar_rotation(F[s, p])
 
 
 @ti.kernel
-def p2g(
+def polar_adjoint(s: ti.i32, F: PM, R: CM, gR: CM, gF: PM):
+    """gF[s] += dL/dF through R = polar(F), given gR = dL/dR (closed form, no iteration).
+
+    With F = R S, a variation dR = R hat(w) has (tr(S) I - S) w = axial(R^T dF - dF^T R), so
+    dL = <gR, dR> = 2 <R hat(c), dF> with c = (tr(S) I - S)^-1 axial((R^T gR - gR^T R) / 2)
+    (hat(c) v = c x v; axial(M) = (M_21, M_02, M_10)). tr(S) I - S has the eigenvalues
+    s_i + s_j of pairs of singular values, so it is invertible for det F > 0; where it is
+    (nearly) singular, or where the forward kept R = I (|det F| <= 1e-12), no gradient flows
+    through R. Checked against central differences of the polar factor in the tests.
+    """
+    for p in range(R.shape[0]):
+        Fp = F[s, p]
+        Rp = R[p]
+        if ti.abs(Fp.determinant()) > 1e-12:
+            S = Rp.transpose() @ Fp
+            S = 0.5 * (S + S.transpose())
+            Kmat = S.trace() * ti.Matrix.identity(ti.f64, 3) - S
+            M = Rp.transpose() @ gR[p]
+            a = 0.5 * ti.Vector([M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]])
+            detK = Kmat.determinant()
+            if ti.abs(detK) > 1e-12 * (S.norm_sqr() ** 1.5 + 1e-300):
+                c = Kmat.inverse() @ a
+                hat_c = ti.Matrix([[0.0, -c[2], c[1]], [c[2], 0.0, -c[0]], [-c[1], c[0], 0.0]])
+                gF[s, p] += 2.0 * Rp @ hat_c
+
+
+@ti.kernel
+def p2g_deform(s_in: ti.i32, s_out: ti.i32, C: PM, F: PM, dt: ti.f64):
+    """F[s_out] = (I + dt C[s_in]) F[s_in] (the MLS-MPM deformation-gradient update)."""
+    for p in range(F.shape[1]):
+        F[s_out, p] = (ti.Matrix.identity(ti.f64, 3) + dt * C[s_in, p]) @ F[s_in, p]
+
+
+@ti.kernel
+def p2g_stress(
     s_in: ti.i32, s_out: ti.i32,
-    x: PV, v: PV, C: PM, F: PM,
+    v: PV, C: PM, F: PM, R: CM,
     mass: CS, vol: CS, fext: CV, E: CS, nu: CS,
-    origin: vec3, inv_dx: ti.f64, dt: ti.f64, model: ti.template(),
+    inv_dx: ti.f64, dt: ti.f64, model: ti.template(),
+    mom_out: CV, affine_out: CM,
+):
+    """Per-particle half of P2G, after :func:`p2g_deform` (and :func:`polar_factor` for the
+    fixed-corotated model, R its output): what each particle scatters,
+
+    mom_p = m_p v_p + dt f_p (APIC momentum plus the external impulse, kg m/s),
+    affine_p = m_p C_p - dt V_p 4/dx^2 tau_p (kg/s; tau the Kirchhoff stress of F[s_out]).
+
+    P2G is split into deform / polar / stress / scatter kernels because Taichi's compile time
+    grows much faster than a kernel's size, its reverse mode's most: one fused P2G kernel took
+    minutes to compile forward and more backward (see docs/decisions.md).
+    """
+    for p in range(v.shape[1]):
+        mu, lam = lame(E[0], nu[0])
+        tau = kirchhoff_stress(F[s_out, p], R[p], mu, lam, model)
+        affine_out[p] = (-dt * vol[p] * 4.0 * inv_dx * inv_dx) * tau + mass[p] * C[s_in, p]
+        mom_out[p] = mass[p] * v[s_in, p] + dt * fext[p]
+
+
+@ti.func
+def node_weight(off, fx):
+    """Quadratic B-spline weight prod_d N_{off_d}(fx_d) of stencil node ``off`` (vec3 i32, each
+    0..2, static or not) for fx = X/dx - base in [0.5, 1.5)^3:
+    N_0 = (1.5 - f)^2 / 2, N_1 = 0.75 - (f - 1)^2, N_2 = (f - 0.5)^2 / 2."""
+    w = 1.0
+    for d in ti.static(range(3)):
+        f = fx[d]
+        w *= ti.select(off[d] == 0, 0.5 * (1.5 - f) ** 2,
+                       ti.select(off[d] == 1, 0.75 - (f - 1.0) ** 2, 0.5 * (f - 0.5) ** 2))
+    return w
+
+
+@ti.func
+def node_weight_grad(off, fx, inv_dx):
+    """(w, dw/dx_p) of :func:`node_weight` for the particle position x_p (fx = x_p/dx - base):
+    dw/dx_p,d = N'_{off_d}(fx_d) prod_{e != d} N_{off_e}(fx_e) / dx with N'_0 = -(1.5 - f),
+    N'_1 = -2 (f - 1), N'_2 = f - 0.5 (the stencil base is piecewise constant in x_p)."""
+    n = ti.Vector.zero(ti.f64, 3)
+    dn = ti.Vector.zero(ti.f64, 3)
+    for d in ti.static(range(3)):
+        f = fx[d]
+        n[d] = ti.select(off[d] == 0, 0.5 * (1.5 - f) ** 2,
+                         ti.select(off[d] == 1, 0.75 - (f - 1.0) ** 2, 0.5 * (f - 0.5) ** 2))
+        dn[d] = ti.select(off[d] == 0, f - 1.5, ti.select(off[d] == 1, -2.0 * (f - 1.0), f - 0.5))
+    w = n[0] * n[1] * n[2]
+    return w, inv_dx * ti.Vector([dn[0] * n[1] * n[2], n[0] * dn[1] * n[2], n[0] * n[1] * dn[2]])
+
+
+@ti.kernel
+def p2g_scatter(
+    s_in: ti.i32, x: PV, mass: CS, mom: CV, affine: CM,
+    origin: vec3, inv_dx: ti.f64,
     grid_mv: GV, grid_m: GS,
 ):
-    """Particle-to-grid: F[s_out] = (I + dt C) F[s_in]; scatter APIC momentum + stress impulse.
+    """Scatter half of P2G (atomic adds; the grid must be cleared first):
 
-    grid momentum_i += w_ip (m_p v_p + dt f_p + (m_p C_p - dt V_p 4/dx^2 tau_p)(x_i - x_p)),
-    grid mass_i += w_ip m_p (MLS-MPM, quadratic B-spline: D_p^-1 = 4/dx^2).
+    grid momentum_i += w_ip (mom_p + affine_p (x_i - x_p)), grid mass_i += w_ip m_p
+    (MLS-MPM, quadratic B-spline: D_p^-1 = 4/dx^2), with mom, affine from :func:`p2g_stress`.
 
-    Atomic scatter: the differentiable form (``p2g.grad``) and the GPU forward path; the CPU
-    forward path is :func:`p2g_binned` (same sums, no atomics).
+    The differentiable form (``p2g_scatter.grad``) and the GPU forward path; the CPU forward
+    path is :func:`bin_particles` + :func:`p2g_scatter_colour` (same sums, no atomics). Its
+    adjoint is :func:`p2g_scatter_adjoint`.
     """
     for p in range(x.shape[1]):
         n = ti.Vector([grid_m.shape[0], grid_m.shape[1], grid_m.shape[2]])
         dx = 1.0 / inv_dx
-        mu, lam = lame(E[0], nu[0])
-        base, fx, mom, affine = particle_p2g(p, s_in, s_out, x, v, C, F, mass, vol, fext, mu, lam, origin,
-                                             inv_dx, dt, n, model)
-        w = bspline_weights(fx)
-        for off in ti.static(ti.grouped(ti.ndrange(3, 3, 3))):
+        Xp = (x[s_in, p] - origin) * inv_dx
+        base = stencil_base(Xp, n)
+        fx = Xp - ti.cast(base, ti.f64)
+        for off in ti.grouped(ti.ndrange(3, 3, 3)):
             dpos = (ti.cast(off, ti.f64) - fx) * dx
-            weight = w[off[0]][0] * w[off[1]][1] * w[off[2]][2]
-            grid_mv[base + off] += weight * (mom + affine @ dpos)
+            weight = node_weight(off, fx)
+            grid_mv[base + off] += weight * (mom[p] + affine[p] @ dpos)
             grid_m[base + off] += weight * mass[p]
 
 
-#: edge (cells) of the particle bins of :func:`p2g_binned`; >= 3 so the stencils (bin + 2 nodes)
+@ti.kernel
+def p2g_scatter_adjoint(
+    s_in: ti.i32, x: PV, mass: CS, mom: CV, affine: CM,
+    origin: vec3, inv_dx: ti.f64,
+    g_grid_mv: GV, g_grid_m: GS,
+    g_x: PV, g_mom: CV, g_affine: CM,
+):
+    """Adjoint of :func:`p2g_scatter` (written out; Taichi's reverse mode of the stencil loop is
+    wrong when the loop is not unrolled and takes minutes to compile when it is). With
+    t_i = g_mv_i . (mom_p + A_p dpos_i) + g_m_i m_p and dpos_i = x_i - x_p:
+
+    g_mom_p += sum_i w_ip g_mv_i,  g_A_p += sum_i w_ip g_mv_i dpos_i^T,
+    g_x_p += sum_i (t_i dw_ip/dx_p - w_ip A_p^T g_mv_i).
+
+    The particle masses are constants (no adjoint). Checked against central differences.
+    """
+    for p in range(x.shape[1]):
+        n = ti.Vector([g_grid_m.shape[0], g_grid_m.shape[1], g_grid_m.shape[2]])
+        dx = 1.0 / inv_dx
+        Xp = (x[s_in, p] - origin) * inv_dx
+        base = stencil_base(Xp, n)
+        fx = Xp - ti.cast(base, ti.f64)
+        gm = ti.Vector.zero(ti.f64, 3)
+        gA = ti.Matrix.zero(ti.f64, 3, 3)
+        gx = ti.Vector.zero(ti.f64, 3)
+        for off in ti.grouped(ti.ndrange(3, 3, 3)):
+            dpos = (ti.cast(off, ti.f64) - fx) * dx
+            w, dw = node_weight_grad(off, fx, inv_dx)
+            gmv = g_grid_mv[base + off]
+            t = gmv.dot(mom[p] + affine[p] @ dpos) + g_grid_m[base + off] * mass[p]
+            gm += w * gmv
+            gA += w * gmv.outer_product(dpos)
+            gx += t * dw - w * (affine[p].transpose() @ gmv)
+        g_mom[p] += gm
+        g_affine[p] += gA
+        g_x[s_in, p] += gx
+
+
+#: edge (cells) of the particle bins of :func:`bin_particles`; >= 3 so the stencils (bin + 2 nodes)
 #: of two same-colour bins (2 bins apart per axis) never share a node
 BIN = 4
+#: bin colours (parity of the bin index per axis)
+N_COLOURS = 8
 
 
 @ti.kernel
-def p2g_binned(
-    s_in: ti.i32, s_out: ti.i32,
-    x: PV, v: PV, C: PM, F: PM,
-    mass: CS, vol: CS, fext: CV, E: CS, nu: CS,
-    origin: vec3, inv_dx: ti.f64, dt: ti.f64, model: ti.template(),
+def bin_particles(
+    s_in: ti.i32, x: PV, origin: vec3, inv_dx: ti.f64,
     grid_mv: GV, grid_m: GS,
     pbin: CI, prank: CI, order: CI, bin_count: CI, bin_start: CI,
 ):
-    """Grid clear + :func:`p2g` without atomics (forward only; not differentiable).
+    """Grid clear + counting sort of the particles into bins of BIN^3 cells (by stencil base),
+    for :func:`p2g_scatter_colour` (forward only; not differentiable).
 
-    Particles are counting-sorted into bins of BIN^3 cells (by stencil base); the bins are
-    split into 8 colours by the parity of their bin index, and the bins of one colour are
-    scattered in parallel with plain read-add-write (their stencils are disjoint), one colour
-    after the other. Every particle adds exactly the terms of :func:`p2g`; only the order of the
-    floating-point sums differs (it is unspecified with atomics too).
-    pbin, prank, order: (N,) i32 scratch; bin_count (nbins,), bin_start (nbins + 1,) i32.
+    pbin, prank, order: (N,) i32 scratch; bin_count (nbins,), bin_start (nbins + 1,) i32;
+    afterwards order[bin_start[b]:bin_start[b + 1]] are the particles of bin b.
     """
     n = ti.Vector([grid_m.shape[0], grid_m.shape[1], grid_m.shape[2]])
     nb = (n + BIN - 1) // BIN  # bins per axis
@@ -212,26 +335,44 @@ def p2g_binned(
         bin_start[b + 1] = bin_start[b] + bin_count[b]
     for p in range(x.shape[1]):
         order[bin_start[pbin[p]] + prank[p]] = p
-    for colour in ti.static(range(8)):
-        ti.loop_config(block_dim=1)
-        for b in range(nb[0] * nb[1] * nb[2]):
-            bz = b % nb[2]
-            by = (b // nb[2]) % nb[1]
-            bx = b // (nb[1] * nb[2])
-            if (bx % 2) * 4 + (by % 2) * 2 + (bz % 2) == colour:
-                dx = 1.0 / inv_dx
-                mu, lam = lame(E[0], nu[0])
-                for k in range(bin_start[b], bin_start[b + 1]):
-                    p = order[k]
-                    base, fx, mom, affine = particle_p2g(p, s_in, s_out, x, v, C, F, mass, vol, fext, mu, lam,
-                                                         origin, inv_dx, dt, n, model)
-                    w = bspline_weights(fx)
-                    for off in ti.static(ti.grouped(ti.ndrange(3, 3, 3))):
-                        dpos = (ti.cast(off, ti.f64) - fx) * dx
-                        weight = w[off[0]][0] * w[off[1]][1] * w[off[2]][2]
-                        I = base + off
-                        grid_mv[I] = grid_mv[I] + weight * (mom + affine @ dpos)
-                        grid_m[I] = grid_m[I] + weight * mass[p]
+
+
+@ti.kernel
+def p2g_scatter_colour(
+    colour: ti.i32, s_in: ti.i32, x: PV, mass: CS, mom: CV, affine: CM,
+    origin: vec3, inv_dx: ti.f64,
+    grid_mv: GV, grid_m: GS, order: CI, bin_start: CI,
+):
+    """The sums of :func:`p2g_scatter` for the bins of one colour, without atomics.
+
+    The bins are split into N_COLOURS colours by the parity of their bin index; the bins of one
+    colour are scattered in parallel with plain read-add-write (their stencils are disjoint);
+    the caller launches the colours one after the other, after :func:`bin_particles`. Every
+    particle adds exactly the terms of :func:`p2g_scatter`; only the order of the floating-point
+    sums differs (it is unspecified with atomics too). The colour is a launch argument, not an
+    unrolled loop, so this kernel is compiled once (small), not eight times inside one kernel.
+    """
+    n = ti.Vector([grid_m.shape[0], grid_m.shape[1], grid_m.shape[2]])
+    nb = (n + BIN - 1) // BIN
+    ti.loop_config(block_dim=1)
+    for b in range(nb[0] * nb[1] * nb[2]):
+        bz = b % nb[2]
+        by = (b // nb[2]) % nb[1]
+        bx = b // (nb[1] * nb[2])
+        if (bx % 2) * 4 + (by % 2) * 2 + (bz % 2) == colour:
+            dx = 1.0 / inv_dx
+            for k in range(bin_start[b], bin_start[b + 1]):
+                p = order[k]
+                Xp = (x[s_in, p] - origin) * inv_dx
+                base = stencil_base(Xp, n)
+                fx = Xp - ti.cast(base, ti.f64)
+                w = bspline_weights(fx)
+                for off in ti.static(ti.grouped(ti.ndrange(3, 3, 3))):
+                    dpos = (ti.cast(off, ti.f64) - fx) * dx
+                    weight = w[off[0]][0] * w[off[1]][1] * w[off[2]][2]
+                    I = base + off
+                    grid_mv[I] = grid_mv[I] + weight * (mom[p] + affine[p] @ dpos)
+                    grid_m[I] = grid_m[I] + weight * mass[p]
 
 
 @ti.kernel
@@ -278,22 +419,13 @@ def grid_update(
 
 
 @ti.kernel
-def g2p(
-    s_in: ti.i32, s_out: ti.i32,
-    x: PV, v: PV, C: PM,
-    grid_v: GV, fixed: CI, x_rest: CV,
-    origin: vec3, inv_dx: ti.f64, dt: ti.f64,
-    particle_floor: ti.template(), floor_z: ti.f64, friction: ti.f64,
+def g2p_gather(
+    s_in: ti.i32, x: PV, grid_v: GV, origin: vec3, inv_dx: ti.f64,
+    v_out: CV, C_out: CM,
 ):
-    """Grid-to-particle: v_p = sum w v_i, C_p = 4/dx^2 sum w v_i (x_i - x_p)^T, x_p += dt v_p.
-
-    Particle floor (only compiled in when ``particle_floor``, floor_mode "particle"): a new
-    position below z = floor_z is put on the plane; if the particle moves into it (v_z < 0)
-    v_z is removed and the tangential velocity gets the Coulomb friction law of the grid
-    floor, v_t <- v_t max(0, 1 + mu_f v_z / |v_t|). C is left as interpolated.
-    Fixed particles are held kinematically at x_rest (v = 0, C = 0). Positions are clamped
-    to [origin + dx, origin + (n-2) dx] per axis (velocity into the wall zeroed) so the next
-    stencil stays inside the grid.
+    """Grid-to-particle interpolation: v_p = sum_i w_ip v_i, C_p = 4/dx^2 sum_i w_ip v_i (x_i - x_p)^T
+    (APIC) into the scratch arrays v_out (N,) vec3 m/s, C_out (N,) mat3 1/s; :func:`g2p_advect`
+    applies them. Its adjoint is :func:`g2p_gather_adjoint`.
     """
     for p in range(x.shape[1]):
         n = ti.Vector([grid_v.shape[0], grid_v.shape[1], grid_v.shape[2]])
@@ -301,15 +433,71 @@ def g2p(
         Xp = (x[s_in, p] - origin) * inv_dx
         base = stencil_base(Xp, n)
         fx = Xp - ti.cast(base, ti.f64)
-        w = bspline_weights(fx)
         new_v = ti.Vector.zero(ti.f64, 3)
         new_C = ti.Matrix.zero(ti.f64, 3, 3)
-        for off in ti.static(ti.grouped(ti.ndrange(3, 3, 3))):
+        for off in ti.grouped(ti.ndrange(3, 3, 3)):
             dpos = (ti.cast(off, ti.f64) - fx) * dx
-            weight = w[off[0]][0] * w[off[1]][1] * w[off[2]][2]
+            weight = node_weight(off, fx)
             g_v = grid_v[base + off]
             new_v += weight * g_v
             new_C += (4.0 * inv_dx * inv_dx * weight) * g_v.outer_product(dpos)
+        v_out[p] = new_v
+        C_out[p] = new_C
+
+
+@ti.kernel
+def g2p_gather_adjoint(
+    s_in: ti.i32, x: PV, grid_v: GV, origin: vec3, inv_dx: ti.f64,
+    g_v: CV, g_C: CM,
+    g_x: PV, g_grid_v: GV,
+):
+    """Adjoint of :func:`g2p_gather` (written out, see :func:`p2g_scatter_adjoint`). With
+    D = 4/dx^2, dpos_i = x_i - x_p and t_i = g_v_p . v_i + D v_i . (g_C_p dpos_i):
+
+    g_grid_v_i += w_ip (g_v_p + D g_C_p dpos_i),  g_x_p += sum_i (t_i dw_ip/dx_p - D w_ip g_C_p^T v_i).
+
+    Checked against central differences.
+    """
+    for p in range(x.shape[1]):
+        n = ti.Vector([grid_v.shape[0], grid_v.shape[1], grid_v.shape[2]])
+        dx = 1.0 / inv_dx
+        D = 4.0 * inv_dx * inv_dx
+        Xp = (x[s_in, p] - origin) * inv_dx
+        base = stencil_base(Xp, n)
+        fx = Xp - ti.cast(base, ti.f64)
+        gx = ti.Vector.zero(ti.f64, 3)
+        for off in ti.grouped(ti.ndrange(3, 3, 3)):
+            dpos = (ti.cast(off, ti.f64) - fx) * dx
+            w, dw = node_weight_grad(off, fx, inv_dx)
+            vi = grid_v[base + off]
+            gCd = g_C[p] @ dpos
+            g_grid_v[base + off] += w * (g_v[p] + D * gCd)
+            t = g_v[p].dot(vi) + D * vi.dot(gCd)
+            gx += t * dw - (D * w) * (g_C[p].transpose() @ vi)
+        g_x[s_in, p] += gx
+
+
+@ti.kernel
+def g2p_advect(
+    s_in: ti.i32, s_out: ti.i32,
+    x: PV, v: PV, C: PM, v_g: CV, C_g: CM,
+    fixed: CI, x_rest: CV, origin: vec3, dx: ti.f64, n_x: ti.i32, n_y: ti.i32, n_z: ti.i32, dt: ti.f64,
+    particle_floor: ti.template(), floor_z: ti.f64, friction: ti.f64,
+):
+    """Particle update after :func:`g2p_gather`: x_p += dt v_p, then the particle boundary conditions.
+
+    Particle floor (only compiled in when ``particle_floor``, floor_mode "particle"): a new
+    position below z = floor_z is put on the plane; if the particle moves into it (v_z < 0)
+    v_z is removed and the tangential velocity gets the Coulomb friction law of the grid
+    floor, v_t <- v_t max(0, 1 + mu_f v_z / |v_t|). C is left as interpolated.
+    Fixed particles are held kinematically at x_rest (v = 0, C = 0). Positions are clamped
+    to [origin + dx, origin + (n-2) dx] per axis (velocity into the wall zeroed) so the next
+    stencil stays inside the grid (n_x, n_y, n_z: grid nodes per axis).
+    """
+    for p in range(x.shape[1]):
+        n = ti.Vector([n_x, n_y, n_z])
+        new_v = v_g[p]
+        new_C = C_g[p]
         new_x = x[s_in, p] + dt * new_v
         if ti.static(particle_floor):
             if new_x[2] < floor_z:
@@ -352,8 +540,6 @@ def copy_slot(s_src: ti.i32, s_dst: ti.i32, x: PV, v: PV, C: PM, F: PM):
         F[s_dst, p] = F[s_src, p]
 
 
-CM = ti.types.ndarray(dtype=mat3, ndim=1)  # (N,) mat3
-
 
 @ti.kernel
 def write_slot(s: ti.i32, x: PV, v: PV, C: PM, F: PM, xs: CV, vs: CV, Cs: CM, Fs: CM):
@@ -384,9 +570,15 @@ def clear_grid(grid_mv: GV, grid_m: GS):
 
 
 @ti.kernel
-def clear_grid_grad(gmv: GV, gm: GS, gv: GV):
-    """Zero the grid adjoints before a backward substep."""
+def clear_grad_scratch(gmv: GV, gm: GS, gv: GV, gR: CM, gmom: CV, gaffine: CM, gv_g: CV, gC_g: CM):
+    """Zero the adjoints of the grid and of the P2G/G2P scratch arrays before a backward substep."""
     for I in ti.grouped(gm):
         gmv[I] = ti.Vector.zero(ti.f64, 3)
         gm[I] = 0.0
         gv[I] = ti.Vector.zero(ti.f64, 3)
+    for p in range(gmom.shape[0]):
+        gR[p] = ti.Matrix.zero(ti.f64, 3, 3)
+        gmom[p] = ti.Vector.zero(ti.f64, 3)
+        gaffine[p] = ti.Matrix.zero(ti.f64, 3, 3)
+        gv_g[p] = ti.Vector.zero(ti.f64, 3)
+        gC_g[p] = ti.Matrix.zero(ti.f64, 3, 3)

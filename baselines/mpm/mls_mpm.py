@@ -211,7 +211,11 @@ class MPMSolver:
     """Particle state buffer (``n_slots`` slots) + grid + the MLS-MPM substep.
 
     Memory: per slot 24 float64 per particle (x, v: 3; C, F: 9) = 192 B/particle, doubled
-    when ``needs_grad``; grid 7 float64 + 1 int32 per node (x2 for grads).
+    when ``needs_grad``, plus 33 float64 per particle of P2G/G2P scratch (R, mom, affine,
+    v_g, C_g; x2 for grads); grid 7 float64 + 1 int32 per node (x2 for grads).
+
+    Public stepping API: :meth:`step` (one substep), :meth:`step_grad` (its adjoint), and the
+    stages :meth:`p2g`, :meth:`grid_update`, :meth:`g2p` with :meth:`grid_arrays` to read the grid.
     """
 
     def __init__(self, model: MPMModel, n_slots: int = 2, needs_grad: bool = False):
@@ -242,6 +246,11 @@ class MPMSolver:
         self.x_rest.from_numpy(model.x_rest)
         self.fext = ti.ndarray(K.vec3, (N,), needs_grad=g)
         self.fext.fill(0.0)
+        self.R = ti.ndarray(K.mat3, (N,), needs_grad=g)  # P2G scratch (K.polar_factor, K.p2g_stress)
+        self.mom = ti.ndarray(K.vec3, (N,), needs_grad=g)
+        self.affine = ti.ndarray(K.mat3, (N,), needs_grad=g)
+        self.v_g = ti.ndarray(K.vec3, (N,), needs_grad=g)  # G2P scratch (K.g2p_gather)
+        self.C_g = ti.ndarray(K.mat3, (N,), needs_grad=g)
         self.E = ti.ndarray(ti.f64, (1,), needs_grad=g)
         self.nu = ti.ndarray(ti.f64, (1,), needs_grad=g)
         self.gravity = np.array([0.0, 0.0, -9.81])
@@ -253,8 +262,8 @@ class MPMSolver:
         self._model_id = K.MODELS[model.model]
         self.last_slot = 0  # slot holding the latest state after run_frames
         self._origin = K.vec3(*model.origin)
-        # CPU forward P2G without atomics (K.p2g_binned): particle bins + scratch; GPUs keep the
-        # atomic K.p2g (fast there), as does every backward pass (p2g_binned is not differentiable)
+        # CPU forward P2G without atomics (K.bin_particles + K.p2g_scatter_colour): particle bins +
+        # scratch; GPUs keep the atomic K.p2g_scatter (fast there), as does every backward pass
         self._binned = current_arch() == "cpu"
         nbins = int(np.prod([-(-s // K.BIN) for s in model.shape]))
         self._pbin = ti.ndarray(ti.i32, (N,))
@@ -301,12 +310,43 @@ class MPMSolver:
     def clear_grid(self):
         K.clear_grid(self.grid_mv, self.grid_m)
         if self.needs_grad:
-            K.clear_grid_grad(self.grid_mv.grad, self.grid_m.grad, self.grid_v.grad)
+            K.clear_grad_scratch(self.grid_mv.grad, self.grid_m.grad, self.grid_v.grad, self.R.grad, self.mom.grad,
+                                 self.affine.grad, self.v_g.grad, self.C_g.grad)
 
-    def _p2g_args(self, s_in, s_out, dt):
-        m = self.model
-        return (s_in, s_out, self.x, self.v, self.C, self.F, self.mass, self.vol, self.fext, self.E, self.nu,
-                self._origin, 1.0 / m.dx, dt, self._model_id, self.grid_mv, self.grid_m)
+    def _stress_args(self, s_in, s_out, dt):
+        return (s_in, s_out, self.v, self.C, self.F, self.R, self.mass, self.vol, self.fext, self.E, self.nu,
+                1.0 / self.model.dx, dt, self._model_id, self.mom, self.affine)
+
+    @property
+    def _corotated(self) -> bool:
+        return self._model_id == K.FIXED_COROTATED
+
+    def _scatter_args(self, s_in):
+        return (s_in, self.x, self.mass, self.mom, self.affine, self._origin, 1.0 / self.model.dx,
+                self.grid_mv, self.grid_m)
+
+    def p2g(self, s_in: int, s_out: int, dt: float, binned: bool | None = None):
+        """Particle-to-grid of slot ``s_in`` (writes F of slot ``s_out`` and the grid momentum and
+        mass; read them with :meth:`grid_arrays`). ``binned``: scatter without grid atomics (the
+        CPU forward default), or with atomics (False: the differentiable form); same sums."""
+        binned = self._binned if binned is None else binned
+        K.p2g_deform(s_in, s_out, self.C, self.F, dt)
+        if self._corotated:
+            K.polar_factor(s_out, self.F, self.R)
+        K.p2g_stress(*self._stress_args(s_in, s_out, dt))
+        if binned:
+            K.bin_particles(s_in, self.x, self._origin, 1.0 / self.model.dx, self.grid_mv, self.grid_m,
+                            self._pbin, self._prank, self._order, self._bin_count, self._bin_start)
+            args = self._scatter_args(s_in) + (self._order, self._bin_start)
+            for colour in range(K.N_COLOURS):
+                K.p2g_scatter_colour(colour, *args)
+        else:
+            self.clear_grid()
+            K.p2g_scatter(*self._scatter_args(s_in))
+
+    def grid_arrays(self) -> dict:
+        """{'m' (nx,ny,nz) kg, 'mv' (nx,ny,nz,3) kg m/s, 'v' (nx,ny,nz,3) m/s} of the grid (copies)."""
+        return {"m": self.grid_m.to_numpy(), "mv": self.grid_mv.to_numpy(), "v": self.grid_v.to_numpy()}
 
     def _grid_args(self, dt):
         m = self.model
@@ -317,36 +357,50 @@ class MPMSolver:
         return (self.grid_mv, self.grid_m, self.grid_fixed, self.grid_v, self._origin, m.dx, dt,
                 K.vec3(*self.gravity), m.bound, has_floor, node_z, fr)
 
-    def _g2p_args(self, s_in, s_out, dt):
+    def _gather_args(self, s_in):
+        return (s_in, self.x, self.grid_v, self._origin, 1.0 / self.model.dx, self.v_g, self.C_g)
+
+    def _advect_args(self, s_in, s_out, dt):
         m = self.model
         has_floor, fz, fr = self._floor_args()
-        return (s_in, s_out, self.x, self.v, self.C, self.grid_v, self.fixed, self.x_rest,
-                self._origin, 1.0 / m.dx, dt, has_floor and m.floor_mode == "particle", fz, fr)
+        return (s_in, s_out, self.x, self.v, self.C, self.v_g, self.C_g, self.fixed, self.x_rest, self._origin,
+                m.dx, *(int(k) for k in m.shape), dt, has_floor and m.floor_mode == "particle", fz, fr)
+
+    def grid_update(self, dt: float):
+        """Grid velocities from the P2G momentum and mass, gravity and the grid boundary conditions."""
+        K.grid_update(*self._grid_args(dt))
+
+    def g2p(self, s_in: int, s_out: int, dt: float):
+        """Grid-to-particle: slot ``s_out``'s x, v, C from the grid velocities and slot ``s_in``."""
+        K.g2p_gather(*self._gather_args(s_in))
+        K.g2p_advect(*self._advect_args(s_in, s_out, dt))
 
     def step(self, s_in: int, s_out: int, control: MPMControl | None = None, dt: float = 1e-3):
         """Advance slot ``s_in`` by one substep ``dt`` (s) into slot ``s_out``."""
         if control is not None:
             self.set_control(control)
-        if self._binned:  # grid clear + P2G in one launch, no atomics on the grid
-            K.p2g_binned(*self._p2g_args(s_in, s_out, dt), self._pbin, self._prank, self._order,
-                         self._bin_count, self._bin_start)
-        else:
-            self.clear_grid()
-            K.p2g(*self._p2g_args(s_in, s_out, dt))
-        K.grid_update(*self._grid_args(dt))
-        K.g2p(*self._g2p_args(s_in, s_out, dt))
+        self.p2g(s_in, s_out, dt)
+        self.grid_update(dt)
+        self.g2p(s_in, s_out, dt)
 
     def step_grad(self, s_in: int, s_out: int, dt: float):
         """Backward of :meth:`step`: recompute the grid from slot s_in, then the kernels' adjoints.
 
         Accumulates into ``.grad`` of slot s_in (and E, nu, fext) from the grads of slot s_out.
         """
-        self.clear_grid()
-        K.p2g(*self._p2g_args(s_in, s_out, dt))
-        K.grid_update(*self._grid_args(dt))
-        K.g2p.grad(*self._g2p_args(s_in, s_out, dt))
+        self.p2g(s_in, s_out, dt, binned=False)  # clears the grid and the scatter's adjoints
+        self.grid_update(dt)
+        K.g2p_gather(*self._gather_args(s_in))  # the advect adjoint reads the gathered v, C
+        K.g2p_advect.grad(*self._advect_args(s_in, s_out, dt))
+        K.g2p_gather_adjoint(*self._gather_args(s_in)[:5], self.v_g.grad, self.C_g.grad, self.x.grad,
+                             self.grid_v.grad)
         K.grid_update.grad(*self._grid_args(dt))
-        K.p2g.grad(*self._p2g_args(s_in, s_out, dt))
+        K.p2g_scatter_adjoint(*self._scatter_args(s_in)[:7], self.grid_mv.grad, self.grid_m.grad, self.x.grad,
+                              self.mom.grad, self.affine.grad)
+        K.p2g_stress.grad(*self._stress_args(s_in, s_out, dt))
+        if self._corotated:  # dL/dF through the polar factor (closed form)
+            K.polar_adjoint(s_out, self.F, self.R, self.R.grad, self.F.grad)
+        K.p2g_deform.grad(s_in, s_out, self.C, self.F, dt)
 
     def zero_grad(self):
         for a in (self.x, self.v, self.C, self.F, self.E, self.nu, self.fext):

@@ -91,20 +91,23 @@ def test_p2g_matches_numpy_reference(model_name):
     fext = rng.normal(size=(N, 3))
     s = loaded_solver(m, 3e4, 0.35, fext, (x, v, C, F))
     dt = 1e-3
-    s.clear_grid()
-    K.p2g(*s._p2g_args(0, 1, dt))
     gm, gmv, Fn = ref_p2g(m, x, v, C, F, fext, 3e4, 0.35, dt)
-    # both are the same float64 sums in a different order: agreement to rounding
-    np.testing.assert_allclose(s.grid_m.to_numpy(), gm, rtol=1e-12, atol=1e-14 * gm.max())
-    np.testing.assert_allclose(s.grid_mv.to_numpy(), gmv, rtol=1e-9, atol=1e-11 * np.abs(gmv).max())
-    np.testing.assert_allclose(s.get_state(1)["F"], Fn, rtol=1e-13, atol=1e-14)
+    for binned in (False, True):  # the atomic (differentiable) scatter and the CPU colour scatter
+        s.set_state(0, x, v, C, F)
+        s.p2g(0, 1, dt, binned=binned)
+        g = s.grid_arrays()
+        # both are the same float64 sums in a different order: agreement to rounding
+        np.testing.assert_allclose(g["m"], gm, rtol=1e-12, atol=1e-14 * gm.max())
+        np.testing.assert_allclose(g["mv"], gmv, rtol=1e-9, atol=1e-11 * np.abs(gmv).max())
+        np.testing.assert_allclose(s.get_state(1)["F"], Fn, rtol=1e-13, atol=1e-14)
 
 
 @pytest.mark.parametrize("model_name", ["fixed_corotated", "neo_hookean"])
 def test_binned_p2g_matches_atomic_p2g(model_name):
-    """The CPU forward path K.p2g_binned (grid clear + colour-scheduled scatter, no atomics)
-    adds exactly the terms of the atomic K.p2g: equal up to float64 summation order. Particles
-    fill several 4^3 bins and share nodes across bin borders, so a colouring error would show."""
+    """The CPU forward path (grid clear + bin sort, then one colour-scheduled scatter per colour,
+    no atomics) adds exactly the terms of the atomic scatter: equal up to float64 summation
+    order. Particles fill several 4^3 bins and share nodes across bin borders, so a colouring
+    error would show."""
     rng = np.random.default_rng(4)
     N, dx = 300, 0.05
     m = manual_model(np.zeros((N, 3)), shape=(16, 16, 16), dx=dx, model=model_name)
@@ -112,14 +115,15 @@ def test_binned_p2g_matches_atomic_p2g(model_name):
     fext = rng.normal(size=(N, 3))
     s = loaded_solver(m, 3e4, 0.35, fext, state)
     dt = 1e-3
-    s.clear_grid()
-    K.p2g(*s._p2g_args(0, 1, dt))
-    gm, gmv, F1 = s.grid_m.to_numpy(), s.grid_mv.to_numpy(), s.get_state(1)["F"]
-    s.grid_m.fill(np.nan)  # poisoned: the binned kernel must clear and write every node itself
+    s.p2g(0, 1, dt, binned=False)
+    g0, F1 = s.grid_arrays(), s.get_state(1)["F"]
+    gm, gmv = g0["m"], g0["mv"]
+    s.grid_m.fill(np.nan)  # poisoned: the binned path must clear and write every node itself
     s.grid_mv.fill(np.nan)
-    K.p2g_binned(*s._p2g_args(0, 1, dt), s._pbin, s._prank, s._order, s._bin_count, s._bin_start)
-    np.testing.assert_allclose(s.grid_m.to_numpy(), gm, rtol=1e-12, atol=1e-14 * gm.max())
-    np.testing.assert_allclose(s.grid_mv.to_numpy(), gmv, rtol=1e-9, atol=1e-11 * np.abs(gmv).max())
+    s.p2g(0, 1, dt, binned=True)
+    g1 = s.grid_arrays()
+    np.testing.assert_allclose(g1["m"], gm, rtol=1e-12, atol=1e-14 * gm.max())
+    np.testing.assert_allclose(g1["mv"], gmv, rtol=1e-9, atol=1e-11 * np.abs(gmv).max())
     np.testing.assert_array_equal(s.get_state(1)["F"], F1)
 
 
@@ -140,6 +144,118 @@ def test_polar_rotation_matches_svd():
 
     run(arr, out)
     np.testing.assert_allclose(out.to_numpy(), np.stack([polar_R(F) for F in Fs]), atol=1e-12)
+
+
+def test_polar_adjoint_matches_central_differences():
+    """K.polar_adjoint (the closed-form gradient through R = polar(F)) vs central differences
+    of L = <G, polar(F)> computed with the SVD: h = 1e-6 gives truncation h^2 |d3R|/6 ~ 1e-12
+    and round-off ~1e-16 / h = 1e-10, so agreement to 1e-8 of the gradient's scale."""
+    ti = K.ti
+    rng = np.random.default_rng(5)
+    Fs = np.eye(3) + 0.4 * rng.normal(size=(32, 3, 3))
+    Fs = Fs[np.linalg.det(Fs) > 0.1]
+    n = len(Fs)
+    G = rng.normal(size=(n, 3, 3))
+    F = ti.ndarray(K.mat3, (1, n))
+    F.from_numpy(Fs[None])
+    R = ti.ndarray(K.mat3, (n,))
+    gR = ti.ndarray(K.mat3, (n,))
+    gR.from_numpy(G)
+    gF = ti.ndarray(K.mat3, (1, n))
+    gF.fill(0.0)
+    K.polar_factor(0, F, R)
+    K.polar_adjoint(0, F, R, gR, gF)
+    an = gF.to_numpy()[0]
+    h = 1e-6
+    fd = np.zeros_like(an)
+    for i in range(3):
+        for j in range(3):
+            E = np.zeros((3, 3))
+            E[i, j] = h
+            fd[:, i, j] = [((polar_R(Fp + E) - polar_R(Fp - E)) * Gp).sum() / (2 * h) for Fp, Gp in zip(Fs, G)]
+    np.testing.assert_allclose(an, fd, atol=1e-8 * np.abs(fd).max())
+
+
+def _central_difference(loss, arr, base, index, h):
+    """(L(base + h e) - L(base - h e)) / 2h for one entry ``index`` of the ndarray ``arr``."""
+    vals = []
+    for sign in (1.0, -1.0):
+        a = base.copy()
+        a[index] += sign * h
+        arr.from_numpy(a)
+        vals.append(loss())
+    arr.from_numpy(base)
+    return (vals[0] - vals[1]) / (2 * h)
+
+
+def test_transfer_adjoints_match_central_differences():
+    """K.p2g_scatter_adjoint and K.g2p_gather_adjoint (written-out adjoints of the B-spline
+    transfers) vs central differences of L = <W, outputs>: the transfers are linear in the
+    transferred quantities and quadratic polynomials in the particle position within a cell,
+    so with h = 1e-6 the truncation error is ~0 and round-off ~1e-16 |L| / h: rtol 1e-6."""
+    ti = K.ti
+    rng = np.random.default_rng(6)
+    N, n, h = 6, 8, 1e-6
+    x = ti.ndarray(K.vec3, (2, N))
+    X0 = rng.uniform(0.25, 0.55, (2, N, 3))  # metres, dx = 0.1: every stencil inside the 8^3 grid
+    x.from_numpy(X0)
+    o, inv_dx = K.vec3(0, 0, 0), 10.0
+    # gather: L = <Wv, v_p> + <WC, C_p> as a function of x_p and the grid velocities
+    gv = ti.ndarray(K.vec3, (n, n, n))
+    GV0 = rng.normal(size=(n, n, n, 3))
+    gv.from_numpy(GV0)
+    vo, Co = ti.ndarray(K.vec3, (N,)), ti.ndarray(K.mat3, (N,))
+    Wv, WC = rng.normal(size=(N, 3)), rng.normal(size=(N, 3, 3))
+
+    def gather_loss():
+        K.g2p_gather(0, x, gv, o, inv_dx, vo, Co)
+        return float((vo.to_numpy() * Wv).sum() + (Co.to_numpy() * WC).sum())
+
+    gvo, gCo = ti.ndarray(K.vec3, (N,)), ti.ndarray(K.mat3, (N,))
+    gvo.from_numpy(Wv)
+    gCo.from_numpy(WC)
+    gx, ggv = ti.ndarray(K.vec3, (2, N)), ti.ndarray(K.vec3, (n, n, n))
+    gx.fill(0.0)
+    ggv.fill(0.0)
+    K.g2p_gather_adjoint(0, x, gv, o, inv_dx, gvo, gCo, gx, ggv)
+    ax, ag = gx.to_numpy(), ggv.to_numpy()
+    for idx in [(0, 0, 0), (0, 2, 1), (0, 5, 2)]:
+        assert ax[idx] == pytest.approx(_central_difference(gather_loss, x, X0, idx, h), rel=1e-6, abs=1e-9)
+    assert np.abs(ax[1]).max() == 0.0  # slot 1 is not read
+    for node in map(tuple, np.argwhere(np.abs(ag).sum(-1) > 0)[:4]):
+        idx = node + (1,)
+        assert ag[idx] == pytest.approx(_central_difference(gather_loss, gv, GV0, idx, h), rel=1e-6, abs=1e-9)
+    # scatter: L = <Wg, grid momentum> + <Wm, grid mass> as a function of x_p, mom_p, affine_p
+    mass = ti.ndarray(ti.f64, (N,))
+    mass.from_numpy(rng.uniform(1, 2, N))
+    mom, aff = ti.ndarray(K.vec3, (N,)), ti.ndarray(K.mat3, (N,))
+    M0, A0 = rng.normal(size=(N, 3)), rng.normal(size=(N, 3, 3))
+    mom.from_numpy(M0)
+    aff.from_numpy(A0)
+    gmv, gm = ti.ndarray(K.vec3, (n, n, n)), ti.ndarray(ti.f64, (n, n, n))
+    Wg, Wm = rng.normal(size=(n, n, n, 3)), rng.normal(size=(n, n, n))
+
+    def scatter_loss():
+        gmv.fill(0.0)
+        gm.fill(0.0)
+        K.p2g_scatter(0, x, mass, mom, aff, o, inv_dx, gmv, gm)
+        return float((gmv.to_numpy() * Wg).sum() + (gm.to_numpy() * Wm).sum())
+
+    g_gmv, g_gm = ti.ndarray(K.vec3, (n, n, n)), ti.ndarray(ti.f64, (n, n, n))
+    g_gmv.from_numpy(Wg)
+    g_gm.from_numpy(Wm)
+    gx.fill(0.0)
+    g_mom, g_aff = ti.ndarray(K.vec3, (N,)), ti.ndarray(K.mat3, (N,))
+    g_mom.fill(0.0)
+    g_aff.fill(0.0)
+    K.p2g_scatter_adjoint(0, x, mass, mom, aff, o, inv_dx, g_gmv, g_gm, gx, g_mom, g_aff)
+    ax, am, aa = gx.to_numpy(), g_mom.to_numpy(), g_aff.to_numpy()
+    for idx in [(0, 0, 0), (0, 3, 1), (0, 5, 2)]:
+        assert ax[idx] == pytest.approx(_central_difference(scatter_loss, x, X0, idx, h), rel=1e-6, abs=1e-9)
+    for idx in [(1, 0), (4, 2)]:
+        assert am[idx] == pytest.approx(_central_difference(scatter_loss, mom, M0, idx, h), rel=1e-6, abs=1e-9)
+    for idx in [(1, 0, 2), (3, 2, 1)]:
+        assert aa[idx] == pytest.approx(_central_difference(scatter_loss, aff, A0, idx, h), rel=1e-6, abs=1e-9)
 
 
 def test_transfers_conserve_mass_and_momentum():
