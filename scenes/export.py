@@ -305,3 +305,38 @@ def export_sequence(out_dir: str | os.PathLike, formats, points: np.ndarray, *, 
                 write_gs_ply(p, transform_gaussians(gaussians, pos[t], F[t]))
         written[f] = paths
     return written
+
+
+def check_formats(formats, scene) -> tuple[str, ...]:
+    """The formats (a string for :func:`parse_formats` or names) ``scene`` can be exported in;
+    a format its representation cannot provide (``obj`` without a mesh, ``gs`` without splats)
+    is a one-line ``ValueError`` naming ``--export``, the scene and what the format needs."""
+    fmts = parse_formats(formats) if isinstance(formats, str) else parse_formats(",".join(formats))
+    what = f"scene '{scene.name}' ({scene.representation})"
+    if "obj" in fmts and scene.mesh is None:
+        raise ValueError(f"--export obj: expected a scene with a surface mesh; {what} has none "
+                         "(use ply or glb for points, gs for splats)")
+    if "gs" in fmts and scene.gaussians is None:
+        raise ValueError(f"--export gs: expected a scene of 3D Gaussian splats (a 3DGS .ply input); {what} has none "
+                         "(use ply, or obj/glb for a mesh)")
+    return fmts
+
+
+def export_scene_sequence(out_dir: str | os.PathLike, formats, scene, points: np.ndarray, *,
+                          vertices: np.ndarray | None = None, gradients: np.ndarray | None = None,
+                          prefix: str = "frame", k: int = DEFAULT_K) -> dict[str, list[Path]]:
+    """:func:`export_sequence` of a trajectory ``points`` (T,N,3) m of ``scene``'s sample points,
+    with what the scene has: its mesh faces, its splats (rest points = ``scene.rest_points``),
+    dt = ``scene.dt``. ``vertices`` (T,V,3) m: the mesh vertices per frame if known; otherwise
+    they follow the sample points by :func:`local_affine_fit` at the rest vertices.
+    ``gradients`` (T,G,3,3): the deformation gradient at each splat if known."""
+    fmts = check_formats(formats, scene)
+    faces = None
+    if scene.mesh is not None and ({"obj", "glb"} & set(fmts)):
+        faces = np.asarray(scene.mesh.faces)
+        if vertices is None:
+            vertices, _ = local_affine_fit(scene.rest_points, points, np.asarray(scene.mesh.vertices, float), k)
+    else:
+        vertices = None
+    return export_sequence(out_dir, fmts, points, faces=faces, vertices=vertices, gaussians=scene.gaussians,
+                           rest_points=scene.rest_points, dt=scene.dt, prefix=prefix, gradients=gradients, k=k)

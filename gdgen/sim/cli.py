@@ -1,5 +1,5 @@
 """``gdgen simulate model.pt [--scene NAME_OR_FILE] [--gravity gx gy gz]
-[--force fx fy fz --on MASK.npy|part:ID|all] [--frames N] [--out DIR]``.
+[--force fx fy fz --on MASK.npy|part:ID|all] [--frames N] [--out DIR] [--export ply,obj,glb,gs]``.
 
 Loads a model written by ``gdgen fit`` (:func:`gdgen.fit.load_model`), the scene it was
 fitted to (``--scene``, default the model's scene name), calibrates the global stiffness
@@ -8,7 +8,9 @@ the scene has none; when that search had to fall back to a more robust solver, t
 simulation uses the settings it names, :func:`gdgen.method.calibrated_solver_config`),
 simulates from the rest state under the given gravity (m/s^2) and total force (N, split
 equally over the ``--on`` points) and writes the outputs of
-:func:`gdgen.sim.outputs.write_outputs` to ``--out``.
+:func:`gdgen.sim.outputs.write_outputs` to ``--out``. ``--export`` also writes the sequence in
+formats standard viewers open (:mod:`scenes.export`) under ``OUT/exports/``: the mesh vertices
+follow the fitted eigenmodes, the splats the model's deformation gradient at their centres.
 """
 from __future__ import annotations
 
@@ -65,12 +67,21 @@ def run(args) -> int:
     from scenes.resolve import load_scene
 
     _check_args(args)
+    formats = None
+    if args.export:
+        from scenes.export import parse_formats
+
+        formats = parse_formats(args.export)  # an unknown name fails before the model is loaded
     res = load_model(args.model)
     scene_name = args.scene or res.scene_name
     if not scene_name:
         raise ValueError(f"{args.model}: model names no scene; pass --scene NAME_OR_FILE")
     scene = load_scene(scene_name)
     res = load_model(args.model, scene)  # refuses a model of another scene
+    if formats:
+        from scenes.export import check_formats
+
+        check_formats(formats, scene)  # a format the scene cannot provide fails before simulating
     model = res.reduced_model()
     if res.material is None:  # geometry-only (Simplicits-like) model: isotropic constant E
         model.E = np.asarray(model.E, float).copy()
@@ -102,6 +113,8 @@ def run(args) -> int:
     Zs, _ = solver.rollout(n_frames, gravity, forces, progress=True)
     out = Path(args.out or f"{scene.name}_sim")
     written = write_outputs(out, scene, solver, Zs, fit=res, gravity=gravity, snapshot=not args.no_snapshot)
+    if formats:
+        written.update(_export(out, formats, scene, solver, Zs, written))
     summary = {"scene": scene.name, "frames": n_frames, "gravity": gravity.tolist(),
                "force": None if args.force is None else list(args.force), "on": args.on,
                "stiffness_scale": cal["stiffness_scale"], "damping_s": cal["damping"],
@@ -119,6 +132,24 @@ def run(args) -> int:
     return 0
 
 
+def _export(out: Path, formats, scene, solver, Zs, written: dict) -> dict:
+    """``--export``: the rollout in ``formats`` under ``out/exports``; {"export_<fmt>": summary}."""
+    import numpy as np
+
+    from gdgen.sim.outputs import deformation_gradients
+    from scenes.export import export_scene_sequence
+
+    pts = np.load(written["points"])
+    mesh = written.get("mesh")
+    vertices = np.load(mesh) if isinstance(mesh, str) and mesh.endswith(".npy") else None
+    gradients = None
+    if "gs" in formats:  # the splat centres are the model's rest points (same order)
+        m = solver.model
+        gradients = deformation_gradients(Zs, m.rest_points, m.w, m.grad_w)
+    paths = export_scene_sequence(out / "exports", formats, scene, pts, vertices=vertices, gradients=gradients)
+    return {f"export_{f}": str(p[0]) if len(p) == 1 else f"{len(p)} files in {p[0].parent}" for f, p in paths.items()}
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser("simulate", help="simulate a fitted model under new gravity / forces")
     p.add_argument("model", help="model .pt written by `gdgen fit`")
@@ -132,4 +163,7 @@ def register(subparsers) -> None:
     p.add_argument("--damping", type=float, help="strain-rate (Kelvin-Voigt) damping gamma, s (overrides calibration)")
     p.add_argument("--preset", default="default", choices=["default", "quick"])
     p.add_argument("--no-snapshot", action="store_true", help="skip the Open3D snapshot")
+    p.add_argument("--export", metavar="FORMATS",
+                   help="also write OUT/exports/ in a comma-separated subset of ply (points per frame), obj (mesh per "
+                        "frame), glb (one animated glTF), gs (3DGS PLY per frame, splat inputs)")
     p.set_defaults(func=run)

@@ -107,3 +107,47 @@ def test_simulate_cli_uses_the_solver_a_calibration_fell_back_to(tmp_path, monke
     assert summary["solver_overrides"] == {"substeps": 3}
     assert summary["calibration_fallback"].startswith("every candidate diverged")
     assert np.isfinite(np.load(out / "points.npy")).all()
+
+
+def test_simulate_cli_exports_splats_that_follow_the_model(tmp_path, capsys):
+    """``--export gs,ply,glb`` on a splat scene: the 3DGS frames' centres are the simulated points
+    and their covariances the ones the model's own deformation gradient gives (the splats/ output);
+    ``obj`` on a scene without a mesh is a one-line error before anything is simulated."""
+    fit = pytest.importorskip("gdgen.fit")
+    import trimesh
+
+    from gdgen.cli import main
+    from scenes.gaussians import gaussians_from_points, read_gs_ply, write_gs_ply
+    from scenes.resolve import load_scene
+
+    X, _ = lattice_box([0.2, 0.05, 0.05], [8, 2, 2])
+    ply = tmp_path / "bar.ply"
+    write_gs_ply(ply, gaussians_from_points(X, scale=0.004))
+    scene = load_scene(str(ply))
+    res = fit.fit_eigenmodes_geometry_only(scene, {"preset": "quick", "steps_notraj": 5}, seed=0, progress=False)
+    model_path = tmp_path / "bar.pt"
+    fit.save_model(model_path, res, scene)
+    out = tmp_path / "sim"
+    args = ["simulate", str(model_path), "--scene", str(ply), "--frames", "4", "--out", str(out),
+            "--stiffness-scale", "1.0", "--gravity", "0", "0", "0", "--force", "0", "0", "2", "--on", "all",
+            "--no-snapshot", "--preset", "quick"]
+    capsys.readouterr()
+    assert main(args + ["--export", "ply,obj"]) == 2 and not out.exists()
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--export obj" in err and "surface mesh" in err, err
+    assert main(args + ["--export", "ply,usdz"]) == 2 and "'usdz'" in capsys.readouterr().err
+    assert main(args + ["--export", "gs,ply,glb"]) == 0
+    pts = np.load(out / "points.npy")
+    exp = out / "exports"
+    assert sorted(p.name for p in (exp / "gs").iterdir()) == [f"frame_{t:05d}.ply" for t in range(4)]
+    for t in range(4):
+        g = read_gs_ply(exp / "gs" / f"frame_{t:05d}.ply")
+        ref = read_gs_ply(out / "splats" / f"frame_{t:05d}.ply")
+        np.testing.assert_allclose(g.centres, pts[t], atol=1e-6)
+        np.testing.assert_allclose(g.covariances, ref.covariances, rtol=1e-5, atol=1e-6 * np.abs(ref.covariances).max())
+        np.testing.assert_allclose(trimesh.load(exp / "ply" / f"frame_{t:05d}.ply").vertices, pts[t], atol=1e-6)
+    assert pts[-1, :, 2].mean() > pts[0, :, 2].mean()  # the upward force moved the bar: a non-trivial frame
+    (geom,) = trimesh.load(exp / "frame.glb").geometry.values()
+    np.testing.assert_allclose(geom.vertices, pts[0], atol=1e-6)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["outputs"]["export_gs"].startswith("4 files")

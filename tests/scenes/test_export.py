@@ -211,3 +211,24 @@ def test_formats_the_input_cannot_provide_are_one_line_errors_and_write_nothing(
         export_sequence(tmp_path, "ply", np.full((1, 3, 3), np.nan))
     with pytest.raises(ValueError, match="faces"):
         export_sequence(tmp_path, "obj", P, vertices=P, faces=np.array([[0, 1, 99]]))
+
+
+def test_scene_export_moves_mesh_vertices_with_the_sample_points(tmp_path):
+    """A mesh scene's vertices follow its sample points through the local affine fit: exact for
+    an affine motion (here rotation + stretch + translation); check_formats refuses gs."""
+    from scenes.export import check_formats, export_scene_sequence
+    from scenes.scene import MeshData, make_scene
+
+    rng = np.random.default_rng(6)
+    m = trimesh.creation.box(extents=[0.2, 0.1, 0.05])
+    X = rng.uniform(m.bounds[0], m.bounds[1], (300, 3))
+    scene = make_scene("box", "mesh", X, mesh=MeshData(np.asarray(m.vertices, float), np.asarray(m.faces)))
+    A = _rotation([0, 1, 1], 0.4) @ np.diag([1.2, 1.0, 0.8])
+    pts = np.stack([X, X @ A.T + [0.0, 0.0, 0.1]])
+    w = export_scene_sequence(tmp_path, "obj,glb", scene, pts)
+    mesh1 = trimesh.load(w["obj"][1], process=False)
+    np.testing.assert_allclose(mesh1.vertices, m.vertices @ A.T + [0.0, 0.0, 0.1], atol=1e-6)
+    np.testing.assert_array_equal(mesh1.faces, m.faces)
+    assert check_formats("obj,ply", scene) == ("obj", "ply")
+    with pytest.raises(ValueError, match="--export gs: expected a scene of 3D Gaussian splats.*'box' .mesh."):
+        check_formats("gs", scene)
