@@ -28,6 +28,7 @@ import hashlib
 import json
 import os
 import platform
+import shutil
 import signal
 import subprocess
 import sys
@@ -42,6 +43,7 @@ from gdcore.io import write_json_atomic, write_text_atomic
 from gdcore.methods import method_names
 from gdcore.metrics import score_segment
 from gdcore.provenance import CodeVersion, code_version, run_provenance
+from scenes.export import check_formats, export_scene_sequence, parse_formats
 from scenes.registry import TABLE_SCENES
 from scenes.resolve import load_scene
 
@@ -305,10 +307,13 @@ def parse_variant(text: str) -> tuple[str, str, dict]:
 def run_comparison(scene_spec: str, methods: list[str], out_dir: str | os.PathLike, *, seed: int = 0,
                    arch: str = "cpu", preset: str = "default", force: bool = False, progress: bool = True,
                    variants: list[tuple[str, str, dict]] | None = None, snapshots: bool = True,
-                   command: list[str] | str | None = None, log=None) -> dict:
+                   command: list[str] | str | None = None, log=None, exports=None) -> dict:
     """Run ``methods`` on one scene; write results.json, results.md, predictions/, snapshots.png.
     ``variants``: extra rows (tag, method, config overrides), see :func:`parse_variant`.
     ``command``: the command line recorded in ``provenance`` (default ``sys.argv``).
+    ``exports``: formats of :mod:`scenes.export` (e.g. ``"ply,obj"``): every row's predicted
+    segments are also written to ``DIR/exports/<row>/<segment>/`` (:func:`export_predictions`);
+    a format the scene cannot provide is a ``ValueError`` before any method runs.
 
     ``results["outputs"]`` says what this run wrote (``written``), which prediction files are
     a cached entry's (``from_cache``, checksums verified) and what was not written and why
@@ -319,6 +324,7 @@ def run_comparison(scene_spec: str, methods: list[str], out_dir: str | os.PathLi
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     scene = load_scene(scene_spec)
+    formats = check_formats(exports, scene) if exports else ()
     results: dict = {
         "scene": scene.name, "scene_spec": scene_spec, "representation": scene.representation,
         "n_points": scene.n_points, "frames": {k: s.n_frames for k, s in scene.segments().items()},
@@ -352,6 +358,8 @@ def run_comparison(scene_spec: str, methods: list[str], out_dir: str | os.PathLi
             why = (f"{rec.get('status')}: {rec.get('reason')}" if rec.get("status") != "ok"
                    else "no segment was rolled out")
             outputs["skipped"][f"predictions/{_safe(tag)}.h5"] = why
+    if formats:
+        export_predictions(scene, out, results["methods"], formats, outputs, log)
     write_text_atomic(out / "results.md", results_markdown(results))
     png = out / "snapshots.png"
     try:
@@ -374,6 +382,29 @@ def run_comparison(scene_spec: str, methods: list[str], out_dir: str | os.PathLi
     results["outputs"] = outputs
     write_json_atomic(out / "results.json", results)
     return results
+
+
+def export_predictions(scene, out: Path, methods: dict[str, dict], formats, outputs: dict, log) -> None:
+    """Each row's predicted segments (read from its cache entry, checksums verified) in
+    ``formats`` under ``out/exports/<row>/<segment>/`` (:func:`scenes.export.export_scene_sequence`:
+    mesh vertices and splats follow the predicted sample points by the local affine fit).
+    The row's folder is emptied first. Appends the folders to ``outputs["written"]``; a row that cannot be exported is a ``log``
+    warning and an ``outputs["skipped"]`` entry with the reason."""
+    for tag, rec in methods.items():
+        if not any(f.startswith("predictions/") for f in rec.get("files", {})):
+            continue  # the row has no predictions: already listed under skipped
+        rel = f"exports/{_safe(tag)}/"
+        try:
+            shutil.rmtree(out / rel, ignore_errors=True)  # files of an earlier export would mix with these
+            preds = Entry(out, _safe(tag)).load_predictions(rec)
+            for seg, p in preds.items():
+                written = export_scene_sequence(out / "exports" / _safe(tag) / seg, formats, scene, p)
+                n = sum(len(v) for v in written.values())
+                outputs["written"].append(f"{rel}{seg}/ ({n} files: {','.join(written)})")
+        except Exception as e:  # an export is an extra output: the table stands without it
+            why = f"not exported: {type(e).__name__}: {' '.join(str(e).split())}"
+            outputs["skipped"][rel] = why
+            log(f"warning: {rel} {why}")
 
 
 class _Skipped(Exception):
@@ -589,6 +620,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a registry name (e.g. cabinet), 'all' (the paper's eight table scenes), or a path to an "
                         "observation HDF5 file")
     add_run_arguments(p, out_default="runs/<scene>/")
+    # one scene's rollouts for a viewer (not a suite flag: a suite runs dozens of generated scenes)
+    p.add_argument("--export", metavar="FORMATS", default=None,
+                   help="also write every method's predicted segments to DIR/exports/<method>/<segment>/ in a "
+                        "comma-separated subset of ply (points per frame), obj (mesh per frame), glb (one animated "
+                        "glTF), gs (3DGS PLY per frame, splat scenes)")
     return p
 
 
@@ -638,6 +674,8 @@ def _main(argv) -> int:
         return EXIT_BAD_INPUT
     preset = "quick" if args.quick else "default"
     try:
+        if args.export:
+            parse_formats(args.export)  # an unknown name fails before any scene is loaded
         variants = [parse_variant(v) for v in args.variant]
         specs = scene_list(args.scene)
         all_results = []
@@ -648,7 +686,8 @@ def _main(argv) -> int:
             # one scene: --out DIR as given; several: DIR/<scene>/ (default runs/<scene>/)
             out = args.out if (args.out and len(specs) == 1) else os.path.join(args.out or "runs", name)
             r = run_comparison(spec, methods, out, seed=args.seed, arch=args.arch, preset=preset, force=args.force,
-                               variants=variants, snapshots=not args.no_snapshots, command=command)
+                               variants=variants, snapshots=not args.no_snapshots, command=command,
+                               exports=args.export)
             print(results_markdown(r))
             print("\n".join(outputs_report(r, out)), flush=True)
             incomplete.update({f"{r['scene']}/{k}" if len(specs) > 1 else k: v for k, v in incomplete_rows(r).items()})

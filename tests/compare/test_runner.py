@@ -99,3 +99,32 @@ def test_hold_last_uses_last_observed_frame(scene_file):
     md = results_markdown({"scene": "x", "representation": "points", "n_points": 1, "frames": {"observed": 2},
                            "seed": 0, "preset": "quick", "trivial": {}, "methods": {}, "skipped": []})
     assert "observed CD" in md
+
+
+def test_export_writes_each_rows_predicted_segments(scene_file, tmp_path):
+    """``--export ply,glb``: every predicted segment of every row as per-frame PLYs and one GLB,
+    the same points as the row's prediction file; ``gs`` on a point scene is exit 2 before any
+    method runs."""
+    import trimesh
+
+    out = tmp_path / "run"
+    r = _run(["--scene", str(scene_file), "--methods", "toy_method:FreeFall", "--out", str(out), "--no-snapshots",
+              "--export", "ply,glb"], tmp_path)
+    assert r.returncode == 0, r.stderr
+    pred = read_observation(out / "predictions" / "toy_method_FreeFall.h5")
+    row = out / "exports" / "toy_method_FreeFall"
+    assert sorted(p.name for p in row.iterdir()) == ["future", "observed"]  # novel is n/a for the toy
+    for seg in ("observed", "future"):
+        P = pred.segment(seg).points
+        plys = sorted((row / seg / "ply").iterdir())
+        assert len(plys) == len(P)
+        for t, p in enumerate(plys):
+            np.testing.assert_allclose(trimesh.load(p).vertices, P[t], atol=1e-6)
+        (geom,) = trimesh.load(row / seg / "frame.glb").geometry.values()
+        np.testing.assert_allclose(geom.vertices, P[0], atol=1e-6)
+    res = json.loads((out / "results.json").read_text())
+    assert any(w.startswith("exports/toy_method_FreeFall/observed/") for w in res["outputs"]["written"])
+    bad = _run(["--scene", str(scene_file), "--methods", "toy_method:FreeFall", "--out", str(tmp_path / "bad"),
+                "--export", "gs"], tmp_path)
+    assert bad.returncode == 2 and "--export gs" in bad.stderr and bad.stderr.count("\n") == 1, bad.stderr
+    assert not (tmp_path / "bad" / "methods").exists()
