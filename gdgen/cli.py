@@ -1,7 +1,7 @@
-"""`gdgen` command line: validate / fit / simulate.
+"""`gdgen` command line: validate / import / fit / simulate.
 
 Each subcommand lives with its concept and registers itself here:
-``scenes.cli`` (validate), ``gdgen.fit.cli`` (fit), ``gdgen.sim.cli`` (simulate).
+``scenes.cli`` (validate, import), ``gdgen.fit.cli`` (fit), ``gdgen.sim.cli`` (simulate).
 Bad input (``ValueError`` incl. :class:`scenes.errors.SceneError`, ``FileNotFoundError``,
 ``KeyError``) prints one line ``error: FILE: FIELD: expected ...`` and exits 2; any other
 exception is one line too, exit 1 (``error: the simulation diverged: ...`` for

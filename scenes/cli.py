@@ -1,4 +1,6 @@
 """``gdgen validate FILE [FILE...]``: load each file and print a one-paragraph summary.
+``gdgen import GEOMETRY TRACKS --dt SECONDS -o OUT.h5``: an observation file from a geometry
+file and a tracker's trajectory array (:mod:`scenes.tracks`, docs/own_data.md).
 
 Exit 0 when every file loads; otherwise print ``error: FILE: FIELD: expected ...`` for each
 bad file and exit 2 (tracebacks only with ``gdgen --debug``).
@@ -73,6 +75,24 @@ def cmd_validate(args) -> int:
     return rc
 
 
+def cmd_import(args) -> int:
+    """``gdgen import``: build, write and read back the observation; print its summary."""
+    from scenes.resolve import load_scene
+    from scenes.tracks import scene_from_tracks, write_tracked_observation
+
+    def warn(msg: str) -> None:
+        print(f"warning: {msg}", file=sys.stderr)
+
+    keys = {"key": args.tracks_key, "visibility_key": args.visibility_key, "index_key": args.index_key,
+            "fixed_key": args.fixed_key}
+    scene = scene_from_tracks(args.geometry, args.tracks, dt=args.dt, gravity=args.gravity, scale=args.scale,
+                              density=args.density, name=args.name, hidden_points=args.hidden, warn=warn, **keys)
+    written = write_tracked_observation(args.out, scene)
+    print(summarize(load_scene(args.out)))  # what `gdgen validate OUT` reads
+    print("wrote " + ", ".join(written))
+    return 0
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser("validate", help="load observation/geometry files and print a summary",
                               description=__doc__.split("\n\n")[0])
@@ -81,3 +101,30 @@ def register(subparsers) -> None:
     p.add_argument("--n-samples", type=int, default=1500, help="sample points for meshes (default 1500)")
     p.add_argument("--min-opacity", type=float, default=None, help="drop 3DGS splats below this opacity")
     p.set_defaults(func=cmd_validate)
+
+    p = subparsers.add_parser("import", help="an observation file from a geometry file and tracked 3D points",
+                              description="Build an observation file (docs/observation_format.md) from a geometry file "
+                                          "and a tracker's trajectory array; docs/own_data.md walks through an example.")
+    p.add_argument("geometry", metavar="GEOMETRY",
+                   help="mesh (.obj .ply .stl .glb .off; tracks refer to its vertices), point cloud (.ply .npz .npy .xyz) "
+                        "or 3DGS .ply (tracks refer to its splat centres)")
+    p.add_argument("tracks", metavar="TRACKS", help=".npy (T,N,3) m or .npz with the keys below")
+    p.add_argument("--dt", type=float, default=None, help="time between frames, s (default: the .npz's 'dt')")
+    p.add_argument("-o", "--out", required=True, metavar="OUT.h5", help="observation file to write")
+    p.add_argument("--tracks-key", default="tracks", help="the .npz key of the (T,N,3) positions (default tracks)")
+    p.add_argument("--visibility-key", default="visibility",
+                   help="the .npz key of a (T,N) visibility mask, used if present (default visibility)")
+    p.add_argument("--index-key", default="index",
+                   help="the .npz key of (N,) indices of the tracked geometry points, used if present (default index)")
+    p.add_argument("--fixed-key", default="fixed",
+                   help="the .npz key of an (N,) mask of points attached to the world, used if present (default fixed)")
+    p.add_argument("--hidden", choices=["untracked", "interpolate"], default="untracked",
+                   help="points hidden in some frames: write the observed frames untracked (the visible points, "
+                        "no correspondence; default) or keep them tracked, hidden positions interpolated in time")
+    p.add_argument("--gravity", type=float, nargs=3, default=(0.0, 0.0, -9.81), metavar=("GX", "GY", "GZ"),
+                   help="gravity during the recording, m/s^2 (default 0 0 -9.81, z up)")
+    p.add_argument("--scale", type=float, default=1.0,
+                   help="multiply geometry and track coordinates by this (0.001 for millimetres; default 1)")
+    p.add_argument("--density", type=float, default=1000.0, help="kg/m^3 when the geometry gives no mass (default 1000)")
+    p.add_argument("--name", default=None, help="scene name (default: the tracks file's stem)")
+    p.set_defaults(func=cmd_import)
