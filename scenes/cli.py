@@ -8,6 +8,7 @@ bad file and exit 2 (tracebacks only with ``gdgen --debug``).
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 
 def _vec(v) -> str:
@@ -86,7 +87,7 @@ def cmd_import(args) -> int:
     keys = {"key": args.tracks_key, "visibility_key": args.visibility_key, "index_key": args.index_key,
             "fixed_key": args.fixed_key}
     scene = scene_from_tracks(args.geometry, args.tracks, dt=args.dt, gravity=args.gravity, scale=args.scale,
-                              density=args.density, name=args.name, hidden_points=args.hidden, warn=warn, **keys)
+                              density=args.density, name=args.name or Path(args.out).stem, hidden_points=args.hidden, warn=warn, **keys)
     written = write_tracked_observation(args.out, scene)
     print(summarize(load_scene(args.out)))  # what `gdgen validate OUT` reads
     print("wrote " + ", ".join(written))
@@ -126,5 +127,5 @@ def register(subparsers) -> None:
     p.add_argument("--scale", type=float, default=1.0,
                    help="multiply geometry and track coordinates by this (0.001 for millimetres; default 1)")
     p.add_argument("--density", type=float, default=1000.0, help="kg/m^3 when the geometry gives no mass (default 1000)")
-    p.add_argument("--name", default=None, help="scene name (default: the tracks file's stem)")
+    p.add_argument("--name", default=None, help="scene name (default: OUT's stem)")
     p.set_defaults(func=cmd_import)

@@ -17,8 +17,9 @@ format   files                                        contents
 =======  ==========================================  =================================================
 
 Splats follow the local deformation: centre x' from the trajectory, covariance
-Sigma' = F Sigma F^T with F the deformation gradient at the splat (given, or fitted by
-:func:`local_affine_fit`), rotation and scales re-derived from F R S by SVD
+Sigma' = F Sigma F^T with F the deformation gradient at the splat (given, or that of the
+weighted least-squares affine fit of its k nearest sample points,
+:meth:`scenes.mesh_skinning.MeshSkinning.gradients`), rotation and scales re-derived from F R S by SVD
 (:func:`scenes.gaussians.transform_gaussians`); opacity and SH coefficients are copied.
 
 The GLB's animation is standard glTF morph-target animation (Blender imports it as shape
@@ -34,14 +35,14 @@ from pathlib import Path
 
 import numpy as np
 
-from gdcore.geometry import knn
 from gdcore.io import atomic_path
 from scenes.gaussians import transform_gaussians, write_gs_ply
+from scenes.mesh_skinning import MeshSkinning
 from scenes.scene import Gaussians
 
 FORMATS = ("ply", "obj", "glb", "gs")
 
-#: neighbours of the local least-squares fit of the deformation gradient
+#: neighbours of the local least-squares fits (:class:`scenes.mesh_skinning.MeshSkinning`)
 DEFAULT_K = 12
 
 #: frame spacing of the GLB animation when no dt is given (s)
@@ -57,59 +58,6 @@ def parse_formats(text: str) -> tuple[str, ...]:
         raise ValueError(f"--export {text}: expected a comma-separated subset of {','.join(FORMATS)}, "
                          f"got {', '.join(repr(b) for b in bad) or 'nothing'}")
     return tuple(dict.fromkeys(names))
-
-
-# ---------------------------------------------------------------------------- deformation fit
-def local_affine_fit(rest_points: np.ndarray, points: np.ndarray, query: np.ndarray | None = None,
-                     k: int = DEFAULT_K) -> tuple[np.ndarray, np.ndarray]:
-    """The local affine map x = x_bar + F (X - X_bar) of each query's k nearest rest points.
-
-    rest_points (N,3) m, points (T,N,3) m (the same points moved), query (M,3) m rest positions
-    (default: the rest points). For each query the k nearest rest points X_j (moved to x_j)
-    give, by least squares, F = (sum dx_j dX_j^T)(sum dX_j dX_j^T)^-1 with dX_j = X_j - X_bar,
-    dx_j = x_j - x_bar (bars: the neighbours' means). A neighbourhood that is flat or a line
-    (covariance eigenvalue below 1e-6 of the largest) leaves F undetermined along those
-    directions; there F carries them by the rotation closest to the fitted part (Kabsch), so
-    a rigid motion of a thin shell still gives a rotation.
-
-    Returns positions (T,M,3) m (x_bar + F (Q - X_bar); for query None the points themselves)
-    and F (T,M,3,3).
-    """
-    X = np.asarray(rest_points, float)
-    x = np.asarray(points, float)
-    if X.ndim != 2 or X.shape[1] != 3 or x.ndim != 3 or x.shape[1:] != X.shape:
-        raise ValueError(f"local_affine_fit: expected rest_points (N,3) and points (T,N,3), "
-                         f"got {X.shape} and {x.shape}")
-    Q = X if query is None else np.asarray(query, float).reshape(-1, 3)
-    k = int(min(max(k, 1), len(X)))
-    _, idx = knn(Q, X, k)                                # (M,k)
-    dX = X[idx] - X[idx].mean(1, keepdims=True)          # (M,k,3)
-    C = np.einsum("mki,mkj->mij", dX, dX)                # (M,3,3)
-    lam, V = np.linalg.eigh(C)
-    keep = lam > 1e-6 * np.maximum(lam[:, -1:], 1e-300)  # well-determined directions
-    inv = np.einsum("mij,mj,mkj->mik", V, np.where(keep, 1.0 / np.where(keep, lam, 1.0), 0.0), V)
-    P_null = np.einsum("mij,mj,mkj->mik", V, (~keep).astype(float), V)
-    degenerate = (~keep).any(1)
-    T, M = len(x), len(Q)
-    F = np.empty((T, M, 3, 3))
-    pos = np.empty((T, M, 3))
-    Xbar = X[idx].mean(1)
-    for t in range(T):  # one frame at a time: (M,k,3) per frame, not (T,M,k,3)
-        xn = x[t][idx]
-        xbar = xn.mean(1)
-        B = np.einsum("mki,mkj->mij", xn - xbar[:, None], dX)
-        Ft = B @ inv
-        if degenerate.any():
-            U, _, Wt = np.linalg.svd(Ft[degenerate])
-            d = np.sign(np.linalg.det(U @ Wt))
-            d[d == 0] = 1.0
-            D = np.ones((len(d), 3))
-            D[:, 2] = d  # det(R) = +1: flip the least-determined axis if needed
-            R = (U * D[:, None, :]) @ Wt
-            Ft[degenerate] += R @ P_null[degenerate]
-        F[t] = Ft
-        pos[t] = x[t] if query is None else xbar + np.einsum("mij,mj->mi", Ft, Q - Xbar)
-    return pos, F
 
 
 # ---------------------------------------------------------------------------- writers
@@ -241,7 +189,7 @@ def export_sequence(out_dir: str | os.PathLike, formats, points: np.ndarray, *, 
     surface mesh per frame (``obj``; ``glb`` writes the mesh when given, else the points).
     gaussians: the rest-pose splats (``gs``) with rest_points (N,3) m, the rest positions of
     ``points``; splat centres equal to the rest points (the project's splat scenes) move with
-    ``points``, others with :func:`local_affine_fit`. gradients (T,G,3,3): the deformation
+    ``points``, others with the affine skinning of :class:`scenes.mesh_skinning.MeshSkinning`. gradients (T,G,3,3): the deformation
     gradient at each splat if known (else fitted from the k nearest points). dt (s): frame
     spacing of the GLB animation (default 1/30 s).
 
@@ -294,12 +242,9 @@ def export_sequence(out_dir: str | os.PathLike, formats, points: np.ndarray, *, 
         else:  # gs
             centres = np.asarray(gaussians.centres, float)
             same = centres.shape == X.shape and np.abs(centres - X).max() <= 1e-6 * max(1.0, np.abs(X).max())
-            if same and gradients is not None:
-                pos, F = pts, gradients
-            else:
-                pos, F = local_affine_fit(X, pts, None if same else centres, k)
-                if gradients is not None:
-                    F = gradients
+            skin = None if (same and gradients is not None) else MeshSkinning.fit(X, centres, k=k)
+            pos = pts if same else skin.deform(pts)
+            F = gradients if gradients is not None else skin.gradients(pts)
             paths = [out / "gs" / f"{prefix}_{t:05d}.ply" for t in range(T)]
             for t, p in enumerate(paths):
                 write_gs_ply(p, transform_gaussians(gaussians, pos[t], F[t]))
@@ -328,14 +273,14 @@ def export_scene_sequence(out_dir: str | os.PathLike, formats, scene, points: np
     """:func:`export_sequence` of a trajectory ``points`` (T,N,3) m of ``scene``'s sample points,
     with what the scene has: its mesh faces, its splats (rest points = ``scene.rest_points``),
     dt = ``scene.dt``. ``vertices`` (T,V,3) m: the mesh vertices per frame if known; otherwise
-    they follow the sample points by :func:`local_affine_fit` at the rest vertices.
+    they follow the sample points (:class:`scenes.mesh_skinning.MeshSkinning`, affine).
     ``gradients`` (T,G,3,3): the deformation gradient at each splat if known."""
     fmts = check_formats(formats, scene)
     faces = None
     if scene.mesh is not None and ({"obj", "glb"} & set(fmts)):
         faces = np.asarray(scene.mesh.faces)
         if vertices is None:
-            vertices, _ = local_affine_fit(scene.rest_points, points, np.asarray(scene.mesh.vertices, float), k)
+            vertices = MeshSkinning.fit(scene.rest_points, scene.mesh.vertices, k=k).deform(points)
     else:
         vertices = None
     return export_sequence(out_dir, fmts, points, faces=faces, vertices=vertices, gaussians=scene.gaussians,

@@ -12,6 +12,9 @@ spacing, so the nearest samples dominate without a singular weight at d = 0):
   non-coplanar neighbourhood; M^+ handles flat neighbourhoods on a planar patch).
 * ``rigid``: the weighted Kabsch rotation R of the neighbourhood, v' = R (v - xbar) + ybar.
   Exact for every rigid motion; never shears or scales the mesh locally.
+
+:meth:`MeshSkinning.gradients` gives the affine fit's deformation gradient F = I + B at each
+vertex (what a splat's covariance follows: Sigma' = F Sigma F^T).
 """
 from __future__ import annotations
 
@@ -27,7 +30,8 @@ class MeshSkinning:
     """Precomputed vertex -> sample-point skinning (see module docstring).
 
     vertices (V,3) m rest vertices, rest_points (N,3) m, idx (V,k) neighbour indices,
-    weights (V,k) normalised weights, coeffs (V,k) affine coefficients, mode 'affine'|'rigid'.
+    weights (V,k) normalised weights, coeffs (V,k) affine coefficients, mode 'affine'|'rigid',
+    moment (V,3,3) m^2 the weighted second moment M of each neighbourhood.
     """
 
     vertices: np.ndarray
@@ -36,6 +40,7 @@ class MeshSkinning:
     weights: np.ndarray
     coeffs: np.ndarray
     mode: str = "affine"
+    moment: np.ndarray | None = None
 
     @classmethod
     def fit(cls, rest_points: np.ndarray, vertices: np.ndarray, k: int = 8, mode: str = "affine") -> "MeshSkinning":
@@ -62,7 +67,7 @@ class MeshSkinning:
         Mp = np.linalg.pinv(M, rcond=1e-8, hermitian=True)
         # c_i = w_i + w_i X_i^T M^+ (v - xbar)
         coeffs = w + w * np.einsum("vka,vab,vb->vk", Xc, Mp, v - xbar)
-        return cls(v.copy(), x.copy(), idx, w, coeffs, mode)
+        return cls(v.copy(), x.copy(), idx, w, coeffs, mode, M)
 
     def deform(self, points: np.ndarray) -> np.ndarray:
         """Deformed vertices for sample positions ``points`` (T,N,3) -> (T,V,3), or (N,3) -> (V,3)."""
@@ -91,3 +96,39 @@ class MeshSkinning:
             R = np.swapaxes(Vt, -1, -2) @ (D[..., :, None] * np.swapaxes(Us, -1, -2))  # R = V D U^T
             out = np.einsum("tvab,vb->tva", R, self.vertices - xbar) + ybar
         return out[0] if single else out
+
+    def gradients(self, points: np.ndarray) -> np.ndarray:
+        """Deformation gradients (T,V,3,3) of the affine fit at each vertex for sample positions
+        ``points`` (T,N,3) m: F = I + B, B = U^T W X M^+ (module docstring); exact for every global
+        affine motion x -> A x + b (F = A).
+
+        Directions a neighbourhood does not span (a flat patch or a line: eigenvalues of M below
+        1e-6 of the largest, a stricter cut than the positions' pseudo-inverse because F divides
+        by the thickness directly) leave B undetermined; there F carries them by the rotation
+        closest to the fitted part (Kabsch), so a rigid motion of a thin shell gives F = R.
+        """
+        p = np.asarray(points, float)
+        if p.ndim != 3 or p.shape[1:] != self.rest_points.shape:
+            raise ValueError(f"MeshSkinning.gradients: points must be (T,{len(self.rest_points)},3), got {p.shape}")
+        X = self.rest_points[self.idx]                          # (V,k,3)
+        w = self.weights
+        Xc = X - np.einsum("vk,vkc->vc", w, X)[:, None, :]
+        M = self.moment if self.moment is not None else np.einsum("vk,vka,vkb->vab", w, Xc, Xc)
+        lam, E = np.linalg.eigh(M)
+        keep = lam > 1e-6 * np.maximum(lam[:, -1:], 1e-300)
+        inv = np.einsum("vij,vj,vkj->vik", E, np.where(keep, 1.0 / np.where(keep, lam, 1.0), 0.0), E)
+        P_null = np.einsum("vij,vj,vkj->vik", E, (~keep).astype(float), E)
+        flat = (~keep).any(1)
+        F = np.empty((len(p),) + M.shape)
+        for t in range(len(p)):  # one frame at a time: (V,k,3), not (T,V,k,3)
+            Y = p[t][self.idx]
+            Yc = Y - np.einsum("vk,vkc->vc", w, Y)[:, None, :]
+            Ft = np.einsum("vk,vka,vkb->vab", w, Yc, Xc) @ inv  # sum w y x^T M^+ = (I + B) on the spanned part
+            if flat.any():
+                Us, _, Vt = np.linalg.svd(Ft[flat])
+                D = np.ones((int(flat.sum()), 3))
+                D[:, 2] = np.sign(np.linalg.det(Us @ Vt))
+                D[D[:, 2] == 0, 2] = 1.0
+                Ft[flat] += ((Us * D[:, None, :]) @ Vt) @ P_null[flat]
+            F[t] = Ft
+        return F

@@ -162,7 +162,7 @@ def scene_from_tracks(geometry: str | os.PathLike, tracks: str | os.PathLike | T
         if N != len(cand):
             raise SceneError(tpath, keys.get("key", "tracks"),
                              f"{len(cand)} tracked points, one per {what[:-1]} of {Path(gpath).name} "
-                             f"(or an '{keys.get('index_key', 'index')}' array naming which were tracked)",
+                             f"(or an index array '{keys.get('index_key', 'index')}' in the .npz naming which were tracked)",
                              f"{N} points")
         idx = np.arange(N)
     else:

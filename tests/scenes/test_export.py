@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from scenes.export import FORMATS, export_sequence, local_affine_fit, parse_formats
+from scenes.export import FORMATS, export_sequence, parse_formats
 from scenes.gaussians import covariance, quat_to_rotmat, read_gs_ply, read_ply_vertices, write_gs_ply
+from scenes.mesh_skinning import MeshSkinning
 from scenes.scene import Gaussians
 
 F32 = float(np.finfo(np.float32).eps)
@@ -189,14 +190,18 @@ def test_gs_given_gradients_and_splats_between_the_points(tmp_path):
     np.testing.assert_allclose(g2.covariances, g.covariances, rtol=1e-4, atol=1e-5 * np.abs(g.covariances).max())
 
 
-def test_local_affine_fit_recovers_rigid_motion_of_a_flat_sheet():
-    """A planar point set leaves F undetermined along the normal; the fit completes it with the
-    rotation, so a rigid motion of a thin shell gives F = R exactly."""
+def test_skinning_gradients_exact_for_affine_motion_and_rigid_flat_sheet():
+    """F of the affine fit equals A for x -> A x + b; a planar point set leaves F undetermined
+    along the normal and the fit completes it with the rotation: a rigid motion gives F = R."""
     rng = np.random.default_rng(4)
-    X = np.c_[rng.uniform(-1, 1, (200, 2)), np.zeros(200)]
-    R = _rotation([0.3, -1, 0.4], 1.1)
-    _, F = local_affine_fit(X, np.stack([X, X @ R.T]))
+    X = rng.uniform(-1, 1, (200, 3))
+    A = np.array([[1.1, 0.2, 0.0], [-0.1, 0.9, 0.3], [0.05, 0.0, 1.2]])
+    F = MeshSkinning.fit(X, X[:20], k=10).gradients(np.stack([X, X @ A.T + 0.5]))
     np.testing.assert_allclose(F[0], np.broadcast_to(np.eye(3), F[0].shape), atol=1e-12)
+    np.testing.assert_allclose(F[1], np.broadcast_to(A, F[1].shape), atol=1e-12)
+    flat = np.c_[rng.uniform(-1, 1, (200, 2)), np.zeros(200)]
+    R = _rotation([0.3, -1, 0.4], 1.1)
+    F = MeshSkinning.fit(flat, flat, k=12).gradients(np.stack([flat, flat @ R.T]))
     np.testing.assert_allclose(F[1], np.broadcast_to(R, F[1].shape), atol=1e-12)
 
 
