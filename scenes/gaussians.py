@@ -315,6 +315,7 @@ def read_gs_ply(path: str | os.PathLike, min_opacity: float | None = None) -> Ga
         scales=scales,
         rotations=rotations,
         sh_rest=None if sh_rest is None else sh_rest[keep],
+        sh_dc=f_dc[keep] if len(dc) >= 3 else None,
     )
 
 
@@ -347,6 +348,18 @@ def _check_gaussians(path, g: Gaussians) -> int:
     return G
 
 
+def _sh_dc(g: Gaussians) -> np.ndarray:
+    """f_dc (G,3) to write: ``g.sh_dc`` (the values read) where they still give ``g.colours``
+    (an edited colour wins), else (colour - 0.5) / C0."""
+    col = np.asarray(g.colours, float)
+    f_dc = (col - 0.5) / SH_C0
+    if g.sh_dc is not None and np.shape(g.sh_dc) == col.shape:
+        raw = np.asarray(g.sh_dc, float)
+        same = (np.abs(np.clip(0.5 + SH_C0 * raw, 0.0, 1.0) - col) <= 1e-6).all(1)
+        f_dc[same] = raw[same]
+    return f_dc
+
+
 def write_gs_ply(path: str | os.PathLike, g: Gaussians) -> None:
     """Write ``g`` as a binary little-endian INRIA/3DGS PLY, atomically (inverse of
     :func:`read_gs_ply`). Scales/rotations are re-derived from the covariances when they
@@ -366,7 +379,7 @@ def write_gs_ply(path: str | os.PathLike, g: Gaussians) -> None:
         arr[n] = c[:, i]
     for n in ("nx", "ny", "nz"):
         arr[n] = 0.0
-    f_dc = (np.asarray(g.colours, float) - 0.5) / SH_C0
+    f_dc = _sh_dc(g)
     for i in range(3):
         arr[f"f_dc_{i}"] = f_dc[:, i]
     for i in range(K):
@@ -420,7 +433,7 @@ def transform_gaussians(g: Gaussians, centres_new: np.ndarray, F: np.ndarray | N
 
     Scales/rotations are updated consistently: with M = F R S, Sigma' = M M^T and the SVD
     M = U diag(s) V^T gives R' = U (made proper), S' = diag(s). View-dependent SH (``sh_rest``)
-    is copied, not rotated.
+    is copied, not rotated; opacities, colours and the raw SH DC terms are copied.
     """
     c = np.asarray(centres_new, float)
     G = len(np.asarray(g.centres))
@@ -429,13 +442,15 @@ def transform_gaussians(g: Gaussians, centres_new: np.ndarray, F: np.ndarray | N
     if F is None:
         return Gaussians(c.copy(), np.array(g.covariances, float), np.array(g.opacities), np.array(g.colours),
                          np.array(g.scales, float), np.array(g.rotations, float),
-                         None if g.sh_rest is None else np.array(g.sh_rest))
+                         None if g.sh_rest is None else np.array(g.sh_rest),
+                         None if g.sh_dc is None else np.array(g.sh_dc))
     F = np.broadcast_to(np.asarray(F, float), (G, 3, 3))
     M = F @ (quat_to_rotmat(g.rotations) * np.asarray(g.scales, float)[:, None, :])
     s, q = _factor_covariance(M)
     return Gaussians(centres=c.copy(), covariances=M @ np.swapaxes(M, 1, 2), opacities=np.array(g.opacities),
                      colours=np.array(g.colours), scales=s, rotations=q,
-                     sh_rest=None if g.sh_rest is None else np.array(g.sh_rest))
+                     sh_rest=None if g.sh_rest is None else np.array(g.sh_rest),
+                     sh_dc=None if g.sh_dc is None else np.array(g.sh_dc))
 
 
 def write_gs_ply_sequence(directory: str | os.PathLike, g: Gaussians, centres: np.ndarray,

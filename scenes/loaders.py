@@ -145,8 +145,7 @@ def load_gaussians_file(path, *, min_opacity=None, density=DEFAULT_DENSITY, max_
     g = read_gs_ply(path, min_opacity=min_opacity)
     keep = _subsample(len(g.centres), max_points, seed)
     if keep is not None:
-        g = Gaussians(g.centres[keep], g.covariances[keep], g.opacities[keep], g.colours[keep], g.scales[keep],
-                      g.rotations[keep], None if g.sh_rest is None else g.sh_rest[keep])
+        g = g.select(keep)
     return _scene(path, "gaussians", np.asarray(g.centres, float), density=density, gaussians=g)
 
 

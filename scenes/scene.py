@@ -9,7 +9,7 @@ optional floor) and zero or more observed segments. Methods never mutate a scene
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Literal
 
 import numpy as np
@@ -94,7 +94,9 @@ class Gaussians:
 
     centres (G,3) m, covariances (G,3,3) m^2 = R S S^T R^T, opacities (G,) in (0,1),
     colours (G,3) in [0,1] (from the DC spherical-harmonic term), scales (G,3) m (not log),
-    rotations (G,4) unit quaternions wxyz, sh_rest (G,K) the raw f_rest_* coefficients.
+    rotations (G,4) unit quaternions wxyz, sh_rest (G,K) the raw f_rest_* coefficients,
+    sh_dc (G,3) the raw f_dc_* coefficients as read (a colour outside [0,1] is clipped in
+    ``colours``; writing uses these where they still give ``colours``).
     """
 
     centres: np.ndarray
@@ -104,6 +106,12 @@ class Gaussians:
     scales: np.ndarray
     rotations: np.ndarray
     sh_rest: np.ndarray | None = None
+    sh_dc: np.ndarray | None = None
+
+    def select(self, index) -> "Gaussians":
+        """The splats ``index`` (an index array or boolean mask), every attribute copied."""
+        return Gaussians(**{f.name: None if (v := getattr(self, f.name)) is None else np.asarray(v)[index].copy()
+                            for f in fields(self)})
 
 
 @dataclass

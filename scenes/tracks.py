@@ -32,8 +32,9 @@ from pathlib import Path
 import numpy as np
 
 from scenes.errors import SceneError
+from scenes.gaussians import transform_gaussians
 from scenes.loaders import load_geometry
-from scenes.scene import DEFAULT_DENSITY, Gaussians, MeshData, Scene, Segment, estimate_point_volume, make_scene
+from scenes.scene import DEFAULT_DENSITY, MeshData, Scene, Segment, estimate_point_volume, make_scene
 
 #: a rest bounding-box diagonal above this (m) suggests the file is in millimetres
 MM_HINT_DIAGONAL = 20.0
@@ -219,10 +220,9 @@ def scene_from_tracks(geometry: str | os.PathLike, tracks: str | os.PathLike | T
         s = geo.gaussians
         if len(idx) < len(cand):
             warn(f"{gpath}: {len(cand) - len(idx)} splats were not tracked and are left out of the scene")
-        gaussians = Gaussians(np.asarray(s.centres)[idx] * scale, np.asarray(s.covariances)[idx] * scale**2,
-                              np.asarray(s.opacities)[idx], np.asarray(s.colours)[idx],
-                              np.asarray(s.scales)[idx] * scale, np.asarray(s.rotations)[idx],
-                              None if s.sh_rest is None else np.asarray(s.sh_rest)[idx])
+        gaussians = s.select(idx)
+        if scale != 1.0:  # a uniform scaling: F = scale I
+            gaussians = transform_gaussians(gaussians, gaussians.centres * scale, scale * np.eye(3))
     sc = make_scene(name or Path(tpath).stem, geo.representation, rest, mass=mass, volume=volume, fixed=tr.fixed,
                     gravity=g, dt=float(dt), observed=seg, mesh=mesh, gaussians=gaussians,
                     kind=f"tracked {geo.kind or geo.representation}".strip(),

@@ -8,7 +8,7 @@ import pytest
 import trimesh
 
 from scenes.export import FORMATS, export_sequence, parse_formats
-from scenes.gaussians import covariance, quat_to_rotmat, read_gs_ply, read_ply_vertices, write_gs_ply
+from scenes.gaussians import SH_C0, covariance, quat_to_rotmat, read_gs_ply, read_ply_vertices, write_gs_ply
 from scenes.mesh_skinning import MeshSkinning
 from scenes.scene import Gaussians
 
@@ -23,14 +23,16 @@ def _rotation(axis, angle):
 
 
 def _splats(G, rng):
-    """Random anisotropic splats with distinct scales, colours inside the SH-DC range, 45 SH coefficients."""
+    """Random anisotropic splats with distinct scales, 45 SH coefficients and DC terms partly
+    outside the displayable colour range (colour = clip(0.5 + C0 f_dc, 0, 1))."""
     X = rng.uniform(-0.1, 0.1, (G, 3))
     q = rng.normal(size=(G, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     s = np.sort(rng.uniform(1e-3, 1e-2, (G, 3)), axis=1) * np.array([1.0, 1.7, 2.9])
+    dc = rng.normal(scale=2.0, size=(G, 3))
     return Gaussians(centres=X, covariances=covariance(s, q), opacities=rng.uniform(0.05, 0.95, G),
-                     colours=rng.uniform(0.1, 0.9, (G, 3)), scales=s, rotations=q,
-                     sh_rest=rng.normal(scale=0.1, size=(G, 45)))
+                     colours=np.clip(0.5 + SH_C0 * dc, 0, 1), scales=s, rotations=q,
+                     sh_rest=rng.normal(scale=0.1, size=(G, 45)), sh_dc=dc)
 
 
 def _tol(x):
@@ -157,6 +159,16 @@ def test_gs_pure_rotation_rotates_splats_and_keeps_scales(tmp_path):
     raw0, raw1 = read_ply_vertices(tmp_path / "rest.ply"), read_ply_vertices(w["gs"][1])
     for col in ["opacity", "f_dc_0", "f_dc_1", "f_dc_2"] + [f"f_rest_{i}" for i in range(45)]:
         np.testing.assert_array_equal(raw1[col], raw0[col], err_msg=col)
+    # the DC terms are the splats' own, also where the colour they give is clipped
+    assert (np.abs(0.5 + SH_C0 * g.sh_dc) > 1).any()
+    for i in range(3):
+        np.testing.assert_array_equal(raw1[f"f_dc_{i}"], g.sh_dc[:, i].astype(np.float32))
+    # and survive a read -> export round trip of the file
+    g_read = read_gs_ply(tmp_path / "rest.ply")
+    w2 = export_sequence(tmp_path / "again", ["gs"], pts, gaussians=g_read, rest_points=g_read.centres)
+    raw2 = read_ply_vertices(w2["gs"][1])
+    for i in range(3):
+        np.testing.assert_array_equal(raw2[f"f_dc_{i}"], raw0[f"f_dc_{i}"])
 
 
 def test_gs_uniform_stretch_scales_the_scales(tmp_path):
