@@ -181,7 +181,8 @@ def _check(name: str, arr, shape: tuple, kind: str = "f") -> np.ndarray:
 def export_sequence(out_dir: str | os.PathLike, formats, points: np.ndarray, *, faces: np.ndarray | None = None,
                     vertices: np.ndarray | None = None, gaussians: Gaussians | None = None,
                     rest_points: np.ndarray | None = None, dt: float | None = None, prefix: str = "frame",
-                    gradients: np.ndarray | None = None, k: int = DEFAULT_K) -> dict[str, list[Path]]:
+                    gradients: np.ndarray | None = None, parts: np.ndarray | None = None,
+                    k: int = DEFAULT_K) -> dict[str, list[Path]]:
     """Write a simulated sequence in each of ``formats`` (a subset of :data:`FORMATS`, or a
     string for :func:`parse_formats`) under ``out_dir``; returns {format: written paths}.
 
@@ -190,7 +191,9 @@ def export_sequence(out_dir: str | os.PathLike, formats, points: np.ndarray, *, 
     gaussians: the rest-pose splats (``gs``) with rest_points (N,3) m, the rest positions of
     ``points``; splat centres equal to the rest points (the project's splat scenes) move with
     ``points``, others with the affine skinning of :class:`scenes.mesh_skinning.MeshSkinning`. gradients (T,G,3,3): the deformation
-    gradient at each splat if known (else fitted from the k nearest points). dt (s): frame
+    gradient at each splat if known (else fitted from the k nearest points; ``parts`` (N,) int,
+    the sample points' part ids, keeps the fit of a splat centred on a sample point within its
+    part). dt (s): frame
     spacing of the GLB animation (default 1/30 s).
 
     Every format is checked against the input before anything is written: a format the input
@@ -242,7 +245,8 @@ def export_sequence(out_dir: str | os.PathLike, formats, points: np.ndarray, *, 
         else:  # gs
             centres = np.asarray(gaussians.centres, float)
             same = centres.shape == X.shape and np.abs(centres - X).max() <= 1e-6 * max(1.0, np.abs(X).max())
-            skin = None if (same and gradients is not None) else MeshSkinning.fit(X, centres, k=k)
+            part_kw = {"point_part": parts, "vertex_part": parts} if (same and parts is not None) else {}
+            skin = None if (same and gradients is not None) else MeshSkinning.fit(X, centres, k=k, **part_kw)
             pos = pts if same else skin.deform(pts)
             F = gradients if gradients is not None else skin.gradients(pts)
             paths = [out / "gs" / f"{prefix}_{t:05d}.ply" for t in range(T)]
@@ -273,15 +277,19 @@ def export_scene_sequence(out_dir: str | os.PathLike, formats, scene, points: np
     """:func:`export_sequence` of a trajectory ``points`` (T,N,3) m of ``scene``'s sample points,
     with what the scene has: its mesh faces, its splats (rest points = ``scene.rest_points``),
     dt = ``scene.dt``. ``vertices`` (T,V,3) m: the mesh vertices per frame if known; otherwise
-    they follow the sample points (:class:`scenes.mesh_skinning.MeshSkinning`, affine).
+    they follow the sample points (:class:`scenes.mesh_skinning.MeshSkinning`, affine; within
+    each part where the scene has part ids for both, so a hinge does not blend two bodies).
     ``gradients`` (T,G,3,3): the deformation gradient at each splat if known."""
     fmts = check_formats(formats, scene)
     faces = None
     if scene.mesh is not None and ({"obj", "glb"} & set(fmts)):
         faces = np.asarray(scene.mesh.faces)
         if vertices is None:
-            vertices = MeshSkinning.fit(scene.rest_points, scene.mesh.vertices, k=k).deform(points)
+            part_kw = ({"point_part": scene.part, "vertex_part": scene.mesh.part}
+                       if scene.part is not None and scene.mesh.part is not None else {})
+            vertices = MeshSkinning.fit(scene.rest_points, scene.mesh.vertices, k=k, **part_kw).deform(points)
     else:
         vertices = None
     return export_sequence(out_dir, fmts, points, faces=faces, vertices=vertices, gaussians=scene.gaussians,
-                           rest_points=scene.rest_points, dt=scene.dt, prefix=prefix, gradients=gradients, k=k)
+                           rest_points=scene.rest_points, dt=scene.dt, prefix=prefix, gradients=gradients,
+                           parts=scene.part, k=k)

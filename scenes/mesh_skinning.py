@@ -43,8 +43,14 @@ class MeshSkinning:
     moment: np.ndarray | None = None
 
     @classmethod
-    def fit(cls, rest_points: np.ndarray, vertices: np.ndarray, k: int = 8, mode: str = "affine") -> "MeshSkinning":
-        """Skin ``vertices`` (V,3) m to ``rest_points`` (N,3) m via their k nearest samples."""
+    def fit(cls, rest_points: np.ndarray, vertices: np.ndarray, k: int = 8, mode: str = "affine", *,
+            point_part: np.ndarray | None = None, vertex_part: np.ndarray | None = None) -> "MeshSkinning":
+        """Skin ``vertices`` (V,3) m to ``rest_points`` (N,3) m via their k nearest samples.
+
+        ``point_part`` (N,) / ``vertex_part`` (V,) int: part ids (e.g. the bodies of an
+        articulated object); given both, a vertex's neighbours are the k nearest samples of its
+        own part (all samples where its part has fewer than k), so a vertex by a hinge does not
+        blend the motion of the two bodies."""
         x = np.asarray(rest_points, float)
         v = np.asarray(vertices, float)
         if x.ndim != 2 or x.shape[1] != 3 or len(x) < 2:
@@ -55,6 +61,17 @@ class MeshSkinning:
             raise ValueError(f"MeshSkinning.fit: mode must be 'affine' or 'rigid', got {mode!r}")
         k = int(min(max(k, 1), len(x)))
         d, idx = knn(v, x, k)
+        if point_part is not None and vertex_part is not None:
+            pp, vp = np.asarray(point_part).reshape(-1), np.asarray(vertex_part).reshape(-1)
+            if pp.shape != (len(x),) or vp.shape != (len(v),):
+                raise ValueError(f"MeshSkinning.fit: point_part must be ({len(x)},) and vertex_part ({len(v)},), "
+                                 f"got {pp.shape} and {vp.shape}")
+            for part in np.unique(vp):
+                own = np.flatnonzero(pp == part)
+                sel = vp == part
+                if len(own) >= k:
+                    d_p, i_p = knn(v[sel], x[own], k)
+                    d[sel], idx[sel] = d_p, own[i_p]
         spacing = median_spacing(x)
         spacing = spacing if np.isfinite(spacing) else 1.0
         h = 0.5 * spacing

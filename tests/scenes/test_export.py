@@ -249,3 +249,31 @@ def test_scene_export_moves_mesh_vertices_with_the_sample_points(tmp_path):
     assert check_formats("obj,ply", scene) == ("obj", "ply")
     with pytest.raises(ValueError, match="--export gs: expected a scene of 3D Gaussian splats.*'box' .mesh."):
         check_formats("gs", scene)
+
+
+def test_scene_export_keeps_each_part_to_its_own_motion(tmp_path):
+    """Two bodies side by side, one still and one rotated about the hinge line between them:
+    with part ids the vertices of each follow their own body exactly (a vertex by the hinge
+    would otherwise blend both motions)."""
+    from scenes.export import export_scene_sequence
+    from scenes.scene import MeshData, make_scene
+
+    rng = np.random.default_rng(7)
+    a = trimesh.creation.box(bounds=[[-0.2, 0, 0], [0, 0.1, 0.05]])
+    b = trimesh.creation.box(bounds=[[0.002, 0, 0], [0.2, 0.1, 0.05]])
+    V = np.vstack([a.vertices, b.vertices])
+    faces = np.vstack([a.faces, b.faces + len(a.vertices)])
+    Xa = rng.uniform([-0.2, 0, 0], [0, 0.1, 0.05], (150, 3))
+    Xb = rng.uniform([0.002, 0, 0], [0.2, 0.1, 0.05], (150, 3))
+    X = np.vstack([Xa, Xb])
+    part = np.r_[np.zeros(150, int), np.ones(150, int)]
+    vpart = np.r_[np.zeros(len(a.vertices), int), np.ones(len(b.vertices), int)]
+    R = _rotation([0, 1, 0], 0.6)  # about the y axis through the origin (the hinge line)
+    pts = np.stack([X, np.where(part[:, None] == 1, X @ R.T, X)])
+    want = np.where(vpart[:, None] == 1, V @ R.T, V)
+    scene = make_scene("hinge", "mesh", X, part=part, mesh=MeshData(V, faces, part=vpart))
+    got = trimesh.load(export_scene_sequence(tmp_path / "parts", "obj", scene, pts)["obj"][1], process=False)
+    np.testing.assert_allclose(got.vertices, want, atol=1e-6)
+    scene.part = None  # without part ids the vertices by the hinge blend the two motions
+    blended = trimesh.load(export_scene_sequence(tmp_path / "none", "obj", scene, pts)["obj"][1], process=False)
+    assert np.abs(blended.vertices - want).max() > 1e-3
