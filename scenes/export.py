@@ -22,9 +22,11 @@ weighted least-squares affine fit of its k nearest sample points,
 :meth:`scenes.mesh_skinning.MeshSkinning.gradients`), rotation and scales re-derived from F R S by SVD
 (:func:`scenes.gaussians.transform_gaussians`); opacity and SH coefficients are copied.
 
-The GLB's animation is standard glTF morph-target animation (Blender imports it as shape
-keys, three.js-based viewers play it). trimesh reads the frame-0 geometry back and ignores
-the morph targets. Every file is written atomically (:func:`gdcore.io.atomic_path`).
+The GLB's animation is plain glTF 2.0 morph-target animation: the Khronos glTF validator
+(2.0.0-dev.3.10) reports no error or warning on these files, and three.js's GLTFLoader with an
+AnimationMixer (0.187) plays them (influence t-1 is 1 at t*dt, linear in between). trimesh
+reads the frame-0 geometry back and ignores the morph targets. Every file is written
+atomically (:func:`gdcore.io.atomic_path`).
 """
 from __future__ import annotations
 
