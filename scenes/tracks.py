@@ -34,7 +34,7 @@ import numpy as np
 from scenes.errors import SceneError
 from scenes.gaussians import transform_gaussians
 from scenes.loaders import load_geometry
-from scenes.scene import DEFAULT_DENSITY, MeshData, Scene, Segment, estimate_point_volume, make_scene
+from scenes.scene import DEFAULT_DENSITY, MeshData, Scene, Segment, estimate_point_volume, make_scene, validate_points
 
 #: a rest bounding-box diagonal above this (m) suggests the file is in millimetres
 MM_HINT_DIAGONAL = 20.0
@@ -172,6 +172,7 @@ def scene_from_tracks(geometry: str | os.PathLike, tracks: str | os.PathLike | T
             raise SceneError(tpath, keys.get("index_key", "index"), f"indices of {what} in [0,{len(cand)})",
                              f"range [{idx.min()},{idx.max()}]")
     rest = cand[idx]
+    validate_points(gpath, rest, f"{what} (the tracked points)")  # distinct, not collinear: before anything is written
     pts = tr.points * scale
     diag = float(np.linalg.norm(rest.max(0) - rest.min(0)))
     if diag > MM_HINT_DIAGONAL:

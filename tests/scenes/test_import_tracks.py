@@ -167,3 +167,15 @@ def test_bad_input_is_one_line_naming_the_field(tmp_path, capsys):
     assert "tracks[0]: expected frame 0 on the rest points" in err
     err = _error(capsys, run + [ok, "--dt", "0.1", "-o", str(tmp_path / "o.txt")])
     assert "<extension>: expected an observation file name ending in .h5" in err
+
+
+def test_mesh_with_repeated_vertices_is_refused_before_writing(tmp_path, capsys):
+    """A triangle soup repeats vertices: tracked points must be distinct (the observation's rest points)."""
+    lines = ["v 0 0 0", "v 1 0 0", "v 0 1 0", "v 0 0 1", "v 1 0 0", "f 1 2 3", "f 1 3 4", "f 5 3 4"]
+    (tmp_path / "soup.obj").write_text("\n".join(lines) + "\n")
+    V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 0, 0]], float)
+    np.save(tmp_path / "t.npy", np.stack([V, V]))
+    out = tmp_path / "soup.h5"
+    err = _error(capsys, ["import", str(tmp_path / "soup.obj"), str(tmp_path / "t.npy"), "--dt", "0.1", "-o", str(out)])
+    assert "soup.obj: mesh vertices (the tracked points): expected distinct points" in err
+    assert not out.exists()
