@@ -17,10 +17,12 @@ The tracked points become the scene's sample points (frame 0 of the tracks is th
 it must lie on them). When every point is visible in every frame the observed segment is
 tracked, ``observed/points`` (T,N,3); otherwise it is written untracked (``observed/frames``:
 the visible points of each frame, no correspondence), the only form of partial observation
-the format has, or, on request, tracked with the hidden positions interpolated in time. A mesh is kept whole (outputs deform all its vertices), splats outside
-``index`` are dropped (a splat scene's sample points are its splat centres). The total mass is
-the geometry's (``density`` x its volume, or the file's masses), shared over the tracked
-points in proportion to their estimated volumes.
+the format has, or, on request, tracked with the hidden positions interpolated in time. A
+mesh is kept whole (outputs deform all its vertices); splats outside ``index`` are dropped (a
+splat scene's sample points are its splat centres). The total mass is the geometry's
+(``density`` x its volume, or the file's masses), shared over the tracked points in proportion
+to their spacing volumes; a mesh that is not watertight has no volume, its points get
+``density`` x their spacing volume.
 """
 from __future__ import annotations
 
