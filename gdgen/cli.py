@@ -1,7 +1,8 @@
-"""`gdgen` command line: validate / fit / simulate.
+"""`gdgen` command line: validate / fit / simulate / view.
 
 Each subcommand lives with its concept and registers itself here:
-``scenes.cli`` (validate), ``gdgen.fit.cli`` (fit), ``gdgen.sim.cli`` (simulate).
+``scenes.cli`` (validate), ``gdgen.fit.cli`` (fit), ``gdgen.sim.cli`` (simulate),
+``gdgen.viewer.cli`` (view).
 Bad input (``ValueError`` incl. :class:`scenes.errors.SceneError`, ``FileNotFoundError``,
 ``KeyError``) prints one line ``error: FILE: FIELD: expected ...`` and exits 2; any other
 exception is one line too, exit 1 (``error: the simulation diverged: ...`` for
@@ -14,7 +15,7 @@ import argparse
 import importlib
 import sys
 
-_SUBCOMMANDS = ["scenes.cli", "gdgen.fit.cli", "gdgen.sim.cli"]
+_SUBCOMMANDS = ["scenes.cli", "gdgen.fit.cli", "gdgen.sim.cli", "gdgen.viewer.cli"]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -16,6 +16,9 @@ bottom up (``LAYERS``; a module belongs to the first group whose prefix matches 
   them) plus the modules those need.
 - ``gdcore-runner``: gdcore.comparison, gdcore.snapshots, gdcore.report and gdcore.suite; import scenes,
   gdcore-base and each other only (methods are found by string in the registry).
+- ``viewer``: gdgen.viewer, the browser viewer (``gdgen view``): it reads run directories
+  (gdcore-runner), simulate outputs and fitted models (gdgen); no layer imports it (the
+  ``gdgen`` command finds its subcommand by name).
 - ``gdcore-tools``: gdcore.stability, the stability sweep over every solver: it may import
   any layer, and no layer imports it (only scripts/stress.py and the tests do).
 
@@ -37,6 +40,7 @@ PACKAGES = ("gdcore", "scenes", "gdgen", "baselines")
 LAYERS = [
     ("gdcore-runner", ("gdcore.comparison", "gdcore.snapshots", "gdcore.report", "gdcore.suite")),
     ("gdcore-tools", ("gdcore.stability",)),
+    ("viewer", ("gdgen.viewer",)),
     ("gdcore-base", ("gdcore",)),
     ("scenes", ("scenes",)),
     ("gdgen", ("gdgen",)),
@@ -51,6 +55,7 @@ ALLOWED = {
     "baselines": (("scenes", "gdcore-base"), ("gdgen.sim", "gdgen.fit", "gdgen.method", "gdgen.reduced_model")),
     "gdcore-runner": (("scenes", "gdcore-base"), ()),
     "gdcore-tools": (("scenes", "gdcore-base", "gdgen", "baselines"), ()),
+    "viewer": (("scenes", "gdcore-base", "gdcore-runner", "gdgen"), ()),
 }
 
 

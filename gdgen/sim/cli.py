@@ -1,8 +1,8 @@
 """``gdgen simulate model.pt [--scene NAME_OR_FILE] [--gravity gx gy gz]
 [--force fx fy fz --on MASK.npy|part:ID|all] [--frames N] [--out DIR]``.
 
-Loads a model written by ``gdgen fit`` (:func:`gdgen.fit.load_model`), the scene it was
-fitted to (``--scene``, default the model's scene name), calibrates the global stiffness
+Loads a model written by ``gdgen fit`` and the scene it was fitted to (``--scene``, default
+the model's scene name; :func:`gdgen.sim.prepare.prepare_simulation`), calibrates the global stiffness
 scale and damping on the scene's observed window (unless ``--stiffness-scale`` is given or
 the scene has none; when that search had to fall back to a more robust solver, the
 simulation uses the settings it names, :func:`gdgen.method.calibrated_solver_config`),
@@ -57,47 +57,17 @@ def _check_args(args) -> None:
 def run(args) -> int:
     import numpy as np
 
-    from gdgen.fit import load_model
-    from gdgen.method import (ReducedMethodConfig, calibrated_solver_config, solver_and_calib_configs,
-                              solver_overrides)
-    from gdgen.sim.calibrate import calibrate, make_solver
+    from gdgen.method import solver_overrides
+    from gdgen.sim.prepare import prepare_simulation
     from gdgen.sim.outputs import write_outputs
-    from scenes.resolve import load_scene
 
     _check_args(args)
-    res = load_model(args.model)
-    scene_name = args.scene or res.scene_name
-    if not scene_name:
-        raise ValueError(f"{args.model}: model names no scene; pass --scene NAME_OR_FILE")
-    scene = load_scene(scene_name)
-    res = load_model(args.model, scene)  # refuses a model of another scene
-    model = res.reduced_model()
-    if res.material is None:  # geometry-only (Simplicits-like) model: isotropic constant E
-        model.E = np.asarray(model.E, float).copy()
-    cfg = ReducedMethodConfig.from_dict({"preset": args.preset})
-    solver_cfg, calib_cfg = solver_and_calib_configs(cfg)
     t0 = time.perf_counter()
-    if args.stiffness_scale is not None:
-        cal = {"stiffness_scale": args.stiffness_scale, "damping": args.damping or 0.0, "loss": float("nan")}
-    elif scene.observed is not None:
-        print(f"calibrating stiffness scale and damping on '{scene.name}' observed window ...")
-        cal = calibrate(model, scene, solver_cfg, calib_cfg)
-        print(f"  s = {cal['stiffness_scale']:.4g}, damping = {cal['damping']:.4g} s, "
-              f"loss {cal['loss']:.4g} ({cal['evaluations']} rollouts, {cal['time_s']:.1f} s)")
-        if cal.get("fallback"):  # the rollouts need the more robust solver the search fell back to
-            print(f"  calibration fallback: {cal['fallback']}; simulating with {solver_overrides(cal)}")
-    else:
-        cal = {"stiffness_scale": 1.0, "damping": args.damping or 0.0, "loss": float("nan")}
-    if args.damping is not None:
-        cal["damping"] = args.damping
-    solver_cfg = calibrated_solver_config(solver_cfg, cal)
-    solver = make_solver(model, scene, solver_cfg)
+    sim = prepare_simulation(args.model, args.scene, preset=args.preset, stiffness_scale=args.stiffness_scale,
+                             damping=args.damping)
+    scene, res, solver, cal = sim.scene, sim.fit, sim.solver, sim.cal
     gravity = np.asarray(args.gravity if args.gravity is not None else scene.gravity, float)
-    forces = None
-    if args.force is not None:
-        mask = _force_mask(args.on or "all", scene)
-        forces = np.zeros((scene.n_points, 3))
-        forces[mask] = np.asarray(args.force, float) / mask.sum()
+    forces = None if args.force is None else sim.forces(args.force, _force_mask(args.on or "all", scene))
     n_frames = args.frames or (scene.novel.n_frames if scene.novel is not None else 60)
     Zs, _ = solver.rollout(n_frames, gravity, forces, progress=True)
     out = Path(args.out or f"{scene.name}_sim")

@@ -28,6 +28,22 @@ def deformation_gradients(Zs: np.ndarray, points: np.ndarray, w: np.ndarray, gra
     return np.eye(3)[None, None] + np.einsum("tap,mpb->tmab", Zs, G)
 
 
+def mesh_vertex_basis(fit, vertices: np.ndarray) -> np.ndarray:
+    """h (V,K): the fitted eigenmodes (``fit`` a :class:`gdgen.fit.FitResult`) at the rest mesh
+    vertices (V,3) m, in the DOF layout of :func:`gdgen.sim.system.point_basis`."""
+    V = np.asarray(vertices, float)
+    w, _ = fit.eigenmodes(V)
+    return point_basis(V, w)
+
+
+def mesh_vertex_frames(fit, vertices: np.ndarray, Zs: np.ndarray, basis: np.ndarray | None = None) -> np.ndarray:
+    """Mesh vertices (T,V,3) m for DOFs Zs (T,3,K), x' = x + sum_p h_p(x) Z_p; ``basis``: a
+    precomputed :func:`mesh_vertex_basis` (the fit's eigenmodes are evaluated otherwise)."""
+    V = np.asarray(vertices, float)
+    hv = mesh_vertex_basis(fit, V) if basis is None else basis
+    return V[None] + np.einsum("np,tap->tna", hv, Zs)
+
+
 def write_outputs(out_dir, scene, solver: ReducedSolver, Zs: np.ndarray, *, fit=None, gravity=None,
                   forces=None, label: str = "simulated", snapshot: bool = True) -> dict:
     """Write everything a rollout produces under ``out_dir``; returns {kind: path or message}.
@@ -54,10 +70,7 @@ def write_outputs(out_dir, scene, solver: ReducedSolver, Zs: np.ndarray, *, fit=
     written["observation"] = str(out / "prediction.h5")
     if scene.mesh is not None:
         if fit is not None:
-            V = np.asarray(scene.mesh.vertices, float)
-            w, _ = fit.eigenmodes(V)
-            hv = point_basis(V, w)
-            verts = V[None] + np.einsum("np,tap->tna", hv, Zs)
+            verts = mesh_vertex_frames(fit, scene.mesh.vertices, Zs)
             _save_npy(out / "mesh_vertices.npy", verts.astype(np.float32))
             _save_npy(out / "mesh_faces.npy", np.asarray(scene.mesh.faces, np.int64))
             written["mesh"] = str(out / "mesh_vertices.npy")
