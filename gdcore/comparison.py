@@ -305,7 +305,7 @@ def parse_variant(text: str) -> tuple[str, str, dict]:
 def run_comparison(scene_spec: str, methods: list[str], out_dir: str | os.PathLike, *, seed: int = 0,
                    arch: str = "cpu", preset: str = "default", force: bool = False, progress: bool = True,
                    variants: list[tuple[str, str, dict]] | None = None, snapshots: bool = True,
-                   command: list[str] | str | None = None, log=None) -> dict:
+                   command: list[str] | str | None = None, log=None, snapshot_errors: bool = False) -> dict:
     """Run ``methods`` on one scene; write results.json, results.md, predictions/, snapshots.png.
     ``variants``: extra rows (tag, method, config overrides), see :func:`parse_variant`.
     ``command``: the command line recorded in ``provenance`` (default ``sys.argv``).
@@ -357,7 +357,7 @@ def run_comparison(scene_spec: str, methods: list[str], out_dir: str | os.PathLi
     try:
         if not snapshots:
             raise _Skipped("not requested: --no-snapshots")
-        left_out = render_snapshots(scene, out, results["methods"])
+        left_out = render_snapshots(scene, out, results["methods"], colour_by_error=snapshot_errors)
         results["snapshots"] = str(png)
         outputs["written"].append("snapshots.png")
         for tag, why in left_out.items():
@@ -408,20 +408,29 @@ def outputs_report(results: dict, out: str | os.PathLike) -> list[str]:
     return lines
 
 
-def render_snapshots(scene, out: Path, methods: dict[str, dict], n_cols: int = 5) -> dict[str, str]:
-    """DIR/snapshots.png: rows = ground truth + each method, columns = frames of the observed
-    rollout followed by the future and novel ones (shared camera). ``methods``: {row: record};
-    a row's predictions are read from its entry and checked against the record's sha256.
-    Returns {row: why} of the rows with a result that could not be shown."""
-    from gdcore.snapshots import snapshot_grid
+def render_snapshots(scene, out: Path, methods: dict[str, dict], n_cols: int = 5,
+                     colour_by_error: bool = False) -> dict[str, str]:
+    """DIR/snapshots.png: rows = ground truth + each method, columns = frames of the first
+    tracked segment, each from the two views of :data:`gdcore.snapshots.VIEWS` (shared cameras).
+    A mesh scene's rows are its mesh (vertices following the points through
+    :class:`scenes.mesh_skinning.MeshSkinning`, the observed vertices for the ground truth where
+    the scene has them), lit (:func:`gdcore.snapshots.render_mesh`); a splat scene's points take the splat colours. ``colour_by_error``:
+    the method rows are points coloured by their distance to the ground truth
+    (:func:`gdcore.metrics.point_errors`, viridis from 0 to the largest 95th-percentile error
+    shown, written in the title). ``methods``: {row: record}; a row's predictions are read from
+    its entry and checked against the record's sha256. Returns {row: why} of the rows with a
+    result that could not be shown."""
+    from gdcore.metrics import point_errors
+    from gdcore.snapshots import VIEWS, error_colours, scene_colours, snapshot_grid
 
     segs = [n for n in SEGMENTS if scene.segment(n) is not None and scene.segment(n).tracked]
     if not segs:
         raise ValueError("no tracked segment to show")
     seg = segs[0]
-    T = scene.segment(seg).n_frames
+    gt = scene.segment(seg).points
+    T = len(gt)
     ids = sorted(set(np.linspace(0, T - 1, n_cols).round().astype(int).tolist()))
-    rows = {"ground truth": [scene.segment(seg).points[t] for t in ids]}
+    points = {"ground truth": [gt[t] for t in ids]}
     left_out = {}
     for m, rec in methods.items():
         entry = Entry(out, _safe(m))
@@ -433,8 +442,30 @@ def render_snapshots(scene, out: Path, methods: dict[str, dict], n_cols: int = 5
             left_out[m] = str(e)
             continue
         if seg in preds:
-            rows[m] = [preds[seg][t] for t in ids]
-    snapshot_grid(rows, out / "snapshots.png", frame_ids=ids)
+            points[m] = [preds[seg][t] for t in ids]
+    base = scene_colours(scene)
+    rows, colours, faces, title = dict(points), {k: base for k in points}, {}, None
+    if colour_by_error:
+        errs = {m: [point_errors(p, gt[t]) for p, t in zip(fr, ids)] for m, fr in points.items() if m != "ground truth"}
+        scale = max([float(np.percentile(e, 95)) for v in errs.values() for e in v] or [0.0])
+        colours.update({m: [error_colours(e, scale) for e in v] for m, v in errs.items()})
+        title = f"{scene.name} {seg}: methods coloured by point error, viridis 0 .. {scale * 1000:.3g} mm"
+    if scene.mesh is not None:
+        from scenes.mesh_skinning import MeshSkinning
+
+        skin = MeshSkinning.fit(scene.rest_points, scene.mesh.vertices)
+        ov = scene.mesh.observed_vertices
+        for k, fr in points.items():
+            if colour_by_error and k != "ground truth":
+                continue  # error colours live on the points
+            if k == "ground truth" and seg == "observed" and ov is not None and len(ov) == T:
+                rows[k] = [np.asarray(ov[t], float) for t in ids]
+            else:
+                rows[k] = list(skin.deform(np.stack(fr)))
+            faces[k] = np.asarray(scene.mesh.faces)
+            colours[k] = None if base is None or len(base) != len(rows[k][0]) else base
+    snapshot_grid(rows, out / "snapshots.png", frame_ids=ids, colours=colours, faces=faces or None, views=VIEWS,
+                  title=title, floor_z=None if scene.floor is None else scene.floor.z, lit=True)
     return left_out
 
 
@@ -575,6 +606,8 @@ def add_run_arguments(p: argparse.ArgumentParser, out_default: str) -> None:
     p.add_argument("--force", action="store_true", help="recompute methods whose results are cached")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     p.add_argument("--no-snapshots", action="store_true", help="do not render snapshots.png (Open3D)")
+    p.add_argument("--snapshot-errors", action="store_true",
+                   help="colour the method rows of snapshots.png by per-point distance to the ground truth")
     p.add_argument("--variant", action="append", default=[], metavar="TAG=METHOD:JSON",
                    help="an extra row: METHOD with config overrides, e.g. "
                         "'gdgen+gate=gdgen:{\"fit\": {\"dirichlet_gate\": true}}' (repeatable)")
@@ -648,7 +681,8 @@ def _main(argv) -> int:
             # one scene: --out DIR as given; several: DIR/<scene>/ (default runs/<scene>/)
             out = args.out if (args.out and len(specs) == 1) else os.path.join(args.out or "runs", name)
             r = run_comparison(spec, methods, out, seed=args.seed, arch=args.arch, preset=preset, force=args.force,
-                               variants=variants, snapshots=not args.no_snapshots, command=command)
+                               variants=variants, snapshots=not args.no_snapshots, command=command,
+                               snapshot_errors=args.snapshot_errors)
             print(results_markdown(r))
             print("\n".join(outputs_report(r, out)), flush=True)
             incomplete.update({f"{r['scene']}/{k}" if len(specs) > 1 else k: v for k, v in incomplete_rows(r).items()})

@@ -15,6 +15,16 @@ import numpy as np
 from gdcore.geometry import nearest
 
 
+def point_errors(points: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """Per-point distance (N,) m of ``points`` (N,3) to a ground-truth frame ``reference``: to
+    the same point where the two correspond (same shape, tracked), else to the nearest
+    reference point (untracked). What the viewer and the snapshots colour by."""
+    p, r = np.asarray(points, float), np.asarray(reference, float)
+    if p.shape == r.shape:
+        return np.linalg.norm(p - r, axis=1)
+    return nearest(p, r)[0]
+
+
 def _check_diag(diag: float, who: str) -> float:
     diag = float(diag)
     if not (np.isfinite(diag) and diag > 0):

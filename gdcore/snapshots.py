@@ -6,9 +6,11 @@ here before open3d is imported if unset). Debian/Ubuntu packages: ``libegl1 libg
 (``libgl1`` pulls the llvmpipe driver ``libgl1-mesa-dri`` through ``libglx-mesa0``).
 
 Conventions: z up, world units metres; one camera frames the union of every frame shown
-so motion is comparable across rows/columns. Everything is drawn with the unlit shader and
-Open3D's post-processing off, so a colour given is the colour rendered (meshes are shaded
-here with a Lambert headlight, computed in NumPy, for a deterministic look).
+so motion is comparable across rows/columns. Points are drawn with the unlit shader and
+Open3D's post-processing off, so a colour given is the colour rendered. Meshes get vertex
+normals and are shaded either by a Lambert headlight computed in NumPy (drawn unlit, exact
+colours where a surface faces the camera) or, with ``lit=True`` (the comparison figure), by
+Filament's lit shader under a key sun light plus ambient light.
 
 One renderer per image size is created lazily and reused for every frame (creating a
 Filament renderer costs ~1 s; a frame ~50 ms at 320x240 on 2 CPU cores). A renderer that
@@ -174,6 +176,15 @@ def release_renderer() -> None:
         gc.collect()
 
 
+def error_colours(err: np.ndarray, scale: float) -> np.ndarray:
+    """(N,3) in [0,1]: viridis of err / scale, err (N,) m per-point errors
+    (:func:`gdcore.metrics.point_errors`): 0 dark blue, >= scale yellow."""
+    from matplotlib import colormaps
+
+    s = np.clip(np.asarray(err, float) / max(float(scale), 1e-12), 0.0, 1.0)
+    return np.asarray(colormaps["viridis"](s))[:, :3]
+
+
 def _colours(colours, n) -> np.ndarray:
     if colours is None:
         colours = DEFAULT_COLOUR
@@ -260,12 +271,31 @@ def render_points(points: np.ndarray, colours=None, *, width: int = 320, height:
     return _finish(r, camera, width, height)
 
 
+#: lit meshes: sun illuminance (lux) and image-based ambient intensity of Filament's defaultLit
+SUN_LUX, AMBIENT_INTENSITY = 100000.0, 20000.0
+
+
+def key_light_direction(camera: Camera) -> np.ndarray:
+    """(3,) unit direction the key light travels for ``camera``: along the view, downwards and
+    towards the image right, so surfaces facing up and to the image left are lit."""
+    f = camera.forward
+    right = np.cross(f, camera.up)
+    right = right / (np.linalg.norm(right) or 1.0)
+    d = f - 0.6 * camera.up / (np.linalg.norm(camera.up) or 1.0) + 0.4 * right
+    return d / np.linalg.norm(d)
+
+
 def render_mesh(vertices: np.ndarray, faces: np.ndarray, colours=None, *, width: int = 320, height: int = 240,
-                camera: Camera | None = None, ambient: float = 0.35, floor_z: float | None = None) -> np.ndarray:
+                camera: Camera | None = None, ambient: float = 0.35, floor_z: float | None = None,
+                lit: bool = False) -> np.ndarray:
     """Render a triangle mesh (vertices (V,3) m, faces (F,3) int) -> (H,W,3) uint8.
 
-    Colours (V,3)/(3,) in [0,1], shaded per vertex as c (ambient + (1-ambient) |n . l|)
-    with l the viewing direction (a headlight; |.| so either winding lights up).
+    Vertex normals are computed from the faces. Default: colours (V,3)/(3,) in [0,1] shaded per
+    vertex in NumPy as c (ambient + (1-ambient) |n . l|) with l the viewing direction (a
+    headlight; |.| so either winding lights up), drawn unlit, so a surface facing the camera
+    shows its colour exactly. ``lit``: Filament's lit shader instead, a sun of ``SUN_LUX`` along
+    :func:`key_light_direction` plus ambient light (surfaces away from the sun darken, the
+    colours are no longer exact).
     """
     o3d, rendering = _o3d()
     v = np.asarray(vertices, float).reshape(-1, 3)
@@ -275,22 +305,37 @@ def render_mesh(vertices: np.ndarray, faces: np.ndarray, colours=None, *, width:
     camera = camera or camera_for([v], aspect=width / height)
     tm = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(f.astype(np.int32)))
     tm.compute_vertex_normals()
-    n = np.asarray(tm.vertex_normals)
-    shade = ambient + (1 - ambient) * np.abs(n @ camera.forward)
-    tm.vertex_colors = o3d.utility.Vector3dVector(_colours(colours, len(v)) * shade[:, None])
+    col = _colours(colours, len(v))
     r = get_renderer(width, height)
     r.scene.clear_geometry()
     m = rendering.MaterialRecord()
-    m.shader = "defaultUnlit"
+    if lit:
+        tm.vertex_colors = o3d.utility.Vector3dVector(col)
+        m.shader = "defaultLit"
+        m.base_roughness = 0.8
+        m.base_reflectance = 0.2
+        sc = r.scene.scene
+        sc.set_sun_light(key_light_direction(camera).tolist(), [1.0, 1.0, 1.0], SUN_LUX)
+        sc.enable_sun_light(True)
+        sc.enable_indirect_light(True)
+        sc.set_indirect_light_intensity(AMBIENT_INTENSITY)
+    else:
+        n = np.asarray(tm.vertex_normals)
+        shade = ambient + (1 - ambient) * np.abs(n @ camera.forward)
+        tm.vertex_colors = o3d.utility.Vector3dVector(col * shade[:, None])
+        m.shader = "defaultUnlit"
     r.scene.add_geometry("mesh", tm, m)
     _add_floor(r, camera, floor_z)
     return _finish(r, camera, width, height)
 
 
-def render_frame(frame, colours=None, *, faces=None, width=320, height=240, camera=None, floor_z=None) -> np.ndarray:
-    """Points (or mesh vertices when ``faces`` is given) of one frame -> image."""
+def render_frame(frame, colours=None, *, faces=None, width=320, height=240, camera=None, floor_z=None,
+                 lit: bool = False) -> np.ndarray:
+    """Points (or mesh vertices when ``faces`` is given, ``lit`` as in :func:`render_mesh`) of
+    one frame -> image."""
     if faces is not None:
-        return render_mesh(frame, faces, colours, width=width, height=height, camera=camera, floor_z=floor_z)
+        return render_mesh(frame, faces, colours, width=width, height=height, camera=camera, floor_z=floor_z,
+                           lit=lit)
     return render_points(frame, colours, width=width, height=height, camera=camera, floor_z=floor_z)
 
 
@@ -305,18 +350,28 @@ def frame_strip(frames: list, colours=None, *, faces=None, width: int = 320, hei
                                         floor_z=floor_z) for f in frames], axis=1)
 
 
+#: the two views of a comparison figure: (name, azimuth deg, elevation deg), 90 degrees apart
+VIEWS = (("front", -60.0, 20.0), ("side", 30.0, 30.0))
+
+
 def snapshot_grid(rows: dict, path, *, frame_ids=None, labels: bool = True, colours=None, faces=None,
                   width: int = 320, height: int = 240, camera: Camera | None = None, title: str | None = None,
-                  column_labels: list[str] | None = None, floor_z: float | None = None):
+                  column_labels: list[str] | None = None, floor_z: float | None = None, views=None,
+                  lit: bool = False):
     """Write a PNG grid (atomically): one row per entry of ``rows`` (e.g. 'ground truth' then
-    each method), one column per frame.
+    each method), one column per frame (per frame and view with ``views``).
 
     rows: {name: list of frames (N_t,3) m}, every row with len(frame_ids) frames (the frames
     already selected); frame_ids: the frame index of each column, used as column labels
-    (default 0..T-1). colours: None, one (3,)/(N,3) array for all rows, or {name: array}.
+    (default 0..T-1). colours: None, one (3,)/(N,3) array for all rows, or {name: array or a
+    list of one (N_t,3) array per frame} (e.g. per-frame error colours, :func:`error_colours`).
     faces: None, (F,3) for every row, or {name: (F,3)} (rows whose frames are mesh vertices).
-    One camera frames the union of all frames. ``column_labels`` replaces the default
-    "frame <id>" titles; ``floor_z`` (m) draws the ground plane grid. Returns the rendered grid (H_img, W_img, 3) uint8.
+    One camera frames the union of all frames; ``views``: a sequence of (name, azimuth,
+    elevation) (e.g. :data:`VIEWS`): each frame is shown from each, one shared camera per view
+    (``camera`` is then ignored). ``column_labels`` replaces the default "frame <id>" titles;
+    ``floor_z`` (m) draws the ground plane grid; ``lit``: meshes with the lit shader
+    (:func:`render_mesh`). Returns the rendered grid (H_img, W_img, 3) uint8
+    (the tiles at x = label margin + c * width, y = top margin + r * height; :func:`grid_margins`).
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -331,15 +386,26 @@ def snapshot_grid(rows: dict, path, *, frame_ids=None, labels: bool = True, colo
     for k, v in rows.items():
         if len(v) != len(frame_ids):
             raise ValueError(f"snapshot_grid: row {k!r} has {len(v)} frames, expected {len(frame_ids)} (frame_ids)")
-    camera = camera or camera_for([f for v in rows.values() for f in v], aspect=width / height)
+    every = [f for v in rows.values() for f in v]
+    if views:
+        cams = [(name, camera_for(every, azimuth=az, elevation=el, aspect=width / height)) for name, az, el in views]
+    else:
+        cams = [(None, camera or camera_for(every, aspect=width / height))]
     pick = lambda x, k: x.get(k) if isinstance(x, dict) else x  # noqa: E731
-    cells = {k: [render_frame(f, pick(colours, k), faces=pick(faces, k), width=width, height=height, camera=camera,
-                              floor_z=floor_z) for f in v] for k, v in rows.items()}
-    nr, nc = len(rows), len(frame_ids)
+
+    def frame_colours(k, j):
+        c = pick(colours, k)
+        return c[j] if isinstance(c, (list, tuple)) and len(c) == len(frame_ids) and np.ndim(c[0]) == 2 else c
+
+    cells = {k: [render_frame(f, frame_colours(k, j), faces=pick(faces, k), width=width, height=height, camera=cam,
+                              floor_z=floor_z, lit=lit) for j, f in enumerate(v) for _, cam in cams]
+             for k, v in rows.items()}
+    if views:
+        column_labels = [f"{lab}, {name}" for lab in (column_labels or [f"frame {i}" for i in frame_ids])
+                         for name, _ in cams]
+    nr, nc = len(rows), len(frame_ids) * len(cams)
     dpi = 100
-    lab_w = 1.3 if labels else 0.0
-    top = 0.35 if labels else 0.0
-    top += 0.35 if title else 0.0
+    lab_w, top = grid_margins(labels, title)
     fig = Figure(figsize=(lab_w + nc * width / dpi, top + nr * height / dpi), dpi=dpi)
     FigureCanvasAgg(fig)
     W, H = fig.get_size_inches()
@@ -373,6 +439,11 @@ def snapshot_grid(rows: dict, path, *, frame_ids=None, labels: bool = True, colo
             os.remove(tmp)
         raise
     return grid
+
+
+def grid_margins(labels: bool = True, title: str | None = None) -> tuple[float, float]:
+    """(left label margin, top margin) in inches (100 px) of :func:`snapshot_grid`'s figure."""
+    return (1.3 if labels else 0.0), (0.35 if labels else 0.0) + (0.35 if title else 0.0)
 
 
 # ---------------------------------------------------------------------------- scenes

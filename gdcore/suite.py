@@ -292,11 +292,13 @@ def failure_list(scenes: dict) -> list[dict]:
 def run_suite(suite: str | Suite, methods: list[str], out_dir: str | os.PathLike, *,
               families: Sequence[str] | None = None, limit: int | None = None, seed: int = 0, arch: str = "cpu",
               preset: str = "default", force: bool = False, variants: list[tuple[str, str, dict]] | None = None,
-              progress: bool = True, snapshots: bool = True, command: list[str] | str | None = None) -> dict:
+              progress: bool = True, snapshots: bool = True, command: list[str] | str | None = None,
+              snapshot_errors: bool = False) -> dict:
     """Run ``methods`` (plus ``variants``, see :func:`gdcore.comparison.parse_variant`) on the
     selected scenes of ``suite``; write DIR/suite.json (after every scene), suite.md and
     suite_ratios.png; returns the suite.json record. ``force`` recomputes cached methods;
-    ``snapshots=False`` skips each scene's snapshots.png; ``command`` is recorded in the
+    ``snapshots=False`` skips each scene's snapshots.png (``snapshot_errors`` colours it by
+    point error); ``command`` is recorded in the
     record's ``provenance`` (default: this process's command line).
 
     A scene that cannot be built or run is listed under ``scene_errors`` (its methods never
@@ -320,7 +322,8 @@ def run_suite(suite: str | Suite, methods: list[str], out_dir: str | os.PathLike
         try:
             path = write_scene_input(src.load(spec.name, force=False), d / "scene.h5")
             res = run_comparison(str(path), list(methods), d, seed=seed, arch=arch, preset=preset, force=force,
-                                 progress=progress, variants=variants, snapshots=snapshots, command=command)
+                                 progress=progress, variants=variants, snapshots=snapshots, command=command,
+                                 snapshot_errors=snapshot_errors)
             record["scenes"][spec.name] = scene_record(spec, res, path)
         except KeyboardInterrupt:
             raise
@@ -518,7 +521,7 @@ def main(argv=None) -> int:
         variants = [parse_variant(v) for v in args.variant]
         rec = run_suite(args.suite, methods, out, families=families, limit=args.limit, seed=args.seed,
                         arch=args.arch, preset="quick" if args.quick else "default", force=args.force,
-                        variants=variants, snapshots=not args.no_snapshots)
+                        variants=variants, snapshots=not args.no_snapshots, snapshot_errors=args.snapshot_errors)
     except ValueError as e:  # bad input: one line
         if args.debug:
             raise

@@ -182,3 +182,57 @@ def test_renderer_crash_becomes_snapshot_error(monkeypatch):
         snap.probe_renderer()
     with pytest.raises(SnapshotError, match="cannot start"):  # remembered: no second child
         snap.probe_renderer()
+
+
+def test_grid_of_two_views_rows_by_frames_and_views(tmp_path):
+    """Rows = ground truth + method, columns = frames x views; every tile shows geometry; a
+    mesh row is shaded (more than one tone of its colour), per-frame colours reach their frame."""
+    import trimesh
+
+    from gdcore.snapshots import VIEWS, error_colours, grid_margins
+
+    s = trimesh.creation.icosphere(subdivisions=2, radius=0.1)
+    x = _blob([0, 0, 0], n=300, r=0.1)
+    rows = {"ground truth": [s.vertices, s.vertices + [0.05, 0, 0]],
+            "method": [x, x + [0.05, 0, 0]]}
+    err = [np.zeros(len(x)), np.linalg.norm(x, axis=1)]  # frame 0 exact, frame 1 off by |x|
+    w, h = 160, 120
+    grid = snapshot_grid(rows, tmp_path / "g.png", frame_ids=[0, 7], faces={"ground truth": s.faces},
+                         colours={"ground truth": (0.9, 0.3, 0.1), "method": [error_colours(e, 0.1) for e in err]},
+                         width=w, height=h, views=VIEWS)
+    lab, top = (int(round(m * 100)) for m in grid_margins(True, None))
+    n_rows, n_cols = 2, 2 * len(VIEWS)
+    assert grid.shape == (top + n_rows * h, lab + n_cols * w, 3)
+    tiles = {(r, c): grid[top + r * h:top + (r + 1) * h, lab + c * w:lab + (c + 1) * w].astype(int)
+             for r in range(n_rows) for c in range(n_cols)}
+    for (r, c), t in tiles.items():
+        assert (np.abs(t - 255).sum(-1) > 30).mean() > 0.02, f"tile row {r} column {c} is blank"
+    # the mesh is lit: its orange takes many shades (normals differ over the sphere)
+    orange = tiles[(0, 0)][(tiles[(0, 0)][..., 0] > tiles[(0, 0)][..., 2] + 40)]
+    assert len(np.unique(orange, axis=0)) > 20
+    # error colours: frame 0 (zero error) is viridis' dark purple, frame 1 reaches yellow
+    dark = np.asarray(error_colours(np.zeros(1), 1.0)[0]) * 255
+    def near(t, rgb):  # noqa: E306
+        return (np.abs(t - rgb).max(-1) < 40).mean()
+    assert near(tiles[(1, 0)], dark) > 0.01 and near(tiles[(1, 0)], [253, 231, 37]) == 0
+    assert near(tiles[(1, len(VIEWS))], [253, 231, 37]) > 0.001
+
+
+def test_lit_mesh_is_brighter_where_it_faces_the_sun():
+    """Lambert: the lit shader's brightness follows n . (-key light direction); for CAM (image
+    right = +x, up = +z) the key light comes from the upper left, so the sphere's upper-left
+    part is brighter than its lower-right part, and it is not the flat headlight shade."""
+    import trimesh
+
+    from gdcore.snapshots import key_light_direction
+
+    s = trimesh.creation.icosphere(subdivisions=3, radius=0.1)
+    img = render_mesh(s.vertices, s.faces, (0.2, 0.4, 0.9), camera=CAM, lit=True).astype(int)
+    d = key_light_direction(CAM)
+    assert d[0] > 0 and d[2] < 0  # travels to +x and down: comes from the left and above
+    f = (H / 2) / np.tan(np.radians(CAM.fov) / 2)
+    r_px = int(f * 0.1 * 0.7)
+    ul = img[H // 2 - r_px, W // 2 - r_px // 2:W // 2].sum(-1).mean()
+    lr = img[H // 2 + r_px // 2, W // 2 + r_px // 2:W // 2 + r_px].sum(-1).mean()
+    assert ul > lr + 30
+    assert (np.abs(img - 255).sum(-1) > 30).sum() > 1000  # the sphere is drawn

@@ -7,7 +7,7 @@ Controls (the panel on the right):
 - ``segment`` (run directories: observed / future / novel), ``frame`` slider, ``play``;
 - ``layout`` side by side | overlaid, ``draw as`` points | mesh, ``point size``;
 - ``colour by error``: each point coloured by its distance to the ground truth
-  (:func:`gdgen.viewer.sources.point_errors`, viridis on a scale shared by every frame and
+  (:func:`gdcore.metrics.point_errors`, viridis on a scale shared by every frame and
   method of the segment, printed in the info panel); points only;
 - one checkbox per track; the markdown panel shows each visible method's table row;
 - ``export what you see``: the visible tracks of the segment through
@@ -25,7 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from gdgen.viewer.sources import GROUND_TRUTH, Track, ViewData, error_colours, error_scale, point_errors
+from gdcore.metrics import point_errors
+from gdcore.snapshots import error_colours
+from gdgen.viewer.sources import GROUND_TRUTH, Track, ViewData, error_scale
 
 #: track colours (0-255): ground truth dark grey, then one per method
 PALETTE = [(70, 70, 70), (31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (255, 127, 14),

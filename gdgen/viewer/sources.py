@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from gdcore.metrics import point_errors
+
 GROUND_TRUTH = "ground truth"
 
 
@@ -78,27 +80,8 @@ class ViewData:
         return self.segments[segment].get(GROUND_TRUTH)
 
 
-def point_errors(points: np.ndarray, reference: np.ndarray) -> np.ndarray:
-    """Per-point distance (N,) m of ``points`` (N,3) to the ground truth ``reference``: to the
-    same point where the two correspond (same N, tracked), else to the nearest reference point."""
-    from gdcore.geometry import nearest
-
-    p, r = np.asarray(points, float), np.asarray(reference, float)
-    if p.shape == r.shape:
-        return np.linalg.norm(p - r, axis=1)
-    return nearest(p, r)[0]
-
-
-def error_colours(err: np.ndarray, scale: float) -> np.ndarray:
-    """(N,3) in [0,1]: viridis of err / scale (0 dark blue .. >= scale yellow)."""
-    from matplotlib import colormaps
-
-    s = np.clip(np.asarray(err, float) / max(float(scale), 1e-12), 0.0, 1.0)
-    return np.asarray(colormaps["viridis"](s))[:, :3]
-
-
 def error_scale(tracks: dict, reference: Track | None) -> float:
-    """m: the colour scale of :func:`error_colours` for a segment, the largest 95th-percentile
+    """m: the colour scale of :func:`gdcore.snapshots.error_colours` for a segment, the largest 95th-percentile
     per-point error of any track over five evenly spaced frames (shared by every frame so colours
     compare across time and methods); 0 where there is no reference."""
     if reference is None:

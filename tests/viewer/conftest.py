@@ -3,13 +3,21 @@ import numpy as np
 import pytest
 
 
-def bar_scene(name="viewbar", n=(8, 2, 2), extents=(0.2, 0.05, 0.05)):
-    """A bar of lattice points clamped at its -x end (a MuJoCo-free scene)."""
+def bar_scene(name="viewbar", n=(8, 2, 2), extents=(0.2, 0.05, 0.05), mesh: bool = False):
+    """A bar of lattice points clamped at its -x end (a MuJoCo-free scene); ``mesh``: with its
+    box surface as a triangle mesh (a "mesh" scene)."""
     from gdgen.sim.synthetic import lattice_box
-    from scenes.scene import make_scene
+    from scenes.scene import MeshData, make_scene
 
     X, v = lattice_box(list(extents), list(n))
-    return make_scene(name, "points", X, volume=np.full(len(X), v), fixed=X[:, 0] < X[:, 0].min() + 1e-9)
+    kw = {}
+    if mesh:
+        import trimesh
+
+        box = trimesh.creation.box(extents=extents).subdivide()
+        kw["mesh"] = MeshData(np.asarray(box.vertices, float), np.asarray(box.faces, np.int64))
+    return make_scene(name, "mesh" if mesh else "points", X, volume=np.full(len(X), v),
+                      fixed=X[:, 0] < X[:, 0].min() + 1e-9, **kw)
 
 
 def write_run_dir(out, scene_h5, scene, predictions: dict) -> dict:
@@ -39,17 +47,13 @@ def write_run_dir(out, scene_h5, scene, predictions: dict) -> dict:
     return results
 
 
-@pytest.fixture(scope="session")
-def run_dir(tmp_path_factory):
-    """A run directory: the bar swinging down (observed, 12 frames) and two methods, one
-    offset (+2 cm in z, the same error at every point) and one exact but for its last third."""
+def _swinging_bar_run(out, mesh: bool):
     from dataclasses import replace
 
     from scenes.observation import read_observation, write_observation
     from scenes.scene import Segment
 
-    out = tmp_path_factory.mktemp("run")
-    sc = bar_scene()
+    sc = bar_scene(mesh=mesh)
     X = sc.rest_points
     T = 12
     s = (X[:, 0] - X[:, 0].min()) / np.ptp(X[:, 0])
@@ -62,6 +66,19 @@ def run_dir(tmp_path_factory):
     late[2 * T // 3:] = late[2 * T // 3 - 1]
     write_run_dir(out, h5, sc, {"offset": {"observed": gt + [0, 0, 0.02]}, "stops": {"observed": late}})
     return out
+
+
+@pytest.fixture(scope="session")
+def run_dir(tmp_path_factory):
+    """A run directory: the bar swinging down (observed, 12 frames) and two methods, one
+    offset (+2 cm in z, the same error at every point) and one exact but for its last third."""
+    return _swinging_bar_run(tmp_path_factory.mktemp("run"), mesh=False)
+
+
+@pytest.fixture(scope="session")
+def mesh_run_dir(tmp_path_factory):
+    """:func:`run_dir` on the bar with its surface mesh."""
+    return _swinging_bar_run(tmp_path_factory.mktemp("meshrun"), mesh=True)
 
 
 @pytest.fixture(scope="session")

@@ -4,7 +4,8 @@ import json
 import numpy as np
 import pytest
 
-from gdgen.viewer.sources import GROUND_TRUTH, error_scale, kind_of, load_run, load_simulation_dir, point_errors
+from gdcore.metrics import point_errors
+from gdgen.viewer.sources import GROUND_TRUTH, error_scale, kind_of, load_run, load_simulation_dir
 
 
 def test_run_directory_tracks_are_the_written_predictions(run_dir):
@@ -150,3 +151,37 @@ def _free_port():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def test_mesh_run_directory_vertices_follow_the_points(mesh_run_dir):
+    """The vertices of each track are the mesh skinned to its points: at rest they are the rest
+    vertices; the offset method's vertices are the ground truth's shifted by its 2 cm (affine
+    skinning reproduces a translation exactly)."""
+    from scenes.observation import read_observation
+
+    sc = read_observation(mesh_run_dir / "bar.h5")
+    v = load_run(mesh_run_dir)
+    tr = v.segments["observed"]
+    gt, off = tr[GROUND_TRUTH], tr["offset"]
+    assert gt.faces is not None and np.array_equal(off.faces, sc.mesh.faces)
+    np.testing.assert_allclose(gt.mesh(0), sc.mesh.vertices, atol=1e-6)
+    for t in (0, 11):
+        np.testing.assert_allclose(off.mesh(t) - gt.mesh(t), np.broadcast_to([0, 0, 0.02], gt.mesh(t).shape),
+                                   atol=1e-6)
+    assert gt.mesh(11)[:, 2].min() < gt.mesh(0)[:, 2].min() - 0.05  # the swing reaches the surface
+
+
+def test_viewer_of_a_mesh_run_offers_mesh_and_points(mesh_run_dir):
+    pytest.importorskip("viser")
+    from gdgen.viewer.app import build
+
+    v = build(mesh_run_dir, port=_free_port())
+    try:
+        assert tuple(v.draw_as.options) == ("mesh", "points") and v.draw_as.value == "mesh"
+        for mode in ("points", "mesh"):
+            v.draw_as.value = mode
+        v.layout.value = "overlaid"
+        v.frame.value = v.frame.max
+        assert v.frame.max == 11
+    finally:
+        v.stop()
