@@ -197,7 +197,14 @@ def _colours(colours, n) -> np.ndarray:
 
 
 def _finish(r, camera: Camera, width: int, height: int) -> np.ndarray:
+    _, rendering = _o3d()
     r.setup_camera(float(camera.fov), camera.center.tolist(), camera.eye.tolist(), camera.up.tolist())
+    # clip planes from the camera's framing, not from the geometry drawn in this tile (Open3D's
+    # default): a small object far from the framed centre must not fall behind the far plane
+    dist = float(np.linalg.norm(camera.center - camera.eye))
+    rad = float(camera.radius) if camera.radius else dist
+    r.scene.camera.set_projection(float(camera.fov), width / height, max(1e-4 * dist, (dist - 2.0 * rad) * 0.5),
+                                  dist + 2.0 * rad, rendering.Camera.FovType.Vertical)
     img = np.array(r.render_to_image(), copy=True)
     if img.ndim != 3 or img.shape[:2] != (height, width):
         raise SnapshotError(f"Open3D returned an image of shape {img.shape}, expected ({height},{width},3)")

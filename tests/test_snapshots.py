@@ -236,3 +236,17 @@ def test_lit_mesh_is_brighter_where_it_faces_the_sun():
     lr = img[H // 2 + r_px // 2, W // 2 + r_px // 2:W // 2 + r_px].sum(-1).mean()
     assert ul > lr + 30
     assert (np.abs(img - 255).sum(-1) > 30).sum() > 1000  # the sphere is drawn
+
+
+def test_small_object_far_from_the_framed_centre_is_drawn():
+    """A tile of a sequence that moves far (a body falling 13 m) shows the body at rest, small
+    and far above the framed centre: the clip planes come from the camera's framing."""
+    import trimesh
+
+    s = trimesh.creation.box(extents=(0.58, 0.08, 0.12))
+    cam = camera_for([s.vertices, s.vertices - [0, 0, 13.0]])
+    for lit in (False, True):
+        img = render_mesh(s.vertices, s.faces, camera=cam, lit=lit).astype(int)
+        assert (np.abs(img - 255).sum(-1) > 30).sum() >= 5
+    img = render_points(s.vertices, (1, 0, 0), camera=cam)
+    assert _mask(img, (1, 0, 0)).sum() >= 4

@@ -125,6 +125,10 @@ def _run_scene(results: dict, run_dir: Path):
     for c in candidates:
         if os.path.exists(c):
             return load_scene(c)
+    if os.sep in spec or Path(spec).suffix:
+        raise FileNotFoundError(f"{run_dir / 'results.json'}: scene_spec: the scene file {spec!r} is neither there "
+                                f"from the current directory nor from {run_dir} or its parent; run gdgen view "
+                                "from the directory compare.py ran in")
     return load_scene(spec)  # a registry / zoo name (or a one-line error naming it)
 
 

@@ -185,3 +185,21 @@ def test_viewer_of_a_mesh_run_offers_mesh_and_points(mesh_run_dir):
         assert v.frame.max == 11
     finally:
         v.stop()
+
+
+def test_scene_file_found_relative_to_the_run_or_named(run_dir, tmp_path, monkeypatch):
+    """A relative scene_spec (compare.py records it as typed) is tried from the current
+    directory, the run directory and its parent; otherwise the error says where it looked."""
+    import shutil
+
+    d = tmp_path / "run"
+    shutil.copytree(run_dir, d)
+    res = json.loads((d / "results.json").read_text())
+    res["scene_spec"] = "bar.h5"  # relative to the run directory
+    (d / "results.json").write_text(json.dumps(res))
+    monkeypatch.chdir(tmp_path.parent)
+    assert list(load_run(d).segments["observed"]) == [GROUND_TRUTH, "offset", "stops"]
+    res["scene_spec"] = "data/elsewhere.h5"
+    (d / "results.json").write_text(json.dumps(res))
+    with pytest.raises(FileNotFoundError, match="scene_spec.*data/elsewhere.h5.*run gdgen view from the directory"):
+        load_run(d)
