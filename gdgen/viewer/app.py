@@ -5,7 +5,8 @@ cloud and, where the input has faces, a mesh, placed side by side along x (or ov
 Controls (the panel on the right):
 
 - ``segment`` (run directories: observed / future / novel), ``frame`` slider, ``play``;
-- ``layout`` side by side | overlaid, ``draw as`` points | mesh, ``point size``;
+- ``layout`` side by side | overlaid, ``draw as`` splats | mesh | points (as the input has
+  them), ``point size``;
 - ``colour by error``: each point coloured by its distance to the ground truth
   (:func:`gdcore.metrics.point_errors`, viridis on a scale shared by every frame and
   method of the segment, printed in the info panel); points only;
@@ -58,6 +59,7 @@ class Viewer:
         self.server.scene.set_up_direction("+z")
         self._lock = threading.RLock()
         self._handles: dict[str, dict] = {}
+        self._index: dict[str, int] = {}
         self._stop = threading.Event()
         self.last_what_if = None
         labels = list(dict.fromkeys(lab for seg in data.segments.values() for lab in seg))
@@ -98,8 +100,9 @@ class Viewer:
         self.layout = gui.add_dropdown("layout", ["side by side", "overlaid"], initial_value="side by side")
         has_mesh = any(tr.faces is not None for seg in d.segments.values() for tr in seg.values()) or \
             (self.poke is not None and self.poke.faces is not None)
-        self.draw_as = gui.add_dropdown("draw as", ["mesh", "points"] if has_mesh else ["points"],
-                                        initial_value="mesh" if has_mesh else "points")
+        has_splats = any(tr.covariances is not None for seg in d.segments.values() for tr in seg.values())
+        modes = (["splats"] if has_splats else []) + (["mesh"] if has_mesh else []) + ["points"]
+        self.draw_as = gui.add_dropdown("draw as", modes, initial_value=modes[0])
         self.point_size = gui.add_slider("point size", min=0.1, max=3.0, step=0.1, initial_value=1.0)
         has_ref = any(GROUND_TRUTH in seg and len(seg) > 1 for seg in d.segments.values())
         self.colour_by_error = gui.add_checkbox("colour by error", initial_value=False, disabled=not has_ref,
@@ -136,7 +139,7 @@ class Viewer:
             self.region_point = gui.add_number("point index", initial_value=int(np.argmax(far)), min=0,
                                                max=len(rest) - 1, step=1)
             self.region_radius = gui.add_slider("radius (m)", min=0.0, max=round(diag / 2, 4),
-                                                step=round(diag / 200, 6) or 1e-4, initial_value=round(diag / 10, 4))
+                                                step=round(diag / 200, 6) or 1e-4, initial_value=round(diag / 6, 4))
             self.force = gui.add_vector3("force (N)", initial_value=(0.0, 0.0, 0.0), step=0.1)
             self.gravity = gui.add_vector3("gravity (m/s^2)",
                                            initial_value=tuple(float(g) for g in p.scene.gravity), step=0.1)
@@ -202,6 +205,7 @@ class Viewer:
         n = max(1, len(self.tracks()))
         span = 1.3 * w * n
         cam = self.server.initial_camera
+        c = c + np.array([0.15 * span, 0.0, 0.0])  # the control panel covers the right of the page
         cam.look_at = tuple(float(v) for v in c)
         cam.position = tuple(float(v) for v in c + np.array([0.0, -0.9 * span, 0.35 * span]))
 
@@ -211,7 +215,7 @@ class Viewer:
             for hs in self._handles.values():
                 for h in hs.values():
                     h.remove()
-            self._handles = {}
+            self._handles, self._index = {}, {}
             for i, (lab, tr) in enumerate(self.tracks().items()):
                 x = tr.frame(0).astype(np.float32)
                 hs = {"points": self.server.scene.add_point_cloud(f"/tracks/{i}/points", x, self._colour[lab],
@@ -221,6 +225,7 @@ class Viewer:
                                                                    tr.faces, color=self._colour[lab], side="double")
                 hs["label"] = self.server.scene.add_label(f"/tracks/{i}/label", lab)
                 self._handles[lab] = hs
+                self._index[lab] = i
             self.frame.max = max(self._n_frames() - 1, 1)
         self._draw()
 
@@ -260,6 +265,7 @@ class Viewer:
             t = int(self.frame.value)
             offs = self._offsets()
             mesh_mode = self.draw_as.value == "mesh" and not self.colour_by_error.value
+            splat_mode = self.draw_as.value == "splats" and not self.colour_by_error.value
             ps = self._point_size()
             c, w = self._extent()
             with self.server.atomic():
@@ -267,15 +273,25 @@ class Viewer:
                     hs = self._handles.get(lab)
                     if hs is None:
                         continue
+                    hs_index = self._index[lab]
                     vis = bool(self.visible[lab].value)
                     x = tr.frame(t)
                     p = hs["points"]
                     p.points = x.astype(np.float32)
-                    p.colors = self._colours_of(lab, tr, x, t)
+                    col = self._colours_of(lab, tr, x, t)
+                    p.colors = col
                     p.point_size = ps
                     p.position = tuple(offs[lab])
                     has_mesh = "mesh" in hs
-                    p.visible = vis and not (mesh_mode and has_mesh)
+                    cov = tr.splat_covariances(t) if splat_mode else None
+                    p.visible = vis and not (mesh_mode and has_mesh) and cov is None
+                    if cov is not None and vis:
+                        # a splat node is replaced as a whole each frame (its buffer packs every splat)
+                        hs["splats"] = self.server.scene.add_gaussian_splats(
+                            f"/tracks/{hs_index}/splats", x.astype(np.float32), cov, col,
+                            np.asarray(tr.opacities, float)[:, None], position=tuple(offs[lab]))
+                    elif "splats" in hs:
+                        hs.pop("splats").remove()
                     if has_mesh:
                         hs["mesh"].vertices = tr.mesh(t).astype(np.float32)
                         hs["mesh"].position = tuple(offs[lab])
@@ -314,7 +330,9 @@ class Viewer:
         self.last_what_if = res
         seg = self.data.segments[WHAT_IF]
         old = seg[WHAT_IF]
-        seg[WHAT_IF] = Track(WHAT_IF, res.points, old.colours, res.vertices, old.faces)
+        seg[WHAT_IF] = Track(WHAT_IF, res.points, old.colours, res.vertices, old.faces,
+                             covariances=res.covariances if old.opacities is not None else None,
+                             opacities=old.opacities)
         nw = res.newton
         msg = (f"{len(res.points)} frames, {int(mask.sum())} points pushed with {np.round(res.force, 4).tolist()} N, "
                f"gravity {np.round(res.gravity, 4).tolist()} m/s^2: **{res.seconds:.2f} s** "
@@ -391,7 +409,10 @@ def model_view(model_path, *, scene=None, preset="default", stiffness_scale=None
     poke.simulate(np.zeros(sc.n_points, bool), np.zeros(3), sc.gravity, 2)
     warm = time.perf_counter() - t1
     verts = None if sc.mesh is None else np.asarray(sc.mesh.vertices, float)[None]
-    tr = Track(WHAT_IF, poke.rest[None], scene_colours(sc), verts, poke.faces)
+    g = sc.gaussians
+    splats = {} if g is None or len(g.centres) != sc.n_points else \
+        {"covariances": np.asarray(g.covariances, float)[None], "opacities": np.asarray(g.opacities, float)}
+    tr = Track(WHAT_IF, poke.rest[None], scene_colours(sc), verts, poke.faces, **splats)
     data = ViewData(title=f"{sc.name}: fitted model {Path(model_path).name}", kind="model",
                     segments={WHAT_IF: {WHAT_IF: tr}}, dt=float(sc.dt),
                     table=(f"stiffness scale {sim.cal['stiffness_scale']:.4g}, damping {sim.cal['damping']:.4g} s "

@@ -22,8 +22,10 @@ class WhatIf:
 
     points (T,N,3) m (frame 0 = rest); vertices (T,V,3) m mesh vertices or None; mask (N,)
     bool the pushed points; force (3,) N total; gravity (3,) m/s^2; seconds: wall time of the
-    rollout plus the mesh vertices; newton: the rollout's Newton statistics; diverged: None or
-    why the rollout stopped early (the frames before are kept)."""
+    rollout plus the mesh vertices and splats; newton: the rollout's Newton statistics;
+    diverged: None or why the rollout stopped early (the frames before are kept); covariances:
+    (T,N,3,3) m^2 splat covariances F Sigma F^T (the model's deformation gradient at the splat
+    centres, as ``gdgen simulate`` writes them) or None for a scene without splats."""
 
     points: np.ndarray
     vertices: np.ndarray | None
@@ -33,6 +35,7 @@ class WhatIf:
     seconds: float
     newton: dict
     diverged: str | None = None
+    covariances: np.ndarray | None = None
 
 
 class Poke:
@@ -82,7 +85,7 @@ class Poke:
             raise ValueError("what-if: force and gravity must be finite")
         if int(n_frames) < 2:
             raise ValueError(f"what-if: frames: expected at least 2, got {n_frames}")
-        from gdgen.sim.outputs import mesh_vertex_frames
+        from gdgen.sim.outputs import deformation_gradients, mesh_vertex_frames
 
         mask = np.asarray(mask, bool)
         forces = self.sim.forces(force, mask) if np.any(force != 0) else None
@@ -93,7 +96,13 @@ class Poke:
             verts = None
             if self._basis is not None and len(res.Z):
                 verts = mesh_vertex_frames(self.sim.fit, self.scene.mesh.vertices, res.Z, basis=self._basis)
+            cov = None
+            g = self.scene.gaussians
+            if g is not None and len(g.centres) == len(self.rest) and len(res.Z):
+                m = solver.model  # the sample points are the splat centres (same order)
+                F = deformation_gradients(res.Z, m.rest_points, m.w, m.grad_w)
+                cov = F @ np.asarray(g.covariances, float)[None] @ np.swapaxes(F, -1, -2)
             seconds = time.perf_counter() - t0
         pts = res.points if len(res.points) else self.rest[None]
         return WhatIf(np.asarray(pts, float), verts, mask, force, gravity, seconds, res.stats.summary(),
-                      res.diverged)
+                      res.diverged, cov)

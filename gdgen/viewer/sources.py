@@ -32,7 +32,9 @@ class Track:
 
     frames: (T,N,3) m, or a list of T arrays (M_t,3) m (untracked); colours: (N,3) in [0,1]
     (splat colours) or None; vertices: (T,V,3) m mesh vertices with ``faces`` (F,3) int, or
-    None; row: the markdown table row of this track (header included), "" if none."""
+    None; row: the markdown table row of this track (header included), "" if none; splats:
+    covariances (T,N,3,3) m^2 per frame or (N,3,3) for every frame, with opacities (N,) in
+    (0,1), or None."""
 
     label: str
     frames: object
@@ -40,6 +42,8 @@ class Track:
     vertices: np.ndarray | None = None
     faces: np.ndarray | None = None
     row: str = ""
+    covariances: np.ndarray | None = None
+    opacities: np.ndarray | None = None
 
     @property
     def n_frames(self) -> int:
@@ -48,6 +52,14 @@ class Track:
     def frame(self, t: int) -> np.ndarray:
         """Points (N,3) m of frame ``t`` (clamped to the last frame)."""
         return np.asarray(self.frames[min(int(t), self.n_frames - 1)], float)
+
+    def splat_covariances(self, t: int) -> np.ndarray | None:
+        """Splat covariances (N,3,3) m^2 of frame ``t`` (clamped) or None."""
+        c = self.covariances
+        if c is None or self.opacities is None:
+            return None
+        c = np.asarray(c, float)
+        return c if c.ndim == 3 else c[min(int(t), len(c) - 1)]
 
     def mesh(self, t: int) -> np.ndarray | None:
         """Mesh vertices (V,3) m of frame ``t`` (clamped) or None."""
@@ -168,7 +180,8 @@ def load_run(run_dir: str | os.PathLike) -> ViewData:
     """A ``compare.py`` run directory -> ViewData (segments observed / future / novel that the
     run scored; the ground truth plus every method with predictions for that segment). A mesh
     scene's vertices follow each track's points through :class:`scenes.mesh_skinning.MeshSkinning`
-    (the ground truth's observed vertices where the scene has them)."""
+    (the ground truth's observed vertices where the scene has them). A splat scene's splats keep
+    their rest covariances at the predicted centres (the runner stores centres only)."""
     from gdcore.cache import Entry
     from gdcore.comparison import SEGMENTS
     from gdcore.snapshots import scene_colours
@@ -187,6 +200,9 @@ def load_run(run_dir: str | os.PathLike) -> ViewData:
     _check_scene(scene, results, run_dir)
     md, rows = _table_rows(results)
     colours = scene_colours(scene)
+    g = scene.gaussians
+    splats = {} if g is None or len(g.centres) != scene.n_points else \
+        {"covariances": np.asarray(g.covariances, float), "opacities": np.asarray(g.opacities, float)}
     skin = _skinning(scene)
     faces = None if scene.mesh is None else np.asarray(scene.mesh.faces, np.int64)
     notes = []
@@ -214,12 +230,12 @@ def load_run(run_dir: str | os.PathLike) -> ViewData:
             elif seg.tracked:
                 gt_verts = skin.deform(seg.points)
         tracks = {GROUND_TRUTH: Track(GROUND_TRUTH, gt_frames, colours if seg.tracked else None, gt_verts,
-                                      faces if gt_verts is not None else None)}
+                                      faces if gt_verts is not None else None, **(splats if seg.tracked else {}))}
         for tag, p in preds.items():
             if seg_name not in p:
                 continue
             tracks[tag] = Track(tag, p[seg_name], colours, None if skin is None else skin.deform(p[seg_name]),
-                                faces, rows.get(tag, ""))
+                                faces, rows.get(tag, ""), **splats)
         segments[seg_name] = tracks
     if not segments:
         raise ValueError(f"{path}: frames: expected at least one segment of the scene, got {results.get('frames')}")
@@ -255,7 +271,7 @@ def load_simulation_dir(sim_dir: str | os.PathLike) -> ViewData:
                 or (faces.size and (faces.min() < 0 or faces.max() >= verts.shape[1])):
             raise ValueError(f"{sim_dir / 'mesh_vertices.npy'}: expected (T={len(pts)},V,3) vertices with "
                              f"(F,3) faces indexing them, got {verts.shape} and {faces.shape}")
-    colours = _splat_colours(sim_dir / "splats", pts.shape[1])
+    colours, cov, opac = _splat_sequence(sim_dir / "splats", pts.shape)
     table = ""
     sj = sim_dir / "summary.json"
     if sj.exists():
@@ -266,22 +282,27 @@ def load_simulation_dir(sim_dir: str | os.PathLike) -> ViewData:
                      f"{s.get('stiffness_scale', float('nan')):.4g}, simulated in {s.get('time_s', float('nan')):.1f} s")
         except (OSError, ValueError, TypeError):
             table = f"{sj}: unreadable"
-    tr = Track("simulated", pts, colours, verts, faces)
+    tr = Track("simulated", pts, colours, verts, faces, covariances=cov, opacities=opac)
     return ViewData(title=title, kind="simulation", segments={"simulated": {"simulated": tr}}, dt=dt, table=table,
                     floor_z=floor_z, source=str(sim_dir), rest_points=rest)
 
 
-def _splat_colours(splat_dir: Path, n: int) -> np.ndarray | None:
-    """The splat colours (N,3) of the first 3DGS PLY of a simulate output (None if there is none)."""
+def _splat_sequence(splat_dir: Path, shape: tuple) -> tuple:
+    """(colours (N,3), covariances (T,N,3,3) m^2, opacities (N,)) of a simulate output's
+    ``splats/`` 3DGS PLY sequence, or Nones where there is none matching ``shape`` (T,N,3)."""
     if not splat_dir.is_dir():
-        return None
+        return None, None, None
     plys = sorted(splat_dir.glob("*.ply"))
-    if not plys:
-        return None
+    T, N, _ = shape
+    if len(plys) != T:
+        return None, None, None
     from scenes.gaussians import read_gs_ply
 
-    g = read_gs_ply(plys[0])
-    return np.asarray(g.colours, float) if len(g.colours) == n else None
+    gs = [read_gs_ply(p) for p in plys]
+    if any(len(g.centres) != N for g in gs):
+        return None, None, None
+    return (np.asarray(gs[0].colours, float), np.stack([np.asarray(g.covariances, float) for g in gs]),
+            np.asarray(gs[0].opacities, float))
 
 
 def kind_of(path: str | os.PathLike) -> str:

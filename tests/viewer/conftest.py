@@ -81,16 +81,33 @@ def mesh_run_dir(tmp_path_factory):
     return _swinging_bar_run(tmp_path_factory.mktemp("meshrun"), mesh=True)
 
 
-@pytest.fixture(scope="session")
-def tiny_model(tmp_path_factory):
-    """(model .pt, scene .h5) of a geometry-only fit of the clamped bar (5 steps)."""
+def _tiny_model(d, splats: bool):
     fit = pytest.importorskip("gdgen.fit")
-    from scenes.observation import read_observation, write_observation
+    from dataclasses import replace
 
-    d = tmp_path_factory.mktemp("model")
+    from scenes.gaussians import gaussians_from_points, write_gs_ply
+    from scenes.observation import write_observation
+    from scenes.resolve import load_scene
+
     h5 = d / "bar.h5"
-    write_observation(h5, bar_scene())
-    sc = read_observation(h5)
+    sc = bar_scene()
+    if splats:  # a splat scene: the sample points are the splat centres (gs_ply names the PLY)
+        write_gs_ply(d / "bar.ply", gaussians_from_points(sc.rest_points, colours=(0.1, 0.7, 0.2)))
+        sc = replace(sc, representation="gaussians", attrs={"gs_ply": "bar.ply"})
+    write_observation(h5, sc)
+    sc = load_scene(str(h5))
     res = fit.fit_eigenmodes_geometry_only(sc, {"preset": "quick", "steps_notraj": 5}, seed=0, progress=False)
     fit.save_model(d / "bar.pt", res, sc)
     return d / "bar.pt", h5
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tmp_path_factory):
+    """(model .pt, scene .h5) of a geometry-only fit of the clamped bar (5 steps)."""
+    return _tiny_model(tmp_path_factory.mktemp("model"), splats=False)
+
+
+@pytest.fixture(scope="session")
+def tiny_splat_model(tmp_path_factory):
+    """:func:`tiny_model` of the bar as 3D Gaussian splats."""
+    return _tiny_model(tmp_path_factory.mktemp("splatmodel"), splats=True)

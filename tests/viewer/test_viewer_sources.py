@@ -203,3 +203,32 @@ def test_scene_file_found_relative_to_the_run_or_named(run_dir, tmp_path, monkey
     (d / "results.json").write_text(json.dumps(res))
     with pytest.raises(FileNotFoundError, match="scene_spec.*data/elsewhere.h5.*run gdgen view from the directory"):
         load_run(d)
+
+
+def test_splat_model_what_if_deforms_the_splats(tiny_splat_model):
+    """A splat scene's what-if carries Sigma_t = F_t Sigma F_t^T: the rest covariances at frame
+    0 (F = I), symmetric positive definite after, changed where the bar bent; the page offers
+    splats first."""
+    pytest.importorskip("viser")
+    from gdgen.viewer.app import build
+    from scenes.resolve import load_scene
+
+    model, h5 = tiny_splat_model
+    g = load_scene(str(h5)).gaussians
+    v = build(model, port=_free_port(), scene=str(h5), preset="quick", stiffness_scale=1.0, log=lambda *_: None)
+    try:
+        assert v.draw_as.options[0] == "splats" and v.draw_as.value == "splats"
+        v.force.value = (0.0, 0.0, 1.0)
+        v.gravity.value = (0.0, 0.0, 0.0)
+        res = v.simulate()
+        assert res is not None and res.diverged is None
+        cov = res.covariances
+        assert cov.shape == (len(res.points), len(g.centres), 3, 3)
+        np.testing.assert_allclose(cov[0], g.covariances, atol=1e-12)
+        np.testing.assert_allclose(cov, np.swapaxes(cov, -1, -2), atol=1e-15)
+        assert np.linalg.eigvalsh(cov[-1]).min() > 0
+        assert np.abs(cov[-1] - g.covariances).max() > 1e-3 * np.abs(g.covariances).max()
+        v.frame.value = v.frame.max  # draws the splats of the last frame
+        v.draw_as.value = "points"
+    finally:
+        v.stop()
