@@ -60,6 +60,8 @@ class Viewer:
         self._lock = threading.RLock()
         self._handles: dict[str, dict] = {}
         self._index: dict[str, int] = {}
+        self._scales: dict[str, float] = {}  # segment -> error colour scale (m)
+        self._spacing: float | None = None
         self._stop = threading.Event()
         self.last_what_if = None
         labels = list(dict.fromkeys(lab for seg in data.segments.values() for lab in seg))
@@ -94,7 +96,7 @@ class Viewer:
         self.info = gui.add_markdown(f"**{d.title}**")
         segs = list(d.segments)
         self.segment = gui.add_dropdown("segment", segs, initial_value=segs[0], visible=len(segs) > 1)
-        T = self._n_frames()
+        T = max(tr.n_frames for tr in d.segments[segs[0]].values())
         self.frame = gui.add_slider("frame", min=0, max=max(T - 1, 1), step=1, initial_value=0)
         self.play = gui.add_checkbox("play", initial_value=False)
         self.layout = gui.add_dropdown("layout", ["side by side", "overlaid"], initial_value="side by side")
@@ -151,8 +153,7 @@ class Viewer:
         self.simulate_button.on_click(lambda _: self.simulate())
 
     def _n_frames(self) -> int:
-        seg = self.data.segments[self.segment.value] if hasattr(self, "segment") else next(iter(self.data.segments.values()))
-        return max(tr.n_frames for tr in seg.values())
+        return max(tr.n_frames for tr in self.tracks().values())
 
     def _update_info(self) -> None:
         d = self.data
@@ -177,11 +178,9 @@ class Viewer:
     # ------------------------------------------------------------------ scene
     def _scale(self) -> float:
         seg = self.segment.value
-        cache = getattr(self, "_scales", {})
-        if seg not in cache:
-            cache[seg] = error_scale(self.data.segments[seg], self.data.reference(seg))
-            self._scales = cache
-        return cache[seg]
+        if seg not in self._scales:
+            self._scales[seg] = error_scale(self.data.segments[seg], self.data.reference(seg))
+        return self._scales[seg]
 
     def _extent(self) -> tuple[np.ndarray, float]:
         """(centre (3,), width along x) of frame 0 of the segment's first track."""
@@ -231,7 +230,7 @@ class Viewer:
 
     def _point_size(self) -> float:
         """m: ``point size`` x 0.7 x the median spacing of the first track's rest points."""
-        if not hasattr(self, "_spacing"):
+        if self._spacing is None:
             from gdcore.geometry import median_spacing
 
             sp = median_spacing(next(iter(self.tracks().values())).frame(0))

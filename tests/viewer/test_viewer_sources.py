@@ -232,3 +232,45 @@ def test_splat_model_what_if_deforms_the_splats(tiny_splat_model):
         v.draw_as.value = "points"
     finally:
         v.stop()
+
+
+def test_export_calls_export_sequence_with_what_is_shown(mesh_run_dir, tmp_path, monkeypatch):
+    """``export what you see`` hands each visible track of the segment to
+    scenes.export.export_sequence (imported when pressed) with its frames, mesh and dt."""
+    import sys
+    import types
+
+    pytest.importorskip("viser")
+    from gdgen.viewer.app import build
+
+    calls = []
+
+    def export_sequence(out_dir, formats, points, *, faces=None, vertices=None, gaussians=None, rest_points=None,
+                        dt=None, prefix="frame"):
+        calls.append(dict(out_dir=out_dir, formats=formats, points=points, faces=faces, vertices=vertices, dt=dt))
+        return {f: [out_dir / f"{prefix}_00000.{f}"] for f in formats}
+
+    monkeypatch.setitem(sys.modules, "scenes.export", types.SimpleNamespace(export_sequence=export_sequence))
+    v = build(mesh_run_dir, port=_free_port(), export_dir=tmp_path / "exp")
+    try:
+        v.visible["stops"].value = False
+        v.formats.value = "ply, obj"
+        out = v.export()
+        assert list(out) == [GROUND_TRUTH, "offset"] and [c["formats"] for c in calls] == [["ply", "obj"]] * 2
+        shown = v.tracks()
+        for c, lab in zip(calls, out):
+            np.testing.assert_array_equal(c["points"], shown[lab].frames)
+            np.testing.assert_array_equal(c["vertices"], shown[lab].vertices)
+            assert c["faces"] is shown[lab].faces and c["dt"] == pytest.approx(v.data.dt)
+            assert c["out_dir"].parent == tmp_path / "exp" / "observed"
+        assert "wrote 4 files" in v.export_status.content
+    finally:
+        v.stop()
+
+
+def test_cli_bad_path_is_one_line(tmp_path, capsys):
+    from gdgen.cli import main
+
+    assert main(["view", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "results.json" in err and "\n" not in err
