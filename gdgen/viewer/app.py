@@ -148,8 +148,9 @@ class Viewer:
             self.n_frames = gui.add_number("frames", initial_value=60, min=2, max=2000, step=1)
             self.simulate_button = gui.add_button("simulate")
             self.poke_status = gui.add_markdown("set a region, a force and gravity, then press simulate")
-        for h in (self.region_kind, self.region_point, self.region_radius):
+        for h in (self.region_kind, self.region_point, self.region_radius, self.force):
             h.on_update(lambda _: self._draw())
+        self._arrow = None
         self.simulate_button.on_click(lambda _: self.simulate())
 
     def _n_frames(self) -> int:
@@ -297,7 +298,29 @@ class Viewer:
                         hs["mesh"].visible = vis and mesh_mode
                     hs["label"].position = tuple(offs[lab] + np.array([c[0], c[1], x[:, 2].max() + 0.15 * w]))
                     hs["label"].visible = vis
+                self._draw_force(t, offs)
         self._update_info()
+
+    def _draw_force(self, t: int, offs: dict) -> None:
+        """The what-if force as an arrow from the region's centroid (length: a quarter of the
+        bounding-box diagonal, direction of the force); none while the force is zero."""
+        if self.poke is None:
+            return
+        if self._arrow is not None:
+            self._arrow.remove()
+            self._arrow = None
+        f = np.asarray(self.force.value, float)
+        mask = self._region_mask()
+        tr = self.tracks().get(WHAT_IF)
+        if tr is None or mask is None or not mask.any() or not np.linalg.norm(f) > 0:
+            return
+        x = tr.frame(t)
+        diag = float(np.linalg.norm(self.poke.rest.max(0) - self.poke.rest.min(0)))
+        a = x[mask].mean(0) + offs.get(WHAT_IF, np.zeros(3))
+        b = a + 0.25 * diag * f / np.linalg.norm(f)
+        self._arrow = self.server.scene.add_arrows("/what_if/force", np.array([[a, b]]), REGION_COLOUR,
+                                                   shaft_radius=0.01 * diag, head_radius=0.025 * diag,
+                                                   head_length=0.05 * diag)
 
     def _on_segment(self) -> None:
         self.play.value = False
