@@ -31,7 +31,7 @@ def _free_port() -> int:
 
 
 @pytest.fixture(scope="module")
-def browser(tmp_path_factory):
+def browser():
     exe = CHROMIUM if os.path.exists(CHROMIUM) else shutil.which("chromium")
     with playwright_sync.sync_playwright() as p:
         b = p.chromium.launch(executable_path=exe, headless=True, args=ARGS)
