@@ -32,7 +32,11 @@ class MPMConfig:
     over_cfl: str = "raise"  # CFL needs > max_substeps: "raise" Diverged, or "allow" (run above the bound)
     min_substeps: int = 1
     fixed_radius: float = 1.0  # grid nodes within this many cells of a fixed particle are held
-    floor_mode: str = "particle"  # floor on the particles ("particle") or on grid nodes ("grid"): see mls_mpm.FLOOR_MODES
+    # the floor: a penalty force on the particles ("contact"), a position projection on the particles
+    # with grid support one cell down ("particle"), or grid nodes at the plane ("grid"): see mls_mpm.FLOOR_MODES
+    floor_mode: str = "contact"
+    contact_stiffness: float = 0.25  # "contact": spring per particle, x m_p / dt^2 (omega dt = 0.5)
+    contact_damping: float = 1.0  # "contact": damping ratio of that spring
 
 
 @dataclass
@@ -154,8 +158,11 @@ def check_config(cfg) -> None:
     num(m, "max_substeps", max(1, m.min_substeps) if isinstance(m.min_substeps, int) else 1, False, integer=True,
         prefix="mpm.")
     num(m, "fixed_radius", 0, False, prefix="mpm.")
-    if getattr(m, "floor_mode", "particle") not in ("particle", "grid"):
-        raise ValueError(f"{type(cfg).__name__}: mpm.floor_mode: expected 'particle' or 'grid' (got {m.floor_mode!r})")
+    if getattr(m, "floor_mode", "contact") not in ("contact", "particle", "grid"):
+        raise ValueError(f"{type(cfg).__name__}: mpm.floor_mode: expected 'contact', 'particle' or 'grid' "
+                         f"(got {m.floor_mode!r})")
+    num(m, "contact_stiffness", 0, True, 1, False, prefix="mpm.")
+    num(m, "contact_damping", 0, False, prefix="mpm.")
     if m.over_cfl not in ("raise", "allow"):
         raise ValueError(f"{type(cfg).__name__}: mpm.over_cfl: expected 'raise' or 'allow' (got {m.over_cfl!r})")
     num(cfg, "density", 0, optional=True)

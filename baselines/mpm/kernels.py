@@ -17,7 +17,8 @@ Arrays (all float64, SI units):
   vec3 velocity [m/s], ``grid_fixed`` i32 (nodes held at zero velocity by fixed particles);
 - material ``E`` (1,) Pa and ``nu`` (1,): ndarrays so Taichi autodiff accumulates dL/dE, dL/dnu.
 
-The substep is ``p2g`` -> ``grid_update`` -> ``g2p``; each kernel only reads arrays it does
+The substep is ``p2g`` -> ``grid_update`` -> ``g2p`` (with a floor in mode "contact",
+``floor_contact`` first adds the floor's force to the external forces); each kernel only reads arrays it does
 not write (Taichi's autodiff rule), so ``kernel.grad(...)`` of each is exact once the grid
 has been recomputed (difftaichi's recompute-in-backward scheme). Forward substeps on the CPU
 use ``p2g_binned`` instead of ``clear_grid`` + ``p2g``: the same sums, scattered without
@@ -244,7 +245,7 @@ def grid_update(
 
     - box walls: the ``bound`` outermost node layers of each face get a slip condition
       (outward normal velocity set to 0, as in Taichi's mpm3d);
-    - grid floor (only compiled in when ``has_floor``, i.e. floor_mode "grid"): nodes at or
+    - grid floor (only compiled in when ``has_floor``: floor_mode "grid" or "particle"): nodes at or
       below z = floor_node_z with v_z < 0 get v_z = 0 and Coulomb friction on the tangential
       part, v_t <- v_t max(0, 1 + mu_f v_z / |v_t|) (the particle floor is in :func:`g2p`);
     - nodes touched by fixed particles (``grid_fixed``) are held at zero velocity (sticky).
@@ -278,6 +279,37 @@ def grid_update(
 
 
 @ti.kernel
+def floor_contact(
+    s_in: ti.i32, x: PV, v: PV, mass: CS, vol: CS, fext: CV, f_out: CV,
+    floor_z: ti.f64, stiffness: ti.f64, damping: ti.f64, friction: ti.f64, dt: ti.f64,
+):
+    """Penalty floor on the particles (floor_mode "contact"): f_out = fext + the contact force.
+
+    A particle stands for a cube of side vol^(1/3), so its material reaches r_p = vol^(1/3) / 2
+    below its centre; its depth into the floor is d = floor_z + r_p - z_p. In contact (d > 0):
+    normal force f_n = max(0, k d - c v_z) with k = ``stiffness`` m_p / dt^2 and
+    c = 2 ``damping`` sqrt(``stiffness``) m_p / dt (``damping`` = 1: the particle's own spring
+    critically damped), Coulomb friction f_t = -v_t / |v_t| min(mu_f f_n, m_p |v_t| / dt)
+    (capped so that one step cannot reverse v_t). The force enters P2G like any external
+    force, so the floor's reaction reaches the grid as a force and the deformation gradient
+    sees the support (a position clamp alone does not).
+    """
+    for p in range(x.shape[1]):
+        f = fext[p]
+        r = 0.5 * ti.pow(vol[p], 1.0 / 3.0)
+        d = floor_z + r - x[s_in, p][2]
+        if d > 0.0:
+            m = mass[p]
+            vp = v[s_in, p]
+            fn = ti.max(0.0, stiffness * m / (dt * dt) * d - 2.0 * damping * ti.sqrt(stiffness) * m / dt * vp[2])
+            vt = ti.Vector([vp[0], vp[1], 0.0])
+            vtn = ti.sqrt(vt.norm_sqr() + 1e-30)  # smooth at 0 for the adjoint (see grid_update)
+            ft = (-ti.min(friction * fn, m * vtn / dt) / vtn) * vt
+            f = f + ft + ti.Vector([0.0, 0.0, fn])
+        f_out[p] = f
+
+
+@ti.kernel
 def g2p(
     s_in: ti.i32, s_out: ti.i32,
     x: PV, v: PV, C: PM,
@@ -287,7 +319,8 @@ def g2p(
 ):
     """Grid-to-particle: v_p = sum w v_i, C_p = 4/dx^2 sum w v_i (x_i - x_p)^T, x_p += dt v_p.
 
-    Particle floor (only compiled in when ``particle_floor``, floor_mode "particle"): a new
+    Particle floor (only compiled in when ``particle_floor``: floor_mode "particle", and "contact"
+    as a guard): a new
     position below z = floor_z is put on the plane; if the particle moves into it (v_z < 0)
     v_z is removed and the tangential velocity gets the Coulomb friction law of the grid
     floor, v_t <- v_t max(0, 1 + mu_f v_z / |v_t|). C is left as interpolated.

@@ -12,7 +12,8 @@ Public API (used directly, without a Scene or fitting; SI units throughout, N pa
 - ``build_model(points (N,3) m, mass (N,) kg, vol (N,) m^3, fixed (N,) bool, MPMConfig,
   floor=None, extra_points=None) -> MPMModel``: grid fitted around the points; ``floor`` is
   any object with ``.z`` (m) and ``.friction`` (e.g. :class:`scenes.scene.Floor`), None for
-  none; ``MPMConfig.model`` picks the constitutive model, ``floor_mode`` where the floor acts;
+  none; ``MPMConfig.model`` picks the constitutive model, ``floor_mode`` where the floor acts
+  (``contact_stiffness``, ``contact_damping`` its penalty in the default ``"contact"``);
 - ``MPMSolver(model, n_slots=2)``: ``set_material(E Pa, nu)``,
   ``set_control(MPMControl(gravity (3,) m/s^2, force (N,3) N or None))``,
   ``set_state(slot, x (N,3) m, v (N,3) m/s = 0, C (N,3,3) 1/s = 0, F (N,3,3) = I)``,
@@ -39,30 +40,35 @@ from gdcore.runtime import current_arch, ensure_init
 
 #: Where the floor z = floor_z acts.
 #:
-#: - ``"particle"`` (default): on the material points, after G2P. A particle whose new
-#:   position is below the plane is put on it; if it moves into the plane its normal velocity
-#:   is removed and its tangential velocity reduced by Coulomb friction,
-#:   v_t <- v_t max(0, 1 + mu_f v_n / |v_t|) (v_n < 0 the removed normal velocity). The grid
-#:   floor condition acts on nodes :data:`FLOOR_NODE_DEPTH` cells below the plane, so bodies
-#:   rest with their lowest particles within ~0.16 cells of it.
+#: - ``"contact"`` (default): a penalty force on the particles (:func:`kernels.floor_contact`).
+#:   A particle's material reaches half its cell side r_p = vol_p^(1/3) / 2 below its centre;
+#:   at depth d = floor_z + r_p - z_p > 0 it gets f_n = max(0, k d - c v_z), k =
+#:   ``MPMConfig.contact_stiffness`` m_p / dt^2, c critically damping that spring for
+#:   ``contact_damping`` = 1, and Coulomb friction. The force goes through P2G, so the grid and
+#:   the deformation gradients see the support. At rest each contact particle carries its
+#:   column: k d = n_col m_p g, d = n_col g dt^2 / contact_stiffness (a 10 cm cube of 8^3
+#:   particles at dx = 2.5 cm: 0.19 mm, 0.19 % of its size). No grid floor; the particle
+#:   projection of ``"particle"`` stays as a guard (no centre ever below the plane).
+#: - ``"particle"``: on the material points, after G2P. A particle whose new position is
+#:   below the plane is put on it; if it moves into the plane its normal velocity is removed
+#:   and its tangential velocity reduced by Coulomb friction, v_t <- v_t max(0, 1 + mu_f v_n /
+#:   |v_t|) (v_n < 0 the removed normal velocity). The grid floor condition acts on nodes
+#:   :data:`FLOOR_NODE_DEPTH` cells below the plane. That grid support is a soft contact: the
+#:   floor node reaches the lowest particles only through the tail of their B-spline stencil,
+#:   so the lowest layer is crushed until its stress, times the small weight gradient, carries
+#:   the weight (10 cm cube, E = 1e5 Pa: the bottom layer compressed 7 %, the centre of mass
+#:   4.8 % of the size low; E-dependent, 0.1 % at 1e6 Pa, 18 % at 1e4 Pa).
 #: - ``"grid"``: on grid nodes at or below the plane (the same friction law on node
 #:   velocities), as in Taichi's mpm3d boundary. A particle feels the floor through every
 #:   node of its quadratic B-spline stencil, which reaches 1.5 cells: bodies rest with their
-#:   lowest particles about 1.25 cells above the plane (a 10 cm cube on a 3.4 cm grid
-#:   floats 4.2 cm high). Kept to reproduce runs made with it.
-FLOOR_MODES = ("particle", "grid")
+#:   lowest particles about 1.1-1.25 cells above the plane. Kept to reproduce runs made with it.
+FLOOR_MODES = ("contact", "particle", "grid")
 
 #: floor_mode "particle": depth (cells) below the plane of the grid node layer that gets the
-#: floor condition. A particle's quadratic B-spline stencil reaches 1.5 cells; with the
-#: floor condition on nodes at the plane ("grid") bodies rest with their lowest particles
-#: 1.1-1.25 cells above it, because the contact stress is carried by nodes in the stencil.
-#: One cell down, a particle on the plane still has a floor node in its stencil (weight 1/8),
-#: so the grid carries the contact stress; the particle projection stops the particles on
-#: the plane. The remaining gap is 0.10-0.16 cells (measured, 10 cm cube, dx = 2.5-5.2 cm).
-#: Deeper layers leave the stencil of a particle on the plane without support: the positions
-#: are clamped but the grid velocity below the plane keeps moving down, F does not see the
-#: clamp and the body collapses onto the plane (1.25 cells: a 10 cm cube ends 4-6 cm high;
-#: projection alone: 4.6 cm).
+#: floor condition. One cell down, a particle on the plane still has a floor node in its
+#: stencil (weight 1/8). The particle projection alone cannot hold a body: positions are
+#: clamped but the grid velocity below the plane keeps moving down, F does not see the clamp
+#: and the layers sink onto the plane (a 10 cm cube ends 5-7 cm high).
 FLOOR_NODE_DEPTH = 1.0
 
 
@@ -83,7 +89,8 @@ class MPMModel:
     (no floor code path at all); friction: Coulomb coefficient of the floor; model:
     constitutive model name; bound: slip-wall node layers; grid_fixed (nx,ny,nz) bool:
     nodes held at zero velocity because a fixed particle's stencil covers them;
-    floor_mode: where the floor acts (see :data:`FLOOR_MODES`).
+    floor_mode: where the floor acts (see :data:`FLOOR_MODES`); contact_stiffness,
+    contact_damping: the ``"contact"`` floor's spring (x m_p / dt^2) and damping ratio.
     """
 
     origin: np.ndarray
@@ -98,7 +105,9 @@ class MPMModel:
     model: str = "fixed_corotated"
     bound: int = 3
     grid_fixed: np.ndarray | None = None
-    floor_mode: str = "particle"
+    floor_mode: str = "contact"
+    contact_stiffness: float = 0.25
+    contact_damping: float = 1.0
 
     def __post_init__(self):
         if self.floor_mode not in FLOOR_MODES:
@@ -204,6 +213,8 @@ def build_model(
         bound=cfg.bound,
         grid_fixed=grid_fixed,
         floor_mode=cfg.floor_mode,
+        contact_stiffness=float(cfg.contact_stiffness),
+        contact_damping=float(cfg.contact_damping),
     )
 
 
@@ -242,6 +253,9 @@ class MPMSolver:
         self.x_rest.from_numpy(model.x_rest)
         self.fext = ti.ndarray(K.vec3, (N,), needs_grad=g)
         self.fext.fill(0.0)
+        # floor_mode "contact": external + floor force, what P2G reads (else fext itself)
+        self._contact = model.floor_z is not None and model.floor_mode == "contact"
+        self._f_total = ti.ndarray(K.vec3, (N,), needs_grad=g) if self._contact else self.fext
         self.E = ti.ndarray(ti.f64, (1,), needs_grad=g)
         self.nu = ti.ndarray(ti.f64, (1,), needs_grad=g)
         self.gravity = np.array([0.0, 0.0, -9.81])
@@ -305,28 +319,35 @@ class MPMSolver:
 
     def _p2g_args(self, s_in, s_out, dt):
         m = self.model
-        return (s_in, s_out, self.x, self.v, self.C, self.F, self.mass, self.vol, self.fext, self.E, self.nu,
+        return (s_in, s_out, self.x, self.v, self.C, self.F, self.mass, self.vol, self._f_total, self.E, self.nu,
                 self._origin, 1.0 / m.dx, dt, self._model_id, self.grid_mv, self.grid_m)
 
     def _grid_args(self, dt):
         m = self.model
         has_floor, fz, fr = self._floor_args()
         # "grid": nodes at or below the plane; "particle": nodes FLOOR_NODE_DEPTH cells or more
-        # below it (the half cell keeps that node layer in despite rounding)
+        # below it (the half cell keeps that node layer in despite rounding); "contact": none
         node_z = fz if m.floor_mode == "grid" else fz - (FLOOR_NODE_DEPTH - 0.5) * m.dx
         return (self.grid_mv, self.grid_m, self.grid_fixed, self.grid_v, self._origin, m.dx, dt,
-                K.vec3(*self.gravity), m.bound, has_floor, node_z, fr)
+                K.vec3(*self.gravity), m.bound, has_floor and m.floor_mode != "contact", node_z, fr)
 
     def _g2p_args(self, s_in, s_out, dt):
         m = self.model
         has_floor, fz, fr = self._floor_args()
         return (s_in, s_out, self.x, self.v, self.C, self.grid_v, self.fixed, self.x_rest,
-                self._origin, 1.0 / m.dx, dt, has_floor and m.floor_mode == "particle", fz, fr)
+                self._origin, 1.0 / m.dx, dt, has_floor and m.floor_mode != "grid", fz, fr)
+
+    def _contact_args(self, s_in, dt):
+        m = self.model
+        return (s_in, self.x, self.v, self.mass, self.vol, self.fext, self._f_total, float(m.floor_z),
+                m.contact_stiffness, m.contact_damping, float(m.friction), dt)
 
     def step(self, s_in: int, s_out: int, control: MPMControl | None = None, dt: float = 1e-3):
         """Advance slot ``s_in`` by one substep ``dt`` (s) into slot ``s_out``."""
         if control is not None:
             self.set_control(control)
+        if self._contact:
+            K.floor_contact(*self._contact_args(s_in, dt))
         if self._binned:  # grid clear + P2G in one launch, no atomics on the grid
             K.p2g_binned(*self._p2g_args(s_in, s_out, dt), self._pbin, self._prank, self._order,
                          self._bin_count, self._bin_start)
@@ -342,11 +363,17 @@ class MPMSolver:
         Accumulates into ``.grad`` of slot s_in (and E, nu, fext) from the grads of slot s_out.
         """
         self.clear_grid()
+        if self._contact:
+            K.floor_contact(*self._contact_args(s_in, dt))
         K.p2g(*self._p2g_args(s_in, s_out, dt))
         K.grid_update(*self._grid_args(dt))
         K.g2p.grad(*self._g2p_args(s_in, s_out, dt))
         K.grid_update.grad(*self._grid_args(dt))
+        if self._contact:
+            self._f_total.grad.fill(0.0)
         K.p2g.grad(*self._p2g_args(s_in, s_out, dt))
+        if self._contact:
+            K.floor_contact.grad(*self._contact_args(s_in, dt))
 
     def zero_grad(self):
         for a in (self.x, self.v, self.C, self.F, self.E, self.nu, self.fext):

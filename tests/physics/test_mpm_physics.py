@@ -141,44 +141,83 @@ def test_elastic_block_gains_no_energy():
     assert energies[0] > 0.5 * e0  # the bound is checked while most of the energy is still there
 
 
-def _drop_cube(floor_mode, floor_z=0.0, side=0.1, counts=8, frames=45):
-    pts, vol = block((counts,) * 3, side / counts, (0.0, 0.0, floor_z + 0.03))
+def _drop_cube(floor_mode, floor_z=0.0, side=0.1, counts=8, frames=45, drop=0.03, dx_per_spacing=2.0):
+    """A cube of side ``side`` (counts^3 particles, E = 1e5 Pa, nu = 0.3) released ``drop`` m above
+    the floor and simulated for ``frames`` frames of 1/30 s at the CFL substep (v_max 1 m/s).
+    Returns (model, final state, lowest particle centre per frame - floor_z (frames,), the
+    substep dt)."""
+    h = side / counts
+    pts, vol = block((counts,) * 3, h, (0.0, 0.0, floor_z + drop))
     E, nu = 1e5, 0.3
-    cfg = MPMConfig(n_grid=24, margin=0.4, floor_mode=floor_mode)
+    cfg = MPMConfig(n_grid=24, margin=0.4, floor_mode=floor_mode, dx_per_spacing=dx_per_spacing)
     m, s = make(pts, vol, cfg, floor=Floor(floor_z, 0.5), E=E, nu=nu)
     dt = stable_dt(m, E, nu, v_max=1.0)
     n_frame = int(np.ceil((1 / 30) / dt))
+    dt = (1 / 30) / n_frame
     slot, zmin = 0, []
     for _ in range(frames):
-        slot = run(s, n_frame, (1 / 30) / n_frame, slot)
-        zmin.append(s.get_state(slot)["x"][:, 2].min())
-    st = s.get_state(slot)
-    return m, st, np.array(zmin), side
+        slot = run(s, n_frame, dt, slot)
+        zmin.append(s.get_state(slot)["x"][:, 2].min() - floor_z)
+    return m, s.get_state(slot), np.array(zmin), dt
 
 
-@pytest.mark.parametrize("floor_z", [0.0, -0.37])
-def test_floor_rest_height_and_penetration(floor_z):
-    """A 10 cm elastic cube (E = 1e5 Pa, 8^3 particles, dx = 2.5 cm) dropped from 3 cm comes
-    to rest on the floor (floor_mode "particle", the default): no particle is ever below
-    the plane (the particle projection), the lowest rest within 0.25 cells of it (what is left
-    of the stencil gap with the floor nodes one cell down, see mls_mpm.FLOOR_NODE_DEPTH;
-    measured 0.16 cells = 4 % of the size here, so the 2 % target is not met at this
-    resolution) and the cube keeps its height (no collapse onto the plane: the static
-    compression rho g H / E is 1 %)."""
-    m, st, zmin, side = _drop_cube("particle", floor_z)
-    bottom = st["x"][:, 2].min() - floor_z
-    assert 0.0 <= bottom <= 0.25 * m.dx
-    assert zmin.min() - floor_z >= 0.0
-    span = 7 / 8 * side  # first to last particle layer
-    assert st["x"][:, 2].max() - st["x"][:, 2].min() == pytest.approx(span, rel=0.05)
-    assert np.abs(st["v"]).max() < 0.05  # settled (soft cube: small residual jiggle)
+@pytest.mark.parametrize("floor_z, dx_per_spacing", [(0.0, 2.0), (-0.37, 1.0)])
+def test_floor_rest_height_and_penetration(floor_z, dx_per_spacing):
+    """A 10 cm elastic cube (E = 1e5 Pa, nu = 0.3, rho = 1000 kg/m^3, 8^3 particles of spacing
+    h = 1.25 cm; grid dx = 2 h, and a refined dx = 1.04 h, here with the floor off the origin)
+    dropped from 3 cm comes to rest on the
+    floor (floor_mode "contact", the default). Each particle's material reaches r = h / 2 below
+    its centre; the floor is a spring k = kappa m / dt^2 per particle on the depth d of that
+    material (kernels.floor_contact). Closed forms at rest:
+
+    - contact depth: the contact forces carry the weight, sum_bottom k d_i = M g, so the bottom
+      layer's mean depth is d = n g dt^2 / kappa (n = 8 particles per column): 0.19 mm here;
+      tolerance 2 % of d (what the residual motion of a settling soft cube leaves, vmax < 5 mm/s);
+    - rest height: the centre of mass at H/2 - d - rho g H^2 / (3 E) (a column under its own
+      weight, strain rho g (H - z) / E); tolerance: the compression term itself (0.33 % of H),
+      which covers its Poisson / friction / discretisation errors; both within the 2 % target;
+    - penetration: no particle centre ever below the plane (the projection guard), and the
+      material never deeper than the impact of one particle on its critically damped spring,
+      v / omega = v dt / sqrt(kappa) with v = sqrt(2 g drop), plus d."""
+    m, st, zmin, dt = _drop_cube("contact", floor_z, dx_per_spacing=dx_per_spacing)
+    side, n, h = 0.1, 8, 0.1 / 8
+    kappa = MPMConfig().contact_stiffness
+    z = st["x"][:, 2] - floor_z
+    bottom = np.argsort(z)[: n * n]
+    d = float(np.mean(h / 2 - z[bottom]))
+    d_closed = n * 9.81 * dt**2 / kappa
+    assert d == pytest.approx(d_closed, rel=0.02)
+    com = float((m.mass * z).sum() / m.mass.sum())
+    squash = RHO * 9.81 * side**2 / (3 * 1e5)
+    assert abs(com - (side / 2 - d_closed - squash)) <= squash
+    assert abs(com - side / 2) <= 0.02 * side  # the rest-height target
+    assert zmin.min() >= 0.0
+    v_impact = np.sqrt(2 * 9.81 * 0.03)
+    assert h / 2 - zmin.min() <= v_impact * dt / np.sqrt(kappa) + d_closed
+    assert np.abs(st["v"]).max() < 5e-3  # at rest
+
+
+def test_particle_floor_mode_sinks_into_its_grid_support():
+    """floor_mode="particle" (positions projected onto the plane, the grid floor one cell
+    down): the grid node holds the lowest particles only through the tail of their B-spline
+    stencil, so the bottom layer is crushed until its stress times that small weight gradient
+    carries the weight. Its centre of mass rests lower than the closed form by more than the
+    contact floor's depth (measured 4.8 % of the size against 0.19 %), its bottom layer
+    compressed well beyond the physical strain rho g H / E = 1 %."""
+    m, st, _, dt = _drop_cube("particle")
+    z = st["x"][:, 2]
+    com = float((m.mass * z).sum() / m.mass.sum())
+    closed = 0.05 - RHO * 9.81 * 0.1**2 / (3 * 1e5)
+    assert closed - com > 0.02 * 0.1  # the defect the contact floor removes
+    bottom = np.argsort(z)[:64]
+    assert np.mean(st["F"][bottom, 2, 2]) < 1 - 3 * RHO * 9.81 * 0.1 / 1e5
 
 
 def test_grid_floor_mode_keeps_the_stencil_gap():
     """floor_mode="grid" (the floor acts only on grid nodes at or below the plane) holds the
     particles off the floor by about the B-spline stencil reach (~1-1.5 cells): the
     behaviour the particle floor replaces, still reachable for reproducing older runs."""
-    m, st, _, side = _drop_cube("grid")
+    m, st, _, _ = _drop_cube("grid")
     gap = st["x"][:, 2].min()
     assert 0.9 * m.dx < gap < 1.5 * m.dx  # measured 1.09 cells
 
