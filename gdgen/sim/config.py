@@ -41,6 +41,10 @@ class SolverConfig:
     mass_rtol: float = 1e-8
     fix_fraction: float = 1e-3
     fix_rtol: float = 1e-3          # "svd": singular-value ratio above which fixed directions are removed
+    # "mass" with pinned points: > 0 adds, for every direction the pins eliminate, that direction's
+    # field gated to vanish on the pinned points over this many sample spacings (gdgen.sim.system.
+    # PinEnrichment), so the clamp does not take the bending next to it along; 0: off
+    pin_enrich: float = 0.0
     c_fix: float = 1e3              # residual fixed penalty relative to mass / h^2
     c_floor: float = 1e2            # floor penalty relative to mass / h^2
     friction_eps: float = 1e-3      # m/s, Huber velocity of the smoothed Coulomb friction
@@ -96,6 +100,8 @@ class SolverConfig:
         if not (0 <= self.mass_rtol < 1) or not (0 <= self.fix_fraction <= 1):
             raise ValueError(f"SolverConfig.mass_rtol must be in [0, 1) and fix_fraction in [0, 1], got "
                              f"{self.mass_rtol!r}, {self.fix_fraction!r}")
+        if not self.pin_enrich >= 0:
+            raise ValueError(f"SolverConfig.pin_enrich must be >= 0 (sample spacings), got {self.pin_enrich!r}")
         if self.quasi_newton not in ("bfgs", "lbfgs"):
             raise ValueError(f"SolverConfig.quasi_newton must be 'bfgs' or 'lbfgs', got {self.quasi_newton!r}")
         if int(self.warp_clusters) < 0 or not self.warp_angle >= 0:

@@ -25,6 +25,10 @@ def _save_npy(path: Path, arr: np.ndarray) -> None:
 def deformation_gradients(Zs: np.ndarray, points: np.ndarray, w: np.ndarray, grad_w: np.ndarray) -> np.ndarray:
     """F (T,M,3,3) at ``points`` (M,3) for DOFs Zs (T,3,K)."""
     G = gradient_basis(points, w, grad_w)                 # (M,K,3)
+    if Zs.shape[-1] != G.shape[1]:
+        raise ValueError(f"deformation_gradients: Zs has {Zs.shape[-1]} DOFs per axis but the weights give "
+                         f"{G.shape[1]} (a solver with SolverConfig.pin_enrich adds columns the model's weights "
+                         f"do not have: use pin_enrich = 0 for splat covariances)")
     return np.eye(3)[None, None] + np.einsum("tap,mpb->tmab", Zs, G)
 
 

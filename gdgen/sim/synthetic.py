@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from gdgen.reduced_model import ReducedModel
+from gdgen.sim.system import dirichlet_gate
 
 
 def lattice_box(extents, n_per_axis, centre=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, float]:
@@ -62,14 +63,7 @@ def gate_weights(points, w, grad_w, fixed, ramp):
     handle's 4 directions per axis. points (N,3) m, w (N,J+1), grad_w (N,J+1,3) 1/m, fixed (N,)
     bool, ramp (m) > 0."""
     P = np.asarray(points, float)
-    F = P[np.asarray(fixed, bool)]
-    d2 = np.sum((P[:, None, :] - F[None]) ** 2, -1)
-    k = np.argmin(d2, 1)
-    diff = P - F[k]
-    d = np.sqrt(d2[np.arange(len(P)), k])
-    t = np.clip(d / ramp, 0.0, 1.0)
-    gt = t * t * (3 - 2 * t)
-    dg = np.where((t < 1.0)[:, None], (6 * t * (1 - t) / ramp)[:, None] * diff / np.maximum(d, 1e-300)[:, None], 0.0)
+    gt, dg = dirichlet_gate(P, P[np.asarray(fixed, bool)], ramp)
     wg = np.array(w, float)
     gw = np.array(grad_w, float)
     gw[:, 1:] = gt[:, None, None] * gw[:, 1:] + wg[:, 1:, None] * dg[:, None, :]

@@ -26,9 +26,10 @@ Locking. A smooth basis built without the boundary condition has no field that v
 pinned points and bends freely next to them, so an exact clamp removes bending with the pinned
 motion: measured on a slender cantilever (L = 0.5 m, 0.05 m square, 40x4x4 points, smooth RBF
 basis), the exact clamp (fix_fraction = 1e-12) gives 0.79 (J = 8) and 0.93 (J = 16) of the
-Euler-Bernoulli tip deflection; weights gated to vanish on the pinned points
-(:func:`gdgen.sim.synthetic.gate_weights`, ramp 2 sample spacings; the fit's
-``dirichlet_gate``) give 0.89 and 0.98 with the clamp exact to 1e-17 m.
+Euler-Bernoulli tip deflection. ``SolverConfig.pin_enrich`` (:class:`PinEnrichment`) adds, for
+every eliminated direction v, its field u_v = h . v gated to vanish on the pinned points,
+g u_v with g = S(d / ramp) (:func:`dirichlet_gate`): the bending the clamp took along comes
+back as fields that satisfy the clamp, and the exact clamp gives 0.95 (J = 8) and 0.95 (J = 16).
 """
 from __future__ import annotations
 
@@ -107,6 +108,7 @@ class FixedDOFs:
     n_massless: int = 0
     identity: bool = False
     pinned_fraction: np.ndarray | None = None
+    removed: np.ndarray | None = None  # (K, n_removed) the eliminated directions (``basis = "mass"``)
 
 
 def _pinned_rows(hbasis, mass, fixed, anchors):
@@ -117,8 +119,10 @@ def _pinned_rows(hbasis, mass, fixed, anchors):
         rows.append(hbasis[fixed] * np.sqrt(mass[fixed])[:, None])
     n_anchors = 0 if anchors is None else len(anchors["points"])
     if n_anchors:
-        rows.append(point_basis(np.asarray(anchors["points"], float), np.asarray(anchors["w"], float))
-                    * np.sqrt(float(mass.mean())))
+        ra = point_basis(np.asarray(anchors["points"], float), np.asarray(anchors["w"], float))
+        # columns past the model's (SolverConfig.pin_enrich) vanish on the pins, anchors included
+        ra = np.concatenate([ra, np.zeros((len(ra), hbasis.shape[1] - ra.shape[1]))], 1)
+        rows.append(ra * np.sqrt(float(mass.mean())))
     return rows, n_anchors
 
 
@@ -197,6 +201,7 @@ def mass_orthonormal_dofs(hbasis: np.ndarray, mass: np.ndarray, G: np.ndarray, c
     n_removed = 0
     frac = np.zeros(B0.shape[1])
     basis = B0
+    removed = np.zeros((K, 0))
     if rows:
         Hf = np.concatenate(rows, 0)
         M_fix = Hf.T @ Hf
@@ -205,12 +210,53 @@ def mass_orthonormal_dofs(hbasis: np.ndarray, mass: np.ndarray, G: np.ndarray, c
         mu[:len(s3)] = s3 ** 2                                 # mass fraction on the pins, descending
         free = mu <= fix_fraction
         basis = B0 @ W3[free].T
+        removed = B0 @ W3[~free].T
         frac = mu[free]
         n_removed = int((~free).sum())
     M = (hbasis * mass[:, None]).T @ hbasis
     basis = np.ascontiguousarray(basis)
     return FixedDOFs(basis, np.ascontiguousarray(M @ basis), n_removed, M_fix, bool(rows), n_anchors,
-                     n_massless=n_massless, identity=False, pinned_fraction=frac)
+                     n_massless=n_massless, identity=False, pinned_fraction=frac, removed=removed)
+
+
+def dirichlet_gate(points: np.ndarray, pinned: np.ndarray, ramp: float) -> tuple[np.ndarray, np.ndarray]:
+    """g (N,) and grad g (N,3) 1/m of the gate g(x) = S(d(x) / ramp), d the distance (m) of
+    ``points`` (N,3) m to the nearest of ``pinned`` (P,3) m, S(t) = 3t^2 - 2t^3 (1 for t >= 1):
+    0 with zero slope on the pinned points, 1 beyond ``ramp`` (m)."""
+    P = np.asarray(points, float)
+    F = np.asarray(pinned, float)
+    d2 = np.sum((P[:, None, :] - F[None]) ** 2, -1)
+    k = np.argmin(d2, 1)
+    diff = P - F[k]
+    d = np.sqrt(d2[np.arange(len(P)), k])
+    t = np.clip(d / ramp, 0.0, 1.0)
+    g = t * t * (3 - 2 * t)
+    dg = np.where((t < 1.0)[:, None], (6 * t * (1 - t) / ramp)[:, None] * diff / np.maximum(d, 1e-300)[:, None], 0.0)
+    return g, dg
+
+
+@dataclass
+class PinEnrichment:
+    """Fields added at the pins (``SolverConfig.pin_enrich``): for each direction v the pins
+    eliminate, the gated field g(x) u_v(x), u_v = h(x) . v. V (K0,n) the eliminated directions
+    in the model's DOFs; pinned (P,3) m the gate's Dirichlet points; ramp (m)."""
+
+    V: np.ndarray
+    pinned: np.ndarray
+    ramp: float
+
+    def point_columns(self, points: np.ndarray, h0: np.ndarray) -> np.ndarray:
+        """(M,n) extra point-basis columns at ``points`` (M,3) m whose model point basis is h0 (M,K0)."""
+        g, _ = dirichlet_gate(points, self.pinned, self.ramp)
+        return g[:, None] * (h0 @ self.V)
+
+    def gradient_columns(self, points: np.ndarray, h0: np.ndarray, G0: np.ndarray) -> np.ndarray:
+        """(C,n,3) extra dF/dZ rows: grad (g u_v) = g grad u_v + u_v grad g, for points (C,3) m,
+        h0 (C,K0), G0 (C,K0,3) the model's point and gradient bases there."""
+        g, dg = dirichlet_gate(points, self.pinned, self.ramp)
+        u = h0 @ self.V                                          # (C,n)
+        gu = np.einsum("ckb,kn->cnb", G0, self.V)                # (C,n,3)
+        return g[:, None, None] * gu + u[:, :, None] * dg[:, None, :]
 
 
 class ReducedSystem:
@@ -225,7 +271,9 @@ class ReducedSystem:
     n_clusters and cluster_bounds (k+1,) of the warp clusters; E (C,4) Pa moduli rows (E_iso,
     E_aniso_1..3) at the cubature points; axes (3,3) anisotropy axes (rows); nu Poisson ratio;
     fixed (N,) bool; dofs (:class:`FixedDOFs`): basis (K,r), n_removed, M_fix, n_anchors;
-    M_free (r,r) kg = B^T M B; Q (3K,3r) = I3 x basis."""
+    M_free (r,r) kg = B^T M B; Q (3K,3r) = I3 x basis; enrichment (:class:`PinEnrichment` or
+    None): with ``SolverConfig.pin_enrich`` the gated eliminated directions appended as the last
+    K - 4(J+1) columns of hbasis and G."""
 
     def __init__(self, model: ReducedModel, fixed: np.ndarray | None, cfg: SolverConfig):
         X = np.asarray(model.rest_points, np.float64)
@@ -254,9 +302,16 @@ class ReducedSystem:
             self.n_clusters = int(lab.max()) + 1
             self.cluster_bounds = np.searchsorted(lab, np.arange(self.n_clusters + 1)).astype(np.int32)
         self.cub = idx
-        vol = np.asarray(model.volume, np.float64)
-        self.cvol = vol[idx] * (vol.sum() / vol[idx].sum())
+        self.cvol = np.asarray(model.volume, np.float64)[idx]
+        self.cvol = self.cvol * (np.sum(model.volume) / self.cvol.sum())
         self.G = gradient_basis(X[idx], model.w[idx], model.grad_w[idx])  # (C,K,3)
+        vol = np.asarray(model.volume, np.float64)
+        self.fixed = np.zeros(n, bool) if fixed is None else np.asarray(fixed, bool)
+        anchors = getattr(model, "joint_anchors", None)
+        spacing = float(np.cbrt(vol.sum() / n))
+        self.enrichment = None
+        if cfg.pin_enrich > 0 and cfg.basis == "mass" and (self.fixed.any() or anchors is not None):
+            self._enrich(X, idx, vol, anchors, spacing, cfg)
         self.Gv = aligned_empty((len(idx), 3, self.K))   # (C,3,K) volume-weighted dF/dZ
         self.Gv[:] = (self.G * self.cvol[:, None, None]).transpose(0, 2, 1)
         # [q, (n,d)]: F = I + Z G2; G2.T (a view) is dF/dZ in [(n,d), q] for the gradient. G2 is the
@@ -274,13 +329,10 @@ class ReducedSystem:
         self.axes = np.ascontiguousarray(model.axes, np.float64)
         self.nu = model.nu
         # fixed points: eliminate dominant directions, penalise the rest
-        self.fixed = np.zeros(n, bool) if fixed is None else np.asarray(fixed, bool)
-        anchors = getattr(model, "joint_anchors", None)
         if cfg.basis == "mass":
             if not (np.isfinite(self.mass).all() and (self.mass > 0).all()):
                 raise ValueError(f"ReducedModel.mass: expected finite masses > 0 kg at every sample point "
                                  f"(min {float(np.min(self.mass)):.3g})")
-            spacing = float(np.cbrt(vol.sum() / n))
             self.dofs = mass_orthonormal_dofs(self.hbasis, self.mass, self.G, self.cvol, self.fixed, anchors,
                                               cfg.mass_rtol, cfg.fix_fraction, spacing, cfg.span_rtol)
         else:
@@ -296,6 +348,27 @@ class ReducedSystem:
         else:
             self.M_free = self.basis.T @ self.M @ self.basis
         self.Q = np.kron(np.eye(3), self.basis)          # (3K,3r) I3 x basis
+
+    def _enrich(self, X, idx, vol, anchors, spacing, cfg):
+        """Append the gated eliminated directions (:class:`PinEnrichment`) to the point and
+        gradient bases: K grows by the number of directions the pins eliminate."""
+        if not (np.isfinite(self.mass).all() and (self.mass > 0).all()):
+            return  # rejected by name below
+        pre = mass_orthonormal_dofs(self.hbasis, self.mass, self.G, self.cvol, self.fixed, anchors,
+                                    cfg.mass_rtol, cfg.fix_fraction, spacing, cfg.span_rtol)
+        if pre.removed is None or pre.removed.shape[1] == 0:
+            return
+        pinned = [X[self.fixed]]
+        if anchors is not None and len(anchors["points"]):
+            pinned.append(np.asarray(anchors["points"], float))
+        enr = PinEnrichment(pre.removed, np.concatenate(pinned, 0), float(cfg.pin_enrich) * spacing)
+        h0c = self.hbasis[idx]
+        self.G = np.ascontiguousarray(np.concatenate([self.G, enr.gradient_columns(X[idx], h0c, self.G)], 1))
+        self.hbasis = np.concatenate([self.hbasis, enr.point_columns(X, self.hbasis)], 1)
+        self.K = self.hbasis.shape[1]
+        self.M = reduced_mass_matrix(self.hbasis, self.mass)
+        self.h_max = float(np.linalg.norm(self.hbasis, axis=1).max())
+        self.enrichment = enr
 
     # the fixed-DOF removal, read often
     @property
@@ -359,6 +432,8 @@ class ReducedSystem:
         if points is None:
             return self.X[None] + np.einsum("np,tap->tna", self.hbasis, Zs)
         hb = point_basis(points, w)
+        if self.enrichment is not None:
+            hb = np.concatenate([hb, self.enrichment.point_columns(np.asarray(points, float), hb)], 1)
         return np.asarray(points)[None] + np.einsum("np,tap->tna", hb, Zs)
 
     def project_points(self, x: np.ndarray) -> np.ndarray:

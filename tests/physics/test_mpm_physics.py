@@ -161,7 +161,7 @@ def _drop_cube(floor_mode, floor_z=0.0, side=0.1, counts=8, frames=45, drop=0.03
     return m, s.get_state(slot), np.array(zmin), dt
 
 
-@pytest.mark.parametrize("floor_z, dx_per_spacing", [(0.0, 2.0), (-0.37, 1.0)])
+@pytest.mark.parametrize("floor_z, dx_per_spacing", [(0.0, 2.0), pytest.param(-0.37, 1.0, marks=pytest.mark.slow)])
 def test_floor_rest_height_and_penetration(floor_z, dx_per_spacing):
     """A 10 cm elastic cube (E = 1e5 Pa, nu = 0.3, rho = 1000 kg/m^3, 8^3 particles of spacing
     h = 1.25 cm; grid dx = 2 h, and a refined dx = 1.04 h, here with the floor off the origin)
@@ -216,7 +216,7 @@ def test_particle_floor_mode_sinks_into_its_grid_support():
 def test_grid_floor_mode_keeps_the_stencil_gap():
     """floor_mode="grid" (the floor acts only on grid nodes at or below the plane) holds the
     particles off the floor by about the B-spline stencil reach (~1-1.5 cells): the
-    behaviour the particle floor replaces, still reachable for reproducing older runs."""
+    behaviour the contact floor replaces, still reachable for reproducing older runs."""
     m, st, _, _ = _drop_cube("grid")
     gap = st["x"][:, 2].min()
     assert 0.9 * m.dx < gap < 1.5 * m.dx  # measured 1.09 cells

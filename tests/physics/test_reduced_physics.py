@@ -337,3 +337,67 @@ def test_a_body_pinned_everywhere_stays_at_rest():
     assert s.basis.shape[1] == 0
     res = s.simulate(4, s.control(GRAV))
     np.testing.assert_array_equal(res.points, np.broadcast_to(model.rest_points, res.points.shape))
+
+
+
+@pytest.mark.slow
+def test_exact_clamp_with_pin_enrichment_is_within_ten_percent_of_euler_bernoulli():
+    """Exact clamp (fix_fraction = 1e-12) on the slender cantilever, q L^4 / (8 E I) as above.
+    Without enrichment the J = 8 smooth basis locks (measured 0.79): the eliminated directions
+    take the bending next to the clamp with them. ``SolverConfig.pin_enrich = 2`` adds each
+    eliminated direction's field gated to vanish on the clamp over 2 sample spacings, and the
+    tip comes within 10 % at every J >= 8 (measured 0.950, 0.946, 0.976 at J = 8, 16, 32). The
+    clamp stays exact (< 1e-9 m) and the run settles at the Clapeyron energy -W / 2 (1 %)."""
+    L, a, E, rho = 0.5, 0.05, 1e8, 1000.0
+    w_eb = rho * g * a * a * L**4 / (8 * E * a**4 / 12)
+    ratio = {}
+    for J, enrich in ((8, 0.0), (8, 2.0), (16, 2.0), (32, 2.0)):
+        model, fixed = _slender_cantilever(J)
+        X = model.rest_points
+        tip = X[:, 0] > X[:, 0].max() - 1e-9
+        s = ReducedSolver(model, 1 / 100, fixed=fixed,
+                          config=SolverConfig(n_cubature=10**9, fix_fraction=1e-12, pin_enrich=enrich))
+        c = s.control(GRAV)
+        res = s.simulate(61, c)
+        assert np.abs(res.points[-1][fixed] - X[fixed]).max() < 1e-9
+        W = float(np.sum(c.load * res.Z[-1]))
+        assert s.mechanical_energy(res.Z[-1], res.V[-1], c.load) == pytest.approx(-W / 2, rel=1e-2)
+        ratio[J, enrich] = (X[tip, 2].mean() - res.points[-1][tip, 2].mean()) / w_eb
+    assert abs(ratio[8, 0.0] - 1) > 0.1  # the locking the enrichment removes
+    assert all(abs(ratio[J, 2.0] - 1) < 0.1 for J in (8, 16, 32))
+
+
+def test_pin_enrichment_columns_vanish_on_the_pins_and_have_their_exact_gradient():
+    """The enrichment's point columns g u_v are 0 on the pinned points (g = 0 there) and equal to
+    u_v beyond the ramp; their dF/dZ rows are grad (g u_v) = g grad u_v + u_v grad g: central
+    differences of the point columns at points inside the ramp match to O(step^2) (rtol 1e-6 at
+    step 1e-6 m). Sample points mapped through the model's weights (frames_to_points with
+    points and w) give the solver's own positions."""
+    from gdgen.sim.system import PinEnrichment, gradient_basis, point_basis
+
+    X, v = lattice_box([0.2, 0.05, 0.05], [8, 2, 2])
+    centres, radius = X[[5, 20, 31]], 0.05
+    w, gw = rbf_weights(X, centres, radius)
+    model = model_from_weights(X, w, gw, v, E=(3e4, 0, 0, 0))
+    fixed = X[:, 0] < X[:, 0].min() + 1e-9
+    s = ReducedSolver(model, 1 / 30, fixed=fixed, config=SolverConfig(n_cubature=10**9, pin_enrich=2.0))
+    enr = s.system.enrichment
+    n_model = 4 * model.n_handles
+    assert isinstance(enr, PinEnrichment) and s.K == n_model + enr.V.shape[1] > n_model
+    extra = s.system.hbasis[:, n_model:]
+    assert np.abs(extra[fixed]).max() == 0.0
+    far = np.linalg.norm(X[:, None] - X[fixed][None], axis=-1).min(1) > enr.ramp
+    np.testing.assert_allclose(extra[far], (s.system.hbasis[:, :n_model] @ enr.V)[far], rtol=1e-12, atol=1e-15)
+    P = np.array([[-0.07, 0.004, -0.003], [-0.06, -0.01, 0.007]])  # inside the ramp (2 spacings = 0.05 m)
+    wp, gwp = rbf_weights(P, centres, radius)
+    grad = enr.gradient_columns(P, point_basis(P, wp), gradient_basis(P, wp, gwp))   # (2,n,3)
+    eps = 1e-6
+    for c in range(3):
+        d = np.zeros(3)
+        d[c] = eps
+        cols = [enr.point_columns(P + sgn * d, point_basis(P + sgn * d, rbf_weights(P + sgn * d, centres, radius)[0]))
+                for sgn in (1, -1)]
+        np.testing.assert_allclose(grad[:, :, c], (cols[0] - cols[1]) / (2 * eps), rtol=1e-6,
+                                   atol=1e-6 * np.abs(grad).max())
+    Zs = 1e-3 * np.random.default_rng(0).standard_normal((2, 3, s.K))
+    np.testing.assert_allclose(s.frames_to_points(Zs, X, model.w), s.frames_to_points(Zs), atol=1e-15)
