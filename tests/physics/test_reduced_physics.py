@@ -179,11 +179,13 @@ def _mixed(model, A):
                               E=np.asarray(model.E), nu=model.nu)
 
 
-def test_trajectory_is_independent_of_the_parametrisation():
+@pytest.mark.parametrize("pin_enrich", [0.0, 2.0])
+def test_trajectory_is_independent_of_the_parametrisation(pin_enrich):
     """Mixing the handles' weights by an invertible A leaves the displacement space (and so the
     backward-Euler trajectory) unchanged: the free directions are chosen by generalised
     eigenvalues (mass fraction on the pins, mass fraction of the H1 norm), invariant under
-    Z -> Z A. A clamped bar under gravity, 15 steps; tolerance: the Newton tolerance of each run,
+    Z -> Z A, and so are the eliminated directions that ``pin_enrich`` gates and appends. A
+    clamped bar under gravity, 15 steps; tolerance: the Newton tolerance of each run,
     accumulated as in free fall (n (n+1)/2 tol L per run, two runs)."""
     X, v = lattice_box([0.2, 0.05, 0.05], [8, 2, 2])
     model = smooth_model(X, v, 4, seed=0, E=(3e4, 0, 0, 0))
@@ -191,7 +193,7 @@ def test_trajectory_is_independent_of_the_parametrisation():
     A = np.eye(5) + 0.6 * np.random.default_rng(7).standard_normal((5, 5))
     assert np.linalg.cond(A) < 1e2
     n = 15
-    cfg = SolverConfig(n_cubature=10**9, tol=1e-8)
+    cfg = SolverConfig(n_cubature=10**9, tol=1e-8, pin_enrich=pin_enrich)
     pts, removed = [], []
     for m in (model, _mixed(model, A)):
         s = ReducedSolver(m, 1 / 30, fixed=fixed, config=cfg)
@@ -401,3 +403,21 @@ def test_pin_enrichment_columns_vanish_on_the_pins_and_have_their_exact_gradient
                                    atol=1e-6 * np.abs(grad).max())
     Zs = 1e-3 * np.random.default_rng(0).standard_normal((2, 3, s.K))
     np.testing.assert_allclose(s.frames_to_points(Zs, X, model.w), s.frames_to_points(Zs), atol=1e-15)
+
+
+def test_pin_enrichment_keeps_joint_anchors_pinned():
+    """Joint anchors are pinned points with their own weights (a hinge of three points); the
+    enrichment's gate counts them as pins, so its columns vanish there and the anchors stay at
+    rest (within the residual fixed penalty's compliance) while the body swings under gravity."""
+    X, v = lattice_box([0.2, 0.05, 0.05], [8, 2, 2])
+    model = smooth_model(X, v, 4, seed=0, E=(3e4, 0, 0, 0))
+    hinge = np.array([[X[:, 0].min(), y, 0.0] for y in (-0.02, 0.0, 0.02)])
+    d = np.linalg.norm(X[:, None] - hinge[None], axis=-1)
+    model.joint_anchors = {"points": hinge, "w": model.w[np.argmin(d, 0)]}
+    s = ReducedSolver(model, 1 / 30, config=SolverConfig(n_cubature=10**9, pin_enrich=2.0))
+    assert s.system.enrichment is not None and s.n_anchors == 3
+    res = s.simulate(11, s.control(GRAV))
+    moved = s.frames_to_points(res.Z[-1:], hinge, model.joint_anchors["w"])[0]
+    swing = np.abs(res.points[-1] - X).max()
+    assert swing > 1e-2 * s.scale_len
+    assert np.abs(moved - hinge).max() < 1e-3 * swing
