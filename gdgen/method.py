@@ -189,7 +189,14 @@ def covariances_reduced(fitted: Fitted, scene, segment: str) -> np.ndarray:
         rollout_reduced(fitted, scene, segment)
         Zs = fitted.payload["Zs"][segment]
     m = fitted.payload["model"]
-    F = deformation_gradients(Zs, m.rest_points, m.w, m.grad_w)
+    cfg = fitted.payload["solver_cfg"] if segment != "future" else fitted.payload.get("future_cfg",
+                                                                                      fitted.payload["solver_cfg"])
+    enrichment = None
+    if cfg.pin_enrich > 0:  # the rollout's system appended gated columns (SolverConfig.pin_enrich)
+        from gdgen.sim.system import ReducedSystem
+
+        enrichment = ReducedSystem(m, scene.fixed, cfg).enrichment
+    F = deformation_gradients(Zs, m.rest_points, m.w, m.grad_w, enrichment)
     S = np.asarray(scene.gaussians.covariances, float)
     return F @ S[None] @ np.swapaxes(F, -1, -2)
 

@@ -22,13 +22,18 @@ def _save_npy(path: Path, arr: np.ndarray) -> None:
     commit()
 
 
-def deformation_gradients(Zs: np.ndarray, points: np.ndarray, w: np.ndarray, grad_w: np.ndarray) -> np.ndarray:
-    """F (T,M,3,3) at ``points`` (M,3) for DOFs Zs (T,3,K)."""
+def deformation_gradients(Zs: np.ndarray, points: np.ndarray, w: np.ndarray, grad_w: np.ndarray,
+                          enrichment=None) -> np.ndarray:
+    """F (T,M,3,3) at ``points`` (M,3) m with the model's weights w (M,J+1) and grad_w (M,J+1,3)
+    1/m, for DOFs Zs (T,3,K); ``enrichment``: the solver system's
+    :class:`gdgen.sim.system.PinEnrichment` when it has one (``SolverConfig.pin_enrich``)."""
     G = gradient_basis(points, w, grad_w)                 # (M,K,3)
+    if enrichment is not None:
+        G = np.concatenate([G, enrichment.gradient_columns(points, point_basis(points, w), G)], 1)
     if Zs.shape[-1] != G.shape[1]:
         raise ValueError(f"deformation_gradients: Zs has {Zs.shape[-1]} DOFs per axis but the weights give "
-                         f"{G.shape[1]} (a solver with SolverConfig.pin_enrich adds columns the model's weights "
-                         f"do not have: use pin_enrich = 0 for splat covariances)")
+                         f"{G.shape[1]} (a solver with SolverConfig.pin_enrich adds columns: pass its "
+                         f"system's enrichment)")
     return np.eye(3)[None, None] + np.einsum("tap,mpb->tmab", Zs, G)
 
 
@@ -60,8 +65,7 @@ def write_outputs(out_dir, scene, solver: ReducedSolver, Zs: np.ndarray, *, fit=
         if fit is not None:
             V = np.asarray(scene.mesh.vertices, float)
             w, _ = fit.eigenmodes(V)
-            hv = point_basis(V, w)
-            verts = V[None] + np.einsum("np,tap->tna", hv, Zs)
+            verts = solver.frames_to_points(Zs, V, w)
             _save_npy(out / "mesh_vertices.npy", verts.astype(np.float32))
             _save_npy(out / "mesh_faces.npy", np.asarray(scene.mesh.faces, np.int64))
             written["mesh"] = str(out / "mesh_vertices.npy")
@@ -75,7 +79,7 @@ def write_outputs(out_dir, scene, solver: ReducedSolver, Zs: np.ndarray, *, fit=
         else:
             # the sample points are the splat centres (same order): F from the model's weights
             m = solver.model
-            F = deformation_gradients(Zs, m.rest_points, m.w, m.grad_w)
+            F = deformation_gradients(Zs, m.rest_points, m.w, m.grad_w, solver.system.enrichment)
             paths = write_gs_ply_sequence(out / "splats", scene.gaussians, pts, F)
             written["gaussians"] = f"{len(paths)} PLYs in {out / 'splats'}"
     if snapshot:

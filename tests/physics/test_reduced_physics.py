@@ -421,3 +421,20 @@ def test_pin_enrichment_keeps_joint_anchors_pinned():
     swing = np.abs(res.points[-1] - X).max()
     assert swing > 1e-2 * s.scale_len
     assert np.abs(moved - hinge).max() < 1e-3 * swing
+
+
+def test_deformation_gradients_at_points_include_the_pin_enrichment():
+    """F at the sample points from the model's weights plus the system's enrichment
+    (``gdgen.sim.outputs.deformation_gradients``, what splat covariances use) is the solver's
+    own F at its cubature points (all points here), for a state that uses the added columns."""
+    from gdgen.sim.outputs import deformation_gradients
+
+    X, v = lattice_box([0.2, 0.05, 0.05], [8, 2, 2])
+    model = smooth_model(X, v, 4, seed=0, E=(3e4, 0, 0, 0))
+    fixed = X[:, 0] < X[:, 0].min() + 1e-9
+    s = ReducedSolver(model, 1 / 30, fixed=fixed, config=SolverConfig(n_cubature=10**9, pin_enrich=2.0))
+    Z = 1e-2 * np.random.default_rng(1).standard_normal((3, s.K))
+    F = deformation_gradients(Z[None], X, model.w, model.grad_w, s.system.enrichment)[0]
+    np.testing.assert_allclose(F[s.system.cub], s.deformation_gradients(Z), atol=1e-13)
+    with pytest.raises(ValueError, match="pin_enrich"):
+        deformation_gradients(Z[None], X, model.w, model.grad_w)
