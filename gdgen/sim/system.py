@@ -37,6 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gdcore.geometry import nearest
 from gdgen.reduced_model import ReducedModel
 from gdgen.sim.config import SolverConfig
 from gdgen.sim.warp import spatial_clusters
@@ -225,10 +226,8 @@ def dirichlet_gate(points: np.ndarray, pinned: np.ndarray, ramp: float) -> tuple
     0 with zero slope on the pinned points, 1 beyond ``ramp`` (m)."""
     P = np.asarray(points, float)
     F = np.asarray(pinned, float)
-    d2 = np.sum((P[:, None, :] - F[None]) ** 2, -1)
-    k = np.argmin(d2, 1)
+    d, k = nearest(P, F)
     diff = P - F[k]
-    d = np.sqrt(d2[np.arange(len(P)), k])
     t = np.clip(d / ramp, 0.0, 1.0)
     g = t * t * (3 - 2 * t)
     dg = np.where((t < 1.0)[:, None], (6 * t * (1 - t) / ramp)[:, None] * diff / np.maximum(d, 1e-300)[:, None], 0.0)
