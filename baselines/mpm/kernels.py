@@ -20,7 +20,8 @@ Arrays (all float64, SI units):
   (see :func:`g2p_gather`);
 - material ``E`` (1,) Pa and ``nu`` (1,): ndarrays so Taichi autodiff accumulates dL/dE, dL/dnu.
 
-The substep is P2G -> ``grid_update`` -> G2P. P2G is ``p2g_deform`` (F update),
+The substep is P2G -> ``grid_update`` -> G2P (with a floor in mode "contact", ``floor_contact``
+first adds the floor's force to the external forces). P2G is ``p2g_deform`` (F update),
 ``polar_factor`` (fixed corotated only), ``p2g_stress`` (stress and what each particle
 scatters) and ``p2g_scatter`` (the B-spline scatter onto the grid); G2P is ``g2p_gather`` (the
 interpolation) and ``g2p_advect`` (position update, particle boundary conditions). Each kernel
@@ -385,7 +386,7 @@ def grid_update(
 
     - box walls: the ``bound`` outermost node layers of each face get a slip condition
       (outward normal velocity set to 0, as in Taichi's mpm3d);
-    - grid floor (only compiled in when ``has_floor``, i.e. floor_mode "grid"): nodes at or
+    - grid floor (only compiled in when ``has_floor``: floor_mode "grid" or "particle"): nodes at or
       below z = floor_node_z with v_z < 0 get v_z = 0 and Coulomb friction on the tangential
       part, v_t <- v_t max(0, 1 + mu_f v_z / |v_t|) (the particle floor is in :func:`g2p`);
     - nodes touched by fixed particles (``grid_fixed``) are held at zero velocity (sticky).
@@ -416,6 +417,37 @@ def grid_update(
             if grid_fixed[I] != 0:
                 v = ti.Vector.zero(ti.f64, 3)
         grid_v[I] = v
+
+
+@ti.kernel
+def floor_contact(
+    s_in: ti.i32, x: PV, v: PV, mass: CS, vol: CS, fext: CV, f_out: CV,
+    floor_z: ti.f64, stiffness: ti.f64, damping: ti.f64, friction: ti.f64, dt: ti.f64,
+):
+    """Penalty floor on the particles (floor_mode "contact"): f_out = fext + the contact force.
+
+    A particle stands for a cube of side vol^(1/3), so its material reaches r_p = vol^(1/3) / 2
+    below its centre; its depth into the floor is d = floor_z + r_p - z_p. In contact (d > 0):
+    normal force f_n = max(0, k d - c v_z) with k = ``stiffness`` m_p / dt^2 and
+    c = 2 ``damping`` sqrt(``stiffness``) m_p / dt (``damping`` = 1: the particle's own spring
+    critically damped), Coulomb friction f_t = -v_t / |v_t| min(mu_f f_n, m_p |v_t| / dt)
+    (capped so that one step cannot reverse v_t). The force enters P2G like any external
+    force, so the floor's reaction reaches the grid as a force and the deformation gradient
+    sees the support (a position clamp alone does not).
+    """
+    for p in range(x.shape[1]):
+        f = fext[p]
+        r = 0.5 * ti.pow(vol[p], 1.0 / 3.0)
+        d = floor_z + r - x[s_in, p][2]
+        if d > 0.0:
+            m = mass[p]
+            vp = v[s_in, p]
+            fn = ti.max(0.0, stiffness * m / (dt * dt) * d - 2.0 * damping * ti.sqrt(stiffness) * m / dt * vp[2])
+            vt = ti.Vector([vp[0], vp[1], 0.0])
+            vtn = ti.sqrt(vt.norm_sqr() + 1e-30)  # smooth at 0 for the adjoint (see grid_update)
+            ft = (-ti.min(friction * fn, m * vtn / dt) / vtn) * vt
+            f = f + ft + ti.Vector([0.0, 0.0, fn])
+        f_out[p] = f
 
 
 @ti.kernel
@@ -486,8 +518,8 @@ def g2p_advect(
 ):
     """Particle update after :func:`g2p_gather`: x_p += dt v_p, then the particle boundary conditions.
 
-    Particle floor (only compiled in when ``particle_floor``, floor_mode "particle"): a new
-    position below z = floor_z is put on the plane; if the particle moves into it (v_z < 0)
+    Particle floor (only compiled in when ``particle_floor``: floor_mode "particle", and "contact"
+    as a guard): a new position below z = floor_z is put on the plane; if the particle moves into it (v_z < 0)
     v_z is removed and the tangential velocity gets the Coulomb friction law of the grid
     floor, v_t <- v_t max(0, 1 + mu_f v_z / |v_t|). C is left as interpolated.
     Fixed particles are held kinematically at x_rest (v = 0, C = 0). Positions are clamped

@@ -115,7 +115,7 @@ def _export(out: Path, formats, scene, solver, Zs, written: dict) -> dict:
     gradients = None
     if "gs" in formats:  # the splat centres are the model's rest points (same order)
         m = solver.model
-        gradients = deformation_gradients(Zs, m.rest_points, m.w, m.grad_w)
+        gradients = deformation_gradients(Zs, m.rest_points, m.w, m.grad_w, solver.system.enrichment)
     paths = export_scene_sequence(out / "exports", formats, scene, pts, vertices=vertices, gradients=gradients)
     return {f"export_{f}": str(p[0]) if len(p) == 1 else f"{len(p)} files in {p[0].parent}" for f, p in paths.items()}
 

@@ -22,25 +22,39 @@ def _save_npy(path: Path, arr: np.ndarray) -> None:
     commit()
 
 
-def deformation_gradients(Zs: np.ndarray, points: np.ndarray, w: np.ndarray, grad_w: np.ndarray) -> np.ndarray:
-    """F (T,M,3,3) at ``points`` (M,3) for DOFs Zs (T,3,K)."""
+def deformation_gradients(Zs: np.ndarray, points: np.ndarray, w: np.ndarray, grad_w: np.ndarray,
+                          enrichment=None) -> np.ndarray:
+    """F (T,M,3,3) at ``points`` (M,3) m with the model's weights w (M,J+1) and grad_w (M,J+1,3)
+    1/m, for DOFs Zs (T,3,K); ``enrichment``: the solver system's
+    :class:`gdgen.sim.system.PinEnrichment` when it has one (``SolverConfig.pin_enrich``)."""
     G = gradient_basis(points, w, grad_w)                 # (M,K,3)
+    if enrichment is not None:
+        G = np.concatenate([G, enrichment.gradient_columns(points, point_basis(points, w), G)], 1)
+    if Zs.shape[-1] != G.shape[1]:
+        raise ValueError(f"deformation_gradients: Zs has {Zs.shape[-1]} DOFs per axis but the weights give "
+                         f"{G.shape[1]} (a solver with SolverConfig.pin_enrich adds columns: pass its "
+                         f"system's enrichment)")
     return np.eye(3)[None, None] + np.einsum("tap,mpb->tmab", Zs, G)
 
 
-def mesh_vertex_basis(fit, vertices: np.ndarray) -> np.ndarray:
+def mesh_vertex_basis(fit, vertices: np.ndarray, enrichment=None) -> np.ndarray:
     """h (V,K): the fitted eigenmodes (``fit`` a :class:`gdgen.fit.FitResult`) at the rest mesh
-    vertices (V,3) m, in the DOF layout of :func:`gdgen.sim.system.point_basis`."""
+    vertices (V,3) m, in the DOF layout of :func:`gdgen.sim.system.point_basis`, plus the
+    columns of the solver system's ``enrichment`` (``SolverConfig.pin_enrich``) when it has one."""
     V = np.asarray(vertices, float)
     w, _ = fit.eigenmodes(V)
-    return point_basis(V, w)
+    hb = point_basis(V, w)
+    if enrichment is not None:
+        hb = np.concatenate([hb, enrichment.point_columns(V, hb)], 1)
+    return hb
 
 
-def mesh_vertex_frames(fit, vertices: np.ndarray, Zs: np.ndarray, basis: np.ndarray | None = None) -> np.ndarray:
+def mesh_vertex_frames(fit, vertices: np.ndarray, Zs: np.ndarray, basis: np.ndarray | None = None,
+                       enrichment=None) -> np.ndarray:
     """Mesh vertices (T,V,3) m for DOFs Zs (T,3,K), x' = x + sum_p h_p(x) Z_p; ``basis``: a
     precomputed :func:`mesh_vertex_basis` (the fit's eigenmodes are evaluated otherwise)."""
     V = np.asarray(vertices, float)
-    hv = mesh_vertex_basis(fit, V) if basis is None else basis
+    hv = mesh_vertex_basis(fit, V, enrichment) if basis is None else basis
     return V[None] + np.einsum("np,tap->tna", hv, Zs)
 
 
@@ -70,7 +84,7 @@ def write_outputs(out_dir, scene, solver: ReducedSolver, Zs: np.ndarray, *, fit=
     written["observation"] = str(out / "prediction.h5")
     if scene.mesh is not None:
         if fit is not None:
-            verts = mesh_vertex_frames(fit, scene.mesh.vertices, Zs)
+            verts = mesh_vertex_frames(fit, scene.mesh.vertices, Zs, enrichment=solver.system.enrichment)
             _save_npy(out / "mesh_vertices.npy", verts.astype(np.float32))
             _save_npy(out / "mesh_faces.npy", np.asarray(scene.mesh.faces, np.int64))
             written["mesh"] = str(out / "mesh_vertices.npy")
@@ -84,7 +98,7 @@ def write_outputs(out_dir, scene, solver: ReducedSolver, Zs: np.ndarray, *, fit=
         else:
             # the sample points are the splat centres (same order): F from the model's weights
             m = solver.model
-            F = deformation_gradients(Zs, m.rest_points, m.w, m.grad_w)
+            F = deformation_gradients(Zs, m.rest_points, m.w, m.grad_w, solver.system.enrichment)
             paths = write_gs_ply_sequence(out / "splats", scene.gaussians, pts, F)
             written["gaussians"] = f"{len(paths)} PLYs in {out / 'splats'}"
     if snapshot:

@@ -49,7 +49,7 @@ class Poke:
         self.rest = np.asarray(sim.solver.X, float)
         self._lock = threading.Lock()
         mesh = self.scene.mesh
-        self._basis = None if mesh is None else mesh_vertex_basis(sim.fit, mesh.vertices)
+        self._basis = None if mesh is None else mesh_vertex_basis(sim.fit, mesh.vertices, sim.solver.system.enrichment)
 
     @property
     def faces(self) -> np.ndarray | None:
@@ -100,7 +100,7 @@ class Poke:
             g = self.scene.gaussians
             if g is not None and len(g.centres) == len(self.rest) and len(res.Z):
                 m = solver.model  # the sample points are the splat centres (same order)
-                F = deformation_gradients(res.Z, m.rest_points, m.w, m.grad_w)
+                F = deformation_gradients(res.Z, m.rest_points, m.w, m.grad_w, solver.system.enrichment)
                 cov = F @ np.asarray(g.covariances, float)[None] @ np.swapaxes(F, -1, -2)
             seconds = time.perf_counter() - t0
         pts = res.points if len(res.points) else self.rest[None]

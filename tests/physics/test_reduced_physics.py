@@ -179,11 +179,13 @@ def _mixed(model, A):
                               E=np.asarray(model.E), nu=model.nu)
 
 
-def test_trajectory_is_independent_of_the_parametrisation():
+@pytest.mark.parametrize("pin_enrich", [0.0, 2.0])
+def test_trajectory_is_independent_of_the_parametrisation(pin_enrich):
     """Mixing the handles' weights by an invertible A leaves the displacement space (and so the
     backward-Euler trajectory) unchanged: the free directions are chosen by generalised
     eigenvalues (mass fraction on the pins, mass fraction of the H1 norm), invariant under
-    Z -> Z A. A clamped bar under gravity, 15 steps; tolerance: the Newton tolerance of each run,
+    Z -> Z A, and so are the eliminated directions that ``pin_enrich`` gates and appends. A
+    clamped bar under gravity, 15 steps; tolerance: the Newton tolerance of each run,
     accumulated as in free fall (n (n+1)/2 tol L per run, two runs)."""
     X, v = lattice_box([0.2, 0.05, 0.05], [8, 2, 2])
     model = smooth_model(X, v, 4, seed=0, E=(3e4, 0, 0, 0))
@@ -191,7 +193,7 @@ def test_trajectory_is_independent_of_the_parametrisation():
     A = np.eye(5) + 0.6 * np.random.default_rng(7).standard_normal((5, 5))
     assert np.linalg.cond(A) < 1e2
     n = 15
-    cfg = SolverConfig(n_cubature=10**9, tol=1e-8)
+    cfg = SolverConfig(n_cubature=10**9, tol=1e-8, pin_enrich=pin_enrich)
     pts, removed = [], []
     for m in (model, _mixed(model, A)):
         s = ReducedSolver(m, 1 / 30, fixed=fixed, config=cfg)
@@ -337,3 +339,102 @@ def test_a_body_pinned_everywhere_stays_at_rest():
     assert s.basis.shape[1] == 0
     res = s.simulate(4, s.control(GRAV))
     np.testing.assert_array_equal(res.points, np.broadcast_to(model.rest_points, res.points.shape))
+
+
+
+@pytest.mark.slow
+def test_exact_clamp_with_pin_enrichment_is_within_ten_percent_of_euler_bernoulli():
+    """Exact clamp (fix_fraction = 1e-12) on the slender cantilever, q L^4 / (8 E I) as above.
+    Without enrichment the J = 8 smooth basis locks (measured 0.79): the eliminated directions
+    take the bending next to the clamp with them. ``SolverConfig.pin_enrich = 2`` adds each
+    eliminated direction's field gated to vanish on the clamp over 2 sample spacings, and the
+    tip comes within 10 % at every J >= 8 (measured 0.950, 0.946, 0.976 at J = 8, 16, 32). The
+    clamp stays exact (< 1e-9 m) and the run settles at the Clapeyron energy -W / 2 (1 %)."""
+    L, a, E, rho = 0.5, 0.05, 1e8, 1000.0
+    w_eb = rho * g * a * a * L**4 / (8 * E * a**4 / 12)
+    ratio = {}
+    for J, enrich in ((8, 0.0), (8, 2.0), (16, 2.0), (32, 2.0)):
+        model, fixed = _slender_cantilever(J)
+        X = model.rest_points
+        tip = X[:, 0] > X[:, 0].max() - 1e-9
+        s = ReducedSolver(model, 1 / 100, fixed=fixed,
+                          config=SolverConfig(n_cubature=10**9, fix_fraction=1e-12, pin_enrich=enrich))
+        c = s.control(GRAV)
+        res = s.simulate(61, c)
+        assert np.abs(res.points[-1][fixed] - X[fixed]).max() < 1e-9
+        W = float(np.sum(c.load * res.Z[-1]))
+        assert s.mechanical_energy(res.Z[-1], res.V[-1], c.load) == pytest.approx(-W / 2, rel=1e-2)
+        ratio[J, enrich] = (X[tip, 2].mean() - res.points[-1][tip, 2].mean()) / w_eb
+    assert abs(ratio[8, 0.0] - 1) > 0.1  # the locking the enrichment removes
+    assert all(abs(ratio[J, 2.0] - 1) < 0.1 for J in (8, 16, 32))
+
+
+def test_pin_enrichment_columns_vanish_on_the_pins_and_have_their_exact_gradient():
+    """The enrichment's point columns g u_v are 0 on the pinned points (g = 0 there) and equal to
+    u_v beyond the ramp; their dF/dZ rows are grad (g u_v) = g grad u_v + u_v grad g: central
+    differences of the point columns at points inside the ramp match to O(step^2) (rtol 1e-6 at
+    step 1e-6 m). Sample points mapped through the model's weights (frames_to_points with
+    points and w) give the solver's own positions."""
+    from gdgen.sim.system import PinEnrichment, gradient_basis, point_basis
+
+    X, v = lattice_box([0.2, 0.05, 0.05], [8, 2, 2])
+    centres, radius = X[[5, 20, 31]], 0.05
+    w, gw = rbf_weights(X, centres, radius)
+    model = model_from_weights(X, w, gw, v, E=(3e4, 0, 0, 0))
+    fixed = X[:, 0] < X[:, 0].min() + 1e-9
+    s = ReducedSolver(model, 1 / 30, fixed=fixed, config=SolverConfig(n_cubature=10**9, pin_enrich=2.0))
+    enr = s.system.enrichment
+    n_model = 4 * model.n_handles
+    assert isinstance(enr, PinEnrichment) and s.K == n_model + enr.V.shape[1] > n_model
+    extra = s.system.hbasis[:, n_model:]
+    assert np.abs(extra[fixed]).max() == 0.0
+    far = np.linalg.norm(X[:, None] - X[fixed][None], axis=-1).min(1) > enr.ramp
+    np.testing.assert_allclose(extra[far], (s.system.hbasis[:, :n_model] @ enr.V)[far], rtol=1e-12, atol=1e-15)
+    P = np.array([[-0.07, 0.004, -0.003], [-0.06, -0.01, 0.007]])  # inside the ramp (2 spacings = 0.05 m)
+    wp, gwp = rbf_weights(P, centres, radius)
+    grad = enr.gradient_columns(P, point_basis(P, wp), gradient_basis(P, wp, gwp))   # (2,n,3)
+    eps = 1e-6
+    for c in range(3):
+        d = np.zeros(3)
+        d[c] = eps
+        cols = [enr.point_columns(P + sgn * d, point_basis(P + sgn * d, rbf_weights(P + sgn * d, centres, radius)[0]))
+                for sgn in (1, -1)]
+        np.testing.assert_allclose(grad[:, :, c], (cols[0] - cols[1]) / (2 * eps), rtol=1e-6,
+                                   atol=1e-6 * np.abs(grad).max())
+    Zs = 1e-3 * np.random.default_rng(0).standard_normal((2, 3, s.K))
+    np.testing.assert_allclose(s.frames_to_points(Zs, X, model.w), s.frames_to_points(Zs), atol=1e-15)
+
+
+def test_pin_enrichment_keeps_joint_anchors_pinned():
+    """Joint anchors are pinned points with their own weights (a hinge of three points); the
+    enrichment's gate counts them as pins, so its columns vanish there and the anchors stay at
+    rest (within the residual fixed penalty's compliance) while the body swings under gravity."""
+    X, v = lattice_box([0.2, 0.05, 0.05], [8, 2, 2])
+    model = smooth_model(X, v, 4, seed=0, E=(3e4, 0, 0, 0))
+    hinge = np.array([[X[:, 0].min(), y, 0.0] for y in (-0.02, 0.0, 0.02)])
+    d = np.linalg.norm(X[:, None] - hinge[None], axis=-1)
+    model.joint_anchors = {"points": hinge, "w": model.w[np.argmin(d, 0)]}
+    s = ReducedSolver(model, 1 / 30, config=SolverConfig(n_cubature=10**9, pin_enrich=2.0))
+    assert s.system.enrichment is not None and s.n_anchors == 3
+    res = s.simulate(11, s.control(GRAV))
+    moved = s.frames_to_points(res.Z[-1:], hinge, model.joint_anchors["w"])[0]
+    swing = np.abs(res.points[-1] - X).max()
+    assert swing > 1e-2 * s.scale_len
+    assert np.abs(moved - hinge).max() < 1e-3 * swing
+
+
+def test_deformation_gradients_at_points_include_the_pin_enrichment():
+    """F at the sample points from the model's weights plus the system's enrichment
+    (``gdgen.sim.outputs.deformation_gradients``, what splat covariances use) is the solver's
+    own F at its cubature points (all points here), for a state that uses the added columns."""
+    from gdgen.sim.outputs import deformation_gradients
+
+    X, v = lattice_box([0.2, 0.05, 0.05], [8, 2, 2])
+    model = smooth_model(X, v, 4, seed=0, E=(3e4, 0, 0, 0))
+    fixed = X[:, 0] < X[:, 0].min() + 1e-9
+    s = ReducedSolver(model, 1 / 30, fixed=fixed, config=SolverConfig(n_cubature=10**9, pin_enrich=2.0))
+    Z = 1e-2 * np.random.default_rng(1).standard_normal((3, s.K))
+    F = deformation_gradients(Z[None], X, model.w, model.grad_w, s.system.enrichment)[0]
+    np.testing.assert_allclose(F[s.system.cub], s.deformation_gradients(Z), atol=1e-13)
+    with pytest.raises(ValueError, match="pin_enrich"):
+        deformation_gradients(Z[None], X, model.w, model.grad_w)
