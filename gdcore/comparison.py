@@ -118,7 +118,7 @@ def run_worker(method: str, scene_spec: str, out_dir: str, seed: int, arch: str,
     returns its result record with their checksums (``files``); the caller commits the record as
     the entry's result.json. ``tag`` names the output folder (several configs of one method)."""
     from gdcore.methods import Diverged, NotApplicable, check_rollout, get_method
-    from gdcore.runtime import compile_seconds, ensure_init
+    from gdcore.runtime import compile_breakdown, compile_seconds, ensure_init
 
     ensure_init(arch)
     scene = load_scene(scene_spec)
@@ -170,6 +170,7 @@ def run_worker(method: str, scene_spec: str, out_dir: str, seed: int, arch: str,
     rec["files"] = entry.file_records(written)  # hashed from disk: what a later run checks
     if "fit_time_s" in rec:
         rec["compile_time_s"] = compile_seconds()[0] - c_start
+        rec["compile_slowest_s"] = compile_breakdown(top=5)  # kernel -> seconds (this worker process)
     rec["peak_rss_mb"] = _peak_rss_mb()
     return rec
 

@@ -103,6 +103,8 @@ class _Resolver:
         hit = None
         for i, part in enumerate(parts):
             r = _find_in(part, path)
+            if r is None and i == 0 and self.search_path is None:
+                r = _find_by_meta_path(part)  # e.g. an editable install's finder (no sys.path entry)
             if r is None:
                 return None, False
             hit, path = (r[0], r[1]), r[2]
@@ -114,6 +116,22 @@ class _Resolver:
         if not external_ok and _is_external(p, self.external):
             return None, False
         return p, hit[1]
+
+
+def _find_by_meta_path(top: str):
+    """A top-level module found by ``sys.meta_path`` finders other than the path search (the
+    finder of a ``pip install -e`` checkout, when the script's directory, not the checkout, is
+    on ``sys.path``): (file, is_package, search locations) or None. Does not import it."""
+    import importlib.util
+
+    try:
+        spec = importlib.util.find_spec(top)
+    except (ImportError, ValueError):
+        return None
+    if spec is None or not spec.origin or not spec.has_location:
+        return None
+    locations = list(spec.submodule_search_locations or [])
+    return Path(spec.origin), bool(locations), locations
 
 
 def _find_in(part: str, path: list[str]):

@@ -18,6 +18,7 @@ _ARCH: str | None = None
 
 #: Taichi compile time of this process: [seconds, specialisations] (see :func:`compile_seconds`)
 _COMPILE = [0.0, 0]
+_COMPILE_BY_KERNEL: dict[str, float] = {}  # kernel name (+ " (adjoint)") -> seconds
 _LAUNCHED: set[int] = set()  # ids of the compiled kernels (C++ objects, kept alive by Taichi) launched once
 _CLOCK_ON = False
 
@@ -70,9 +71,21 @@ def compile_seconds() -> tuple[float, int]:
     return _COMPILE[0], _COMPILE[1]
 
 
-def _add_compile(seconds: float, count: int = 1) -> None:
+def compile_breakdown(top: int | None = None) -> dict[str, float]:
+    """Seconds of :func:`compile_seconds` per kernel (adjoints named "NAME (adjoint)"), the
+    slowest first; ``top``: only that many."""
+    items = sorted(_COMPILE_BY_KERNEL.items(), key=lambda kv: -kv[1])
+    return dict(items[:top] if top else items)
+
+
+def _add_compile(seconds: float, count: int = 1, kernel=None) -> None:
     _COMPILE[0] += seconds
     _COMPILE[1] += count
+    if kernel is not None:
+        name = getattr(getattr(kernel, "func", None), "__name__", "?")
+        if str(getattr(kernel, "autodiff_mode", "")).endswith("REVERSE"):
+            name += " (adjoint)"
+        _COMPILE_BY_KERNEL[name] = _COMPILE_BY_KERNEL.get(name, 0.0) + seconds
 
 
 def _install_compile_clock() -> None:
@@ -96,7 +109,7 @@ def _install_compile_clock() -> None:
         try:
             return materialize(self, key, args, arg_features)
         finally:
-            _add_compile(time.perf_counter() - t0, count=0)  # counted at its first launch
+            _add_compile(time.perf_counter() - t0, count=0, kernel=self)  # counted at its first launch
 
     def timed_launch(self, t_kernel, *args):
         if id(t_kernel) in _LAUNCHED:
@@ -106,7 +119,7 @@ def _install_compile_clock() -> None:
         try:
             return launch_kernel(self, t_kernel, *args)
         finally:
-            _add_compile(time.perf_counter() - t0)
+            _add_compile(time.perf_counter() - t0, kernel=self)
 
     Kernel.materialize = timed_materialize
     Kernel.launch_kernel = timed_launch
@@ -174,7 +187,7 @@ class PreparedLaunch:
         _LAUNCHED.add(id(t_kernel))
         t0 = time.perf_counter()
         self._compiled = prog.compile_kernel(prog.config(), prog.get_device_caps(), t_kernel)
-        _add_compile(time.perf_counter() - t0, count=int(first))  # the compile if first (else a lookup)
+        _add_compile(time.perf_counter() - t0, count=int(first), kernel=k)  # the compile if first (else a lookup)
         self._prog = prog
         self._ctx = ctx
 

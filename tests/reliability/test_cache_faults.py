@@ -412,3 +412,24 @@ def test_scene_content_hash_sees_more_than_the_fingerprint():
     da, db = scene_digest(a), scene_digest(b)
     assert da["fingerprint"] == db["fingerprint"] and da["content_sha256"] != db["content_sha256"]
     assert scene_digest(base_scene(base_points(seed=1)))["fingerprint"] != da["fingerprint"]
+
+
+def test_code_version_found_when_the_checkout_is_not_on_sys_path(tmp_path):
+    """``python scripts/compare.py`` puts scripts/, not the checkout, first on sys.path; with a
+    ``pip install -e`` checkout the packages are then found by the install's import finder only.
+    The method's source files must be found the same way (the same files as from the checkout)."""
+    root = Path(__file__).resolve().parents[2]
+    expected = [str(p) for p in source_files("gdgen.method")]
+    code = ("import json, sys\n"
+            f"sys.path[:] = [p for p in sys.path if p not in ('', {str(root)!r})]\n"
+            "import importlib.util\n"
+            "if importlib.util.find_spec('gdgen') is None: print('null'); raise SystemExit\n"
+            "from gdcore.provenance import source_files\n"
+            "print(json.dumps([str(p) for p in source_files('gdgen.method')]))\n")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    found = json.loads(out.stdout)
+    if found is None:
+        pytest.skip("the project is not installed (only importable from the checkout)")
+    assert found == expected
