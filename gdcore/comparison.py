@@ -579,6 +579,10 @@ def results_markdown(results: dict) -> str:
         if rec.get("cache_miss"):
             lines.append(f"- {m} recomputed: {rec['cache_miss']}")
     for m, rec in results["methods"].items():
+        cut = (rec.get("info") or {}).get("budget_cut")
+        if cut:
+            lines.append(f"- {m} fit cut short by its budget: {cut}")
+    for m, rec in results["methods"].items():
         sk = (rec.get("info") or {}).get("skipped")
         if sk:
             lines.append(f"- {m} skipped: " + "; ".join(map(str, sk)))

@@ -102,6 +102,17 @@ def test_scene_report_cells_come_from_the_file():
     assert any(line.startswith("### toy [points]") for line in md.splitlines())
 
 
+def test_compile_time_and_budget_cuts_are_reported():
+    r = _results(cd=0.04321, fit_s=54.3)
+    r["methods"]["gdgen"]["compile_time_s"] = 12.25
+    r["methods"]["gdgen"]["info"] = {"budget_cut": "wall-time cap max_fit_seconds = 5 s reached after 2 of 9"}
+    md = scene_report([r], demote=1)
+    header = next(line for line in md.splitlines() if line.startswith("| method |")).split(" | ")
+    row = next(line for line in md.splitlines() if line.startswith("| gdgen |")).split(" | ")
+    assert row[header.index("compile s")] == "12.2" and row[header.index("fit s")] == "54.3"
+    assert "- gdgen fit cut short by its budget: wall-time cap max_fit_seconds = 5 s reached after 2 of 9" in md
+
+
 def test_tables_report_spans_scenes_and_rows_in_order():
     a, b = _results("alpha", cd=0.011), _results("beta", cd=0.022)
     md = tables_report([a, b])

@@ -192,7 +192,12 @@ class DiffMPMMethod(MPMMethodBase):
         best = (math.inf, params.copy())
         it_times = []
         bar = tqdm(range(cfg.iters), desc="diffmpm fit", disable=None, leave=False)
+        t_adam, budget_cut = time.perf_counter(), None
         for it in bar:
+            if it > 0 and time.perf_counter() - t_adam > cfg.max_fit_seconds:
+                budget_cut = (f"wall-time cap max_fit_seconds = {cfg.max_fit_seconds:g} s reached after {it} of "
+                              f"{cfg.iters} Adam iterations")
+                break
             t0 = time.perf_counter()
             nu = cfg.nu_max * _sigmoid(params[1])
             try:
@@ -226,7 +231,7 @@ class DiffMPMMethod(MPMMethodBase):
         nu = cfg.nu_max * _sigmoid(final[1]) if cfg.fit_nu else cfg.nu_max * _sigmoid(params[1])
         info = {
             "E_Pa": E, "nu": nu, "final_loss": final_loss, "loss_history": history,
-            "iters": cfg.iters, "fit_frames": T, "loss_frames": len(loss_frames), "loss_points": int(len(P)),
+            "iters": cfg.iters, "iters_run": len(history), "budget_cut": budget_cut, "fit_frames": T, "loss_frames": len(loss_frames), "loss_points": int(len(P)),
             "loss": "L2 point displacement / diag^2" if obs.tracked else "Chamfer / diag^2 (untracked observation)",
             "substeps_per_frame": obj.n_sub, "E_upper_bound_Pa": E_hi, "E_cfl_limit_Pa": E_cfl,
             "memory_per_step_bytes": BYTES_PER_PARTICLE_STEP * N,

@@ -74,7 +74,7 @@ class SpringGausConfig:
     lr: float = 0.05  # Adam step on log parameters
     fit_damping: bool = True
     patience: int = 4  # iterations without a new best before restarting from it with lr/2
-    max_fit_seconds: float = 120.0  # wall-clock safety cap on the Adam loop (iters is the budget)
+    max_fit_seconds: float = 120.0  # wall-clock cap on the Adam loop (info["budget_cut"] says when it cut it)
     cfl: float = 0.7  # substep h = cfl * 2 / (omega_max + gamma_max) (the bound is conservative)
     min_substeps: int = 2
     max_substeps: int = 160  # per frame; bounds the stiffness that can be fitted
@@ -316,8 +316,11 @@ class SpringGausMethod:
 
         bar = tqdm(range(cfg.iters), desc="spring_gaus fit", disable=not (cfg.progress or sys.stderr.isatty()),
                    leave=False)
+        budget_cut = None
         for it in bar:
             if time.perf_counter() - t_adam > cfg.max_fit_seconds:
+                budget_cut = (f"wall-time cap max_fit_seconds = {cfg.max_fit_seconds:g} s reached after {it} of "
+                              f"{cfg.iters} Adam iterations")
                 break
             try:
                 X, _ = run(theta_k, theta_c, True)
@@ -372,7 +375,7 @@ class SpringGausMethod:
         info = dict(
             loss=loss_kind, final_loss=float(best_loss), initial_loss=float(history[0]) if history else float(best_loss),
             grid_log_k=[float(v) for v in grid], grid_losses=[float(v) for v in grid_losses],
-            loss_history=[float(v) for v in history], iters_run=len(history), final_lr=float(lr),
+            loss_history=[float(v) for v in history], iters_run=len(history), budget_cut=budget_cut, final_lr=float(lr),
             n_nodes=int(A), n_springs=int(system.n_springs), n_pinned=int(system.pinned.sum()),
             voxel=float(skinning.voxel), substeps_per_frame=int(solver.last_substeps or 0),
             stiffness_median=float(np.median(k_e)), stiffness_min=float(k_e.min()) if len(k_e) else 0.0,

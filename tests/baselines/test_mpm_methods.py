@@ -131,6 +131,18 @@ def test_diffmpm_fit_moves_towards_truth():
     assert f.info["memory_per_step_bytes"] == 384 * sc.n_points
     X = check_rollout(m.rollout(f, sc, "observed"), sc, "observed")
     assert X.shape == sc.observed.points.shape
+    assert f.info["budget_cut"] is None and f.info["iters_run"] == 4
+
+
+def test_diffmpm_wall_time_cap_stops_the_fit_and_says_so():
+    """max_fit_seconds bounds the Adam loop: with a cap below one iteration's time the fit runs
+    exactly one iteration (at least one is always evaluated) and info["budget_cut"] names the cap."""
+    sc = toy_scene()
+    m = DiffMPMMethod()
+    f = m.fit(sc, {"preset": "quick", "iters": 4, "max_fit_seconds": 1e-9, "fit_nu": False}, seed=0)
+    assert f.info["iters_run"] == 1 and len(f.info["loss_history"]) == 1
+    assert "max_fit_seconds" in f.info["budget_cut"] and "after 1 of 4" in f.info["budget_cut"]
+    check_rollout(m.rollout(f, sc, "observed"), sc, "observed")
 
 
 def test_config_rejects_unknown_keys():

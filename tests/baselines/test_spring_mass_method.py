@@ -190,3 +190,14 @@ def test_fitted_pickles_and_info_is_json(beam, fitted):
     m = SpringGausMethod()
     np.testing.assert_array_equal(m.rollout(f2, beam, "future"), m.rollout(fitted, beam, "future"))
     json.dumps(fitted.info)
+
+
+def test_wall_time_cap_stops_the_adam_loop_and_says_so(beam):
+    """max_fit_seconds bounds the Adam loop (after the global stiffness search): a cap that has
+    already passed when the loop starts runs no Adam iteration, and info["budget_cut"] says so;
+    the fitted model (the search's best stiffness) still rolls out."""
+    m = SpringGausMethod()
+    f = m.fit(beam, {"preset": "quick", "max_fit_seconds": 1e-9}, seed=0)
+    assert f.info["iters_run"] == 0 and f.info["loss_history"] == []
+    assert "max_fit_seconds" in f.info["budget_cut"] and "after 0 of" in f.info["budget_cut"]
+    assert np.isfinite(m.rollout(f, beam, "observed")).all()
