@@ -16,6 +16,12 @@ os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
 
 _ARCH: str | None = None
 
+#: Taichi's ``advanced_optimization`` IR passes, off unless ``TI_ADVANCED_OPTIMIZATION=1``: with
+#: them the reduced solver's Hessian kernel took 76 CPU s to compile, without 5 CPU s, and ran
+#: the same (4.1 vs 3.2 ms a launch at 2,000 points, identical results); LLVM still optimises
+#: the code. See docs/decisions.md ("Kernel compile time").
+ADVANCED_OPTIMIZATION = False
+
 #: Taichi compile time of this process: [seconds, specialisations] (see :func:`compile_seconds`)
 _COMPILE = [0.0, 0]
 _COMPILE_BY_KERNEL: dict[str, float] = {}  # kernel name (+ " (adjoint)") -> seconds
@@ -41,6 +47,8 @@ def ensure_init(arch: str | None = None):
     arch = arch or planned_arch()
     if _ARCH is None:
         kwargs = {}
+        if not os.environ.get("TI_ADVANCED_OPTIMIZATION"):
+            kwargs["advanced_optimization"] = ADVANCED_OPTIMIZATION
         if os.environ.get("GDGEN_TI_THREADS"):
             kwargs["cpu_max_num_threads"] = int(os.environ["GDGEN_TI_THREADS"])
         ti.init(arch=getattr(ti, arch), default_fp=ti.f64, offline_cache=True, log_level=ti.WARN, **kwargs)

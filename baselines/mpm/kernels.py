@@ -21,15 +21,17 @@ Arrays (all float64, SI units):
 - material ``E`` (1,) Pa and ``nu`` (1,): ndarrays so Taichi autodiff accumulates dL/dE, dL/dnu.
 
 The substep is P2G -> ``grid_update`` -> G2P (with a floor in mode "contact", ``floor_contact``
-first adds the floor's force to the external forces). P2G is ``p2g_deform`` (F update),
-``polar_factor`` (fixed corotated only), ``p2g_stress`` (stress and what each particle
-scatters) and ``p2g_scatter`` (the B-spline scatter onto the grid); G2P is ``g2p_gather`` (the
-interpolation) and ``g2p_advect`` (position update, particle boundary conditions). Each kernel
-only reads arrays it does not write (Taichi's autodiff rule), so ``kernel.grad(...)`` of each
-is exact once the grid has been recomputed (difftaichi's recompute-in-backward scheme); the
-polar factor's adjoint is the closed form :func:`polar_adjoint`. Forward substeps on the CPU
-scatter with ``bin_particles`` + ``p2g_scatter_colour`` (one launch per colour) instead of
-``clear_grid`` + ``p2g_scatter``: the same sums without atomics; never used backward.
+first adds the floor's force to the external forces). Forward substeps run ``p2g_particle``
+(F update, polar factor, stress: what each particle scatters), then on the CPU ``p2g_binned``
+(grid clear and the B-spline scatter without atomics: particles binned, bins coloured) or
+elsewhere ``clear_grid`` + ``p2g_scatter`` (atomic), ``grid_update`` and ``g2p``. The backward
+substep recomputes the same with split kernels that each only read arrays they do not write
+(Taichi's autodiff rule; difftaichi's recompute-in-backward scheme): ``p2g_deform``,
+``polar_factor``, ``p2g_stress``, ``p2g_scatter``, ``grid_update``, ``g2p_gather``,
+``g2p_advect``. Taichi's reverse mode differentiates the small per-particle and per-node ones;
+the polar factor's adjoint is its closed form (:func:`polar_adjoint`) and the transfers'
+adjoints are written out (:func:`p2g_scatter_adjoint`, :func:`g2p_gather_adjoint`). Fused and
+split kernels call the same ``ti.func`` for each step of the math.
 
 Kernels are small and the stencil loops of differentiated kernels are not unrolled, on
 purpose: Taichi's compile time grows much faster than a kernel's size, its reverse mode's
@@ -68,12 +70,6 @@ J_MIN = 1e-6
 def lame(E, nu):
     """Lame parameters (mu, lambda) [Pa] from Young's modulus E [Pa] and Poisson ratio nu."""
     return E / (2.0 * (1.0 + nu)), E * nu / ((1.0 + nu) * (1.0 - 2.0 * nu))
-
-
-@ti.func
-def bspline_weights(fx):
-    """Quadratic B-spline weights of the 3 stencil nodes per axis; fx = X/dx - base in [0.5,1.5)."""
-    return [0.5 * (1.5 - fx) ** 2, 0.75 - (fx - 1.0) ** 2, 0.5 * (fx - 0.5) ** 2]
 
 
 @ti.func
@@ -171,11 +167,26 @@ def polar_adjoint(s: ti.i32, F: PM, R: CM, gR: CM, gF: PM):
                 gF[s, p] += 2.0 * Rp @ hat_c
 
 
+@ti.func
+def deformed(Cp, Fp, dt):
+    """The MLS-MPM deformation-gradient update (I + dt C_p) F_p."""
+    return (ti.Matrix.identity(ti.f64, 3) + dt * Cp) @ Fp
+
+
+@ti.func
+def scatter_terms(Fp, Rp, Cp, vp, fp, m, V, mu, lam, inv_dx, dt, model: ti.template()):
+    """What one particle scatters: mom = m v + dt f (APIC momentum plus the external impulse,
+    kg m/s) and affine = m C - dt V 4/dx^2 tau (kg/s), tau the Kirchhoff stress of F_p (R_p its
+    polar factor, unused by Neo-Hookean)."""
+    tau = kirchhoff_stress(Fp, Rp, mu, lam, model)
+    return m * vp + dt * fp, (-dt * V * 4.0 * inv_dx * inv_dx) * tau + m * Cp
+
+
 @ti.kernel
 def p2g_deform(s_in: ti.i32, s_out: ti.i32, C: PM, F: PM, dt: ti.f64):
-    """F[s_out] = (I + dt C[s_in]) F[s_in] (the MLS-MPM deformation-gradient update)."""
+    """F[s_out] = (I + dt C[s_in]) F[s_in] (:func:`deformed`)."""
     for p in range(F.shape[1]):
-        F[s_out, p] = (ti.Matrix.identity(ti.f64, 3) + dt * C[s_in, p]) @ F[s_in, p]
+        F[s_out, p] = deformed(C[s_in, p], F[s_in, p], dt)
 
 
 @ti.kernel
@@ -186,21 +197,42 @@ def p2g_stress(
     inv_dx: ti.f64, dt: ti.f64, model: ti.template(),
     mom_out: CV, affine_out: CM,
 ):
-    """Per-particle half of P2G, after :func:`p2g_deform` (and :func:`polar_factor` for the
-    fixed-corotated model, R its output): what each particle scatters,
+    """Per-particle half of P2G (:func:`scatter_terms`) after :func:`p2g_deform` (and
+    :func:`polar_factor` for the fixed-corotated model, R its output): the differentiable form.
 
-    mom_p = m_p v_p + dt f_p (APIC momentum plus the external impulse, kg m/s),
-    affine_p = m_p C_p - dt V_p 4/dx^2 tau_p (kg/s; tau the Kirchhoff stress of F[s_out]).
-
-    P2G is split into deform / polar / stress / scatter kernels because Taichi's compile time
-    grows much faster than a kernel's size, its reverse mode's most: one fused P2G kernel took
-    minutes to compile forward and more backward (see docs/decisions.md).
+    P2G is split into deform / polar / stress / scatter kernels for the reverse mode because
+    Taichi's compile time grows much faster than a kernel's size, its reverse mode's most (see
+    docs/decisions.md). The forward substep fuses them (:func:`p2g_particle`).
     """
     for p in range(v.shape[1]):
         mu, lam = lame(E[0], nu[0])
-        tau = kirchhoff_stress(F[s_out, p], R[p], mu, lam, model)
-        affine_out[p] = (-dt * vol[p] * 4.0 * inv_dx * inv_dx) * tau + mass[p] * C[s_in, p]
-        mom_out[p] = mass[p] * v[s_in, p] + dt * fext[p]
+        mom, aff = scatter_terms(F[s_out, p], R[p], C[s_in, p], v[s_in, p], fext[p], mass[p], vol[p], mu, lam,
+                                 inv_dx, dt, model)
+        affine_out[p] = aff
+        mom_out[p] = mom
+
+
+@ti.kernel
+def p2g_particle(
+    s_in: ti.i32, s_out: ti.i32,
+    v: PV, C: PM, F: PM,
+    mass: CS, vol: CS, fext: CV, E: CS, nu: CS,
+    inv_dx: ti.f64, dt: ti.f64, model: ti.template(),
+    mom_out: CV, affine_out: CM,
+):
+    """:func:`p2g_deform`, :func:`polar_factor` and :func:`p2g_stress` in one launch (the
+    forward substep; launches cost ~0.1-0.5 ms each on a busy CPU). Forward only."""
+    for p in range(v.shape[1]):
+        mu, lam = lame(E[0], nu[0])
+        Fn = deformed(C[s_in, p], F[s_in, p], dt)
+        F[s_out, p] = Fn
+        Rp = ti.Matrix.identity(ti.f64, 3)
+        if ti.static(model == FIXED_COROTATED):
+            Rp = polar_rotation(Fn)
+        mom, aff = scatter_terms(Fn, Rp, C[s_in, p], v[s_in, p], fext[p], mass[p], vol[p], mu, lam, inv_dx, dt,
+                                 model)
+        affine_out[p] = aff
+        mom_out[p] = mom
 
 
 @ti.func
@@ -214,6 +246,13 @@ def node_weight(off, fx):
         w *= ti.select(off[d] == 0, 0.5 * (1.5 - f) ** 2,
                        ti.select(off[d] == 1, 0.75 - (f - 1.0) ** 2, 0.5 * (f - 0.5) ** 2))
     return w
+
+
+@ti.func
+def axis_weights(fx):
+    """(N_0(fx), N_1(fx), N_2(fx)) componentwise: the quadratic B-spline weights of the 3 stencil
+    nodes along each axis (see :func:`node_weight`), as three vec3."""
+    return 0.5 * (1.5 - fx) ** 2, 0.75 - (fx - 1.0) ** 2, 0.5 * (fx - 0.5) ** 2
 
 
 @ti.func
@@ -244,20 +283,12 @@ def p2g_scatter(
     (MLS-MPM, quadratic B-spline: D_p^-1 = 4/dx^2), with mom, affine from :func:`p2g_stress`.
 
     The differentiable form (``p2g_scatter.grad``) and the GPU forward path; the CPU forward
-    path is :func:`bin_particles` + :func:`p2g_scatter_colour` (same sums, no atomics). Its
+    path is :func:`p2g_binned` (same sums, no atomics). Its
     adjoint is :func:`p2g_scatter_adjoint`.
     """
     for p in range(x.shape[1]):
         n = ti.Vector([grid_m.shape[0], grid_m.shape[1], grid_m.shape[2]])
-        dx = 1.0 / inv_dx
-        Xp = (x[s_in, p] - origin) * inv_dx
-        base = stencil_base(Xp, n)
-        fx = Xp - ti.cast(base, ti.f64)
-        for off in ti.grouped(ti.ndrange(3, 3, 3)):
-            dpos = (ti.cast(off, ti.f64) - fx) * dx
-            weight = node_weight(off, fx)
-            grid_mv[base + off] += weight * (mom[p] + affine[p] @ dpos)
-            grid_m[base + off] += weight * mass[p]
+        scatter_particle(p, s_in, x, mass, mom, affine, origin, inv_dx, n, grid_mv, grid_m, True)
 
 
 @ti.kernel
@@ -298,24 +329,55 @@ def p2g_scatter_adjoint(
         g_x[s_in, p] += gx
 
 
-#: edge (cells) of the particle bins of :func:`bin_particles`; >= 3 so the stencils (bin + 2 nodes)
+@ti.func
+def scatter_particle(p, s_in, x: ti.template(), mass: ti.template(), mom: ti.template(), affine: ti.template(),
+                     origin, inv_dx, n, grid_mv: ti.template(), grid_m: ti.template(), atomic: ti.template()):
+    """grid momentum_i += w_ip (mom_p + affine_p (x_i - x_p)), grid mass_i += w_ip m_p over the
+    27 stencil nodes of particle p (a loop over the first axis); ``atomic``: atomic adds, else plain
+    read-add-write (the caller guarantees no other thread writes these nodes)."""
+    dx = 1.0 / inv_dx
+    Xp = (x[s_in, p] - origin) * inv_dx
+    base = stencil_base(Xp, n)
+    fx = Xp - ti.cast(base, ti.f64)
+    w0, w1, w2 = axis_weights(fx)
+    for i in range(3):  # a loop over the first axis, the other two unrolled: small code, few selects
+        wi = ti.select(i == 0, w0, ti.select(i == 1, w1, w2))
+        for j, k in ti.static(ti.ndrange(3, 3)):
+            wj = (w0, w1, w2)[j]
+            wk = (w0, w1, w2)[k]
+            off = ti.Vector([i, j, k])
+            dpos = (ti.cast(off, ti.f64) - fx) * dx
+            weight = wi[0] * wj[1] * wk[2]
+            I = base + off
+            if ti.static(atomic):
+                grid_mv[I] += weight * (mom[p] + affine[p] @ dpos)
+                grid_m[I] += weight * mass[p]
+            else:
+                grid_mv[I] = grid_mv[I] + weight * (mom[p] + affine[p] @ dpos)
+                grid_m[I] = grid_m[I] + weight * mass[p]
+
+
+#: edge (cells) of the particle bins of :func:`p2g_binned`; >= 3 so the stencils (bin + 2 nodes)
 #: of two same-colour bins (2 bins apart per axis) never share a node
 BIN = 4
-#: bin colours (parity of the bin index per axis)
-N_COLOURS = 8
 
 
 @ti.kernel
-def bin_particles(
-    s_in: ti.i32, x: PV, origin: vec3, inv_dx: ti.f64,
+def p2g_binned(
+    s_in: ti.i32, x: PV, mass: CS, mom: CV, affine: CM,
+    origin: vec3, inv_dx: ti.f64,
     grid_mv: GV, grid_m: GS,
     pbin: CI, prank: CI, order: CI, bin_count: CI, bin_start: CI,
 ):
-    """Grid clear + counting sort of the particles into bins of BIN^3 cells (by stencil base),
-    for :func:`p2g_scatter_colour` (forward only; not differentiable).
+    """Grid clear + :func:`p2g_scatter` without atomics (the CPU forward path; not differentiable).
 
-    pbin, prank, order: (N,) i32 scratch; bin_count (nbins,), bin_start (nbins + 1,) i32;
-    afterwards order[bin_start[b]:bin_start[b + 1]] are the particles of bin b.
+    Particles are counting-sorted into bins of BIN^3 cells (by stencil base); the bins are
+    split into 8 colours by the parity of their bin index, and the bins of one colour are
+    scattered in parallel with plain read-add-write (their stencils are disjoint), one colour
+    after the other. Every particle adds exactly the terms of :func:`p2g_scatter`; only the
+    order of the floating-point sums differs (it is unspecified with atomics too). One launch:
+    the colour loop is unrolled, but its body is only the (looped) stencil scatter.
+    pbin, prank, order: (N,) i32 scratch; bin_count (nbins,), bin_start (nbins + 1,) i32.
     """
     n = ti.Vector([grid_m.shape[0], grid_m.shape[1], grid_m.shape[2]])
     nb = (n + BIN - 1) // BIN  # bins per axis
@@ -336,44 +398,15 @@ def bin_particles(
         bin_start[b + 1] = bin_start[b] + bin_count[b]
     for p in range(x.shape[1]):
         order[bin_start[pbin[p]] + prank[p]] = p
-
-
-@ti.kernel
-def p2g_scatter_colour(
-    colour: ti.i32, s_in: ti.i32, x: PV, mass: CS, mom: CV, affine: CM,
-    origin: vec3, inv_dx: ti.f64,
-    grid_mv: GV, grid_m: GS, order: CI, bin_start: CI,
-):
-    """The sums of :func:`p2g_scatter` for the bins of one colour, without atomics.
-
-    The bins are split into N_COLOURS colours by the parity of their bin index; the bins of one
-    colour are scattered in parallel with plain read-add-write (their stencils are disjoint);
-    the caller launches the colours one after the other, after :func:`bin_particles`. Every
-    particle adds exactly the terms of :func:`p2g_scatter`; only the order of the floating-point
-    sums differs (it is unspecified with atomics too). The colour is a launch argument, not an
-    unrolled loop, so this kernel is compiled once (small), not eight times inside one kernel.
-    """
-    n = ti.Vector([grid_m.shape[0], grid_m.shape[1], grid_m.shape[2]])
-    nb = (n + BIN - 1) // BIN
-    ti.loop_config(block_dim=1)
-    for b in range(nb[0] * nb[1] * nb[2]):
-        bz = b % nb[2]
-        by = (b // nb[2]) % nb[1]
-        bx = b // (nb[1] * nb[2])
-        if (bx % 2) * 4 + (by % 2) * 2 + (bz % 2) == colour:
-            dx = 1.0 / inv_dx
-            for k in range(bin_start[b], bin_start[b + 1]):
-                p = order[k]
-                Xp = (x[s_in, p] - origin) * inv_dx
-                base = stencil_base(Xp, n)
-                fx = Xp - ti.cast(base, ti.f64)
-                w = bspline_weights(fx)
-                for off in ti.static(ti.grouped(ti.ndrange(3, 3, 3))):
-                    dpos = (ti.cast(off, ti.f64) - fx) * dx
-                    weight = w[off[0]][0] * w[off[1]][1] * w[off[2]][2]
-                    I = base + off
-                    grid_mv[I] = grid_mv[I] + weight * (mom[p] + affine[p] @ dpos)
-                    grid_m[I] = grid_m[I] + weight * mass[p]
+    for colour in ti.static(range(8)):
+        ti.loop_config(block_dim=1)
+        for b in range(nb[0] * nb[1] * nb[2]):
+            bz = b % nb[2]
+            by = (b // nb[2]) % nb[1]
+            bx = b // (nb[1] * nb[2])
+            if (bx % 2) * 4 + (by % 2) * 2 + (bz % 2) == colour:
+                for k in range(bin_start[b], bin_start[b + 1]):
+                    scatter_particle(order[k], s_in, x, mass, mom, affine, origin, inv_dx, n, grid_mv, grid_m, False)
 
 
 @ti.kernel
@@ -450,31 +483,43 @@ def floor_contact(
         f_out[p] = f
 
 
+@ti.func
+def gather_particle(xp, grid_v: ti.template(), origin, inv_dx):
+    """(v_p, C_p) = (sum_i w_ip v_i, 4/dx^2 sum_i w_ip v_i (x_i - x_p)^T) at position xp (APIC)."""
+    n = ti.Vector([grid_v.shape[0], grid_v.shape[1], grid_v.shape[2]])
+    dx = 1.0 / inv_dx
+    Xp = (xp - origin) * inv_dx
+    base = stencil_base(Xp, n)
+    fx = Xp - ti.cast(base, ti.f64)
+    new_v = ti.Vector.zero(ti.f64, 3)
+    new_C = ti.Matrix.zero(ti.f64, 3, 3)
+    w0, w1, w2 = axis_weights(fx)
+    for i in range(3):  # as in scatter_particle
+        wi = ti.select(i == 0, w0, ti.select(i == 1, w1, w2))
+        for j, k in ti.static(ti.ndrange(3, 3)):
+            wj = (w0, w1, w2)[j]
+            wk = (w0, w1, w2)[k]
+            off = ti.Vector([i, j, k])
+            dpos = (ti.cast(off, ti.f64) - fx) * dx
+            weight = wi[0] * wj[1] * wk[2]
+            g_v = grid_v[base + off]
+            new_v += weight * g_v
+            new_C += (4.0 * inv_dx * inv_dx * weight) * g_v.outer_product(dpos)
+    return new_v, new_C
+
+
 @ti.kernel
 def g2p_gather(
     s_in: ti.i32, x: PV, grid_v: GV, origin: vec3, inv_dx: ti.f64,
     v_out: CV, C_out: CM,
 ):
-    """Grid-to-particle interpolation: v_p = sum_i w_ip v_i, C_p = 4/dx^2 sum_i w_ip v_i (x_i - x_p)^T
-    (APIC) into the scratch arrays v_out (N,) vec3 m/s, C_out (N,) mat3 1/s; :func:`g2p_advect`
-    applies them. Its adjoint is :func:`g2p_gather_adjoint`.
-    """
+    """Grid-to-particle interpolation (:func:`gather_particle`) into the scratch arrays v_out
+    (N,) vec3 m/s, C_out (N,) mat3 1/s; :func:`g2p_advect` applies them. Its adjoint is
+    :func:`g2p_gather_adjoint`. The forward substep fuses both (:func:`g2p`)."""
     for p in range(x.shape[1]):
-        n = ti.Vector([grid_v.shape[0], grid_v.shape[1], grid_v.shape[2]])
-        dx = 1.0 / inv_dx
-        Xp = (x[s_in, p] - origin) * inv_dx
-        base = stencil_base(Xp, n)
-        fx = Xp - ti.cast(base, ti.f64)
-        new_v = ti.Vector.zero(ti.f64, 3)
-        new_C = ti.Matrix.zero(ti.f64, 3, 3)
-        for off in ti.grouped(ti.ndrange(3, 3, 3)):
-            dpos = (ti.cast(off, ti.f64) - fx) * dx
-            weight = node_weight(off, fx)
-            g_v = grid_v[base + off]
-            new_v += weight * g_v
-            new_C += (4.0 * inv_dx * inv_dx * weight) * g_v.outer_product(dpos)
-        v_out[p] = new_v
-        C_out[p] = new_C
+        vp, Cp = gather_particle(x[s_in, p], grid_v, origin, inv_dx)
+        v_out[p] = vp
+        C_out[p] = Cp
 
 
 @ti.kernel
@@ -509,6 +554,43 @@ def g2p_gather_adjoint(
         g_x[s_in, p] += gx
 
 
+@ti.func
+def advect_particle(xp, vg, Cg, fixed_p, xrest_p, origin, dx, n, dt, particle_floor: ti.template(), floor_z,
+                    friction):
+    """(x', v', C') of one particle after the gather: x' = x + dt v, then the particle boundary
+    conditions of :func:`g2p_advect`."""
+    new_v = vg
+    new_C = Cg
+    new_x = xp + dt * new_v
+    if ti.static(particle_floor):
+        if new_x[2] < floor_z:
+            vn = new_v[2]
+            if vn < 0.0:
+                vt = ti.Vector([new_v[0], new_v[1], 0.0])
+                vtn = ti.sqrt(vt.norm_sqr() + 1e-30)  # smooth at 0 for the adjoint (see grid_update)
+                scale = 0.0
+                if vtn > 1e-12:
+                    scale = ti.max(0.0, 1.0 + friction * vn / vtn)
+                new_v = vt * scale
+            new_x[2] = floor_z
+    if fixed_p != 0:
+        new_x = xrest_p
+        new_v = ti.Vector.zero(ti.f64, 3)
+        new_C = ti.Matrix.zero(ti.f64, 3, 3)
+    for d in ti.static(range(3)):
+        lo = origin[d] + dx
+        hi = origin[d] + ti.cast(n[d] - 2, ti.f64) * dx
+        if not (new_x[d] >= lo):  # also catches NaN
+            new_x[d] = lo
+            if not (new_v[d] >= 0.0):
+                new_v[d] = 0.0
+        if new_x[d] > hi:
+            new_x[d] = hi
+            if new_v[d] > 0.0:
+                new_v[d] = 0.0
+    return new_x, new_v, new_C
+
+
 @ti.kernel
 def g2p_advect(
     s_in: ti.i32, s_out: ti.i32,
@@ -527,39 +609,29 @@ def g2p_advect(
     stencil stays inside the grid (n_x, n_y, n_z: grid nodes per axis).
     """
     for p in range(x.shape[1]):
-        n = ti.Vector([n_x, n_y, n_z])
-        new_v = v_g[p]
-        new_C = C_g[p]
-        new_x = x[s_in, p] + dt * new_v
-        if ti.static(particle_floor):
-            if new_x[2] < floor_z:
-                vn = new_v[2]
-                if vn < 0.0:
-                    vt = ti.Vector([new_v[0], new_v[1], 0.0])
-                    vtn = ti.sqrt(vt.norm_sqr() + 1e-30)  # smooth at 0 for the adjoint (see grid_update)
-                    scale = 0.0
-                    if vtn > 1e-12:
-                        scale = ti.max(0.0, 1.0 + friction * vn / vtn)
-                    new_v = vt * scale
-                new_x[2] = floor_z
-        if fixed[p] != 0:
-            new_x = x_rest[p]
-            new_v = ti.Vector.zero(ti.f64, 3)
-            new_C = ti.Matrix.zero(ti.f64, 3, 3)
-        for d in ti.static(range(3)):
-            lo = origin[d] + dx
-            hi = origin[d] + ti.cast(n[d] - 2, ti.f64) * dx
-            if not (new_x[d] >= lo):  # also catches NaN
-                new_x[d] = lo
-                if not (new_v[d] >= 0.0):
-                    new_v[d] = 0.0
-            if new_x[d] > hi:
-                new_x[d] = hi
-                if new_v[d] > 0.0:
-                    new_v[d] = 0.0
-        x[s_out, p] = new_x
-        v[s_out, p] = new_v
-        C[s_out, p] = new_C
+        xn, vn, Cn = advect_particle(x[s_in, p], v_g[p], C_g[p], fixed[p], x_rest[p], origin, dx,
+                                     ti.Vector([n_x, n_y, n_z]), dt, particle_floor, floor_z, friction)
+        x[s_out, p] = xn
+        v[s_out, p] = vn
+        C[s_out, p] = Cn
+
+
+@ti.kernel
+def g2p(
+    s_in: ti.i32, s_out: ti.i32,
+    x: PV, v: PV, C: PM, grid_v: GV,
+    fixed: CI, x_rest: CV, origin: vec3, inv_dx: ti.f64, dt: ti.f64,
+    particle_floor: ti.template(), floor_z: ti.f64, friction: ti.f64,
+):
+    """:func:`g2p_gather` and :func:`g2p_advect` in one launch (the forward substep). Forward only."""
+    for p in range(x.shape[1]):
+        n = ti.Vector([grid_v.shape[0], grid_v.shape[1], grid_v.shape[2]])
+        vg, Cg = gather_particle(x[s_in, p], grid_v, origin, inv_dx)
+        xn, vn, Cn = advect_particle(x[s_in, p], vg, Cg, fixed[p], x_rest[p], origin, 1.0 / inv_dx, n, dt,
+                                     particle_floor, floor_z, friction)
+        x[s_out, p] = xn
+        v[s_out, p] = vn
+        C[s_out, p] = Cn
 
 
 @ti.kernel

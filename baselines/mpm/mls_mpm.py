@@ -276,8 +276,8 @@ class MPMSolver:
         self._model_id = K.MODELS[model.model]
         self.last_slot = 0  # slot holding the latest state after run_frames
         self._origin = K.vec3(*model.origin)
-        # CPU forward P2G without atomics (K.bin_particles + K.p2g_scatter_colour): particle bins +
-        # scratch; GPUs keep the atomic K.p2g_scatter (fast there), as does every backward pass
+        # CPU forward P2G without atomics (K.p2g_binned): particle bins + scratch; GPUs keep the
+        # atomic K.p2g_scatter (fast there), as does every backward pass
         self._binned = current_arch() == "cpu"
         nbins = int(np.prod([-(-s // K.BIN) for s in model.shape]))
         self._pbin = ti.ndarray(ti.i32, (N,))
@@ -339,21 +339,27 @@ class MPMSolver:
         return (s_in, self.x, self.mass, self.mom, self.affine, self._origin, 1.0 / self.model.dx,
                 self.grid_mv, self.grid_m)
 
-    def p2g(self, s_in: int, s_out: int, dt: float, binned: bool | None = None):
+    def _particle_args(self, s_in, s_out, dt):
+        return (s_in, s_out, self.v, self.C, self.F, self.mass, self.vol, self._f_total, self.E, self.nu,
+                1.0 / self.model.dx, dt, self._model_id, self.mom, self.affine)
+
+    def p2g(self, s_in: int, s_out: int, dt: float, binned: bool | None = None, differentiable: bool = False):
         """Particle-to-grid of slot ``s_in`` (writes F of slot ``s_out`` and the grid momentum and
         mass; read them with :meth:`grid_arrays`). ``binned``: scatter without grid atomics (the
-        CPU forward default), or with atomics (False: the differentiable form); same sums."""
-        binned = self._binned if binned is None else binned
-        K.p2g_deform(s_in, s_out, self.C, self.F, dt)
-        if self._corotated:
-            K.polar_factor(s_out, self.F, self.R)
-        K.p2g_stress(*self._stress_args(s_in, s_out, dt))
+        CPU forward default) or with atomics; ``differentiable``: the split kernels
+        :meth:`step_grad` differentiates (atomic scatter). All give the same sums."""
+        if differentiable:
+            K.p2g_deform(s_in, s_out, self.C, self.F, dt)
+            if self._corotated:
+                K.polar_factor(s_out, self.F, self.R)
+            K.p2g_stress(*self._stress_args(s_in, s_out, dt))
+            binned = False
+        else:
+            K.p2g_particle(*self._particle_args(s_in, s_out, dt))
+            binned = self._binned if binned is None else binned
         if binned:
-            K.bin_particles(s_in, self.x, self._origin, 1.0 / self.model.dx, self.grid_mv, self.grid_m,
-                            self._pbin, self._prank, self._order, self._bin_count, self._bin_start)
-            args = self._scatter_args(s_in) + (self._order, self._bin_start)
-            for colour in range(K.N_COLOURS):
-                K.p2g_scatter_colour(colour, *args)
+            K.p2g_binned(*self._scatter_args(s_in), self._pbin, self._prank, self._order, self._bin_count,
+                         self._bin_start)
         else:
             self.clear_grid()
             K.p2g_scatter(*self._scatter_args(s_in))
@@ -386,8 +392,10 @@ class MPMSolver:
 
     def g2p(self, s_in: int, s_out: int, dt: float):
         """Grid-to-particle: slot ``s_out``'s x, v, C from the grid velocities and slot ``s_in``."""
-        K.g2p_gather(*self._gather_args(s_in))
-        K.g2p_advect(*self._advect_args(s_in, s_out, dt))
+        m = self.model
+        has_floor, fz, fr = self._floor_args()
+        K.g2p(s_in, s_out, self.x, self.v, self.C, self.grid_v, self.fixed, self.x_rest, self._origin, 1.0 / m.dx, dt,
+              has_floor and m.floor_mode != "grid", fz, fr)
 
     def _contact_args(self, s_in, dt):
         m = self.model
@@ -411,7 +419,7 @@ class MPMSolver:
         """
         if self._contact:
             K.floor_contact(*self._contact_args(s_in, dt))
-        self.p2g(s_in, s_out, dt, binned=False)  # clears the grid and the scatter's adjoints
+        self.p2g(s_in, s_out, dt, differentiable=True)  # clears the grid and the scratch adjoints
         self.grid_update(dt)
         K.g2p_gather(*self._gather_args(s_in))  # the advect adjoint reads the gathered v, C
         K.g2p_advect.grad(*self._advect_args(s_in, s_out, dt))

@@ -92,9 +92,9 @@ def test_p2g_matches_numpy_reference(model_name):
     s = loaded_solver(m, 3e4, 0.35, fext, (x, v, C, F))
     dt = 1e-3
     gm, gmv, Fn = ref_p2g(m, x, v, C, F, fext, 3e4, 0.35, dt)
-    for binned in (False, True):  # the atomic (differentiable) scatter and the CPU colour scatter
+    for binned, diff in ((False, False), (True, False), (False, True)):  # atomic, CPU colour, split kernels
         s.set_state(0, x, v, C, F)
-        s.p2g(0, 1, dt, binned=binned)
+        s.p2g(0, 1, dt, binned=binned, differentiable=diff)
         g = s.grid_arrays()
         # both are the same float64 sums in a different order: agreement to rounding
         np.testing.assert_allclose(g["m"], gm, rtol=1e-12, atol=1e-14 * gm.max())
@@ -104,10 +104,9 @@ def test_p2g_matches_numpy_reference(model_name):
 
 @pytest.mark.parametrize("model_name", ["fixed_corotated", "neo_hookean"])
 def test_binned_p2g_matches_atomic_p2g(model_name):
-    """The CPU forward path (grid clear + bin sort, then one colour-scheduled scatter per colour,
-    no atomics) adds exactly the terms of the atomic scatter: equal up to float64 summation
-    order. Particles fill several 4^3 bins and share nodes across bin borders, so a colouring
-    error would show."""
+    """The CPU forward path (grid clear + bin sort + colour-scheduled scatter, no atomics) adds
+    exactly the terms of the atomic scatter: equal up to float64 summation order. Particles fill
+    several 4^3 bins and share nodes across bin borders, so a colouring error would show."""
     rng = np.random.default_rng(4)
     N, dx = 300, 0.05
     m = manual_model(np.zeros((N, 3)), shape=(16, 16, 16), dx=dx, model=model_name)
