@@ -24,6 +24,7 @@ reported in its own column, never as reconstruction.
 from __future__ import annotations
 
 import argparse
+import functools
 import hashlib
 import json
 import os
@@ -33,6 +34,7 @@ import subprocess
 import sys
 import time
 import traceback
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +44,9 @@ from gdcore.io import write_json_atomic, write_text_atomic
 from gdcore.methods import method_names
 from gdcore.metrics import score_segment
 from gdcore.provenance import CodeVersion, code_version, run_provenance
+from gdcore.jobs import DEFAULT_MEMORY_MB, Job, Outcome, Resources, die_with_parent
+from gdcore.scheduler import (Executor, Progress, SequentialExecutor, add_worker_arguments, executor_from_args,
+                              run_jobs)
 from scenes.registry import TABLE_SCENES
 from scenes.resolve import load_scene
 
@@ -302,20 +307,118 @@ def parse_variant(text: str) -> tuple[str, str, dict]:
     return tag.strip(), method.strip(), overrides
 
 
-def run_comparison(scene_spec: str, methods: list[str], out_dir: str | os.PathLike, *, seed: int = 0,
-                   arch: str = "cpu", preset: str = "default", force: bool = False, progress: bool = True,
-                   variants: list[tuple[str, str, dict]] | None = None, snapshots: bool = True,
-                   command: list[str] | str | None = None, log=None) -> dict:
-    """Run ``methods`` on one scene; write results.json, results.md, predictions/, snapshots.png.
-    ``variants``: extra rows (tag, method, config overrides), see :func:`parse_variant`.
-    ``command``: the command line recorded in ``provenance`` (default ``sys.argv``).
+@dataclass(frozen=True, eq=False)
+class MethodTask:
+    """One row of one scene's table: ``method`` as row ``tag`` (with config ``overrides``, a
+    variant) on the scene ``scene_spec`` (a registry name or observation file the worker
+    reads) with ``seed``, cached in ``out/methods/<tag>/``. ``code``: the method's code version
+    (computed once per run). Run by :func:`run_task` wherever an executor puts it."""
 
-    ``results["outputs"]`` says what this run wrote (``written``), which prediction files are
-    a cached entry's (``from_cache``, checksums verified) and what was not written and why
-    (``skipped``); a snapshot that fails is a ``log`` warning line, never an exception."""
-    from tqdm import tqdm
+    scene_spec: str
+    out: str
+    method: str
+    tag: str
+    seed: int
+    preset: str
+    arch: str
+    overrides: dict | None = None
+    force: bool = False
+    code: CodeVersion | None = None
+    scene: str = ""  # the scene's name, for progress lines
 
-    log = log or _log_stderr
+
+def run_task(task: MethodTask, threads: int | None = None, *, log=None, scenes: dict | None = None) -> dict:
+    """:func:`run_method` of ``task``: the one function every executor calls
+    (:mod:`gdcore.scheduler`). ``threads``: the CPUs the task holds (the executor has set the
+    thread counts of the environment the worker inherits), or None. In-process callers may
+    pass ``log`` and ``scenes`` ({scene_spec: Scene} already read); elsewhere the scene is
+    read from its spec."""
+    scene = (scenes or {}).get(task.scene_spec)
+    if scene is None:
+        scene = load_scene(task.scene_spec)
+    rec = run_method(scene, task.scene_spec, task.method, Path(task.out), seed=task.seed, arch=task.arch,
+                     preset=task.preset, overrides=task.overrides, force=task.force, tag=task.tag, code=task.code,
+                     log=log)
+    if task.overrides:
+        rec["variant_of"] = task.method
+    return rec
+
+
+def task_function(executor: Executor, log=None, scenes: dict | None = None):
+    """The function ``executor`` runs for each task: :func:`run_task`; in this process with
+    the run's ``log`` and the scenes it has read already ({scene_spec: Scene})."""
+    if getattr(executor, "in_process", False):
+        return functools.partial(run_task, log=log, scenes=scenes)
+    return run_task
+
+
+def task_resources(task: MethodTask) -> Resources:
+    """One CPU, and the memory of the task's entry's measured peak RSS (from any earlier run of
+    it, 25% over) or :data:`gdcore.jobs.DEFAULT_MEMORY_MB`."""
+    entry = Entry(Path(task.out), _safe(task.tag))
+    try:
+        peak = float(json.loads(entry.result.read_text()).get("peak_rss_mb") or 0.0)
+    except (OSError, ValueError, TypeError, AttributeError):
+        peak = 0.0
+    return Resources(num_cpus=1, memory_mb=1.25 * peak if peak > 0 else DEFAULT_MEMORY_MB)
+
+
+def task_job(task: MethodTask) -> Job:
+    return Job(f"{task.scene}/{task.tag}" if task.scene else task.tag, task, task_resources(task))
+
+
+def task_row(task: MethodTask, outcome: Outcome) -> dict:
+    """The table row of a finished task: the record :func:`run_task` returned, or, when the
+    task gave none (it raised, its worker died, it ran out of memory), a failed row with the
+    reason (not committed to the cache: a rerun computes it)."""
+    if outcome.error is None:
+        return outcome.value
+    rec = {"method": task.method, "status": "failed", "reason": outcome.error, "segments": {}, "files": {},
+           "code_version": task.code.label if task.code else None, "cached": False}
+    if outcome.traceback:
+        rec["traceback"] = outcome.traceback
+    if task.overrides:
+        rec["variant_of"] = task.method
+    return rec
+
+
+def row_outcome_failure(outcome: Outcome) -> str | None:
+    """Why a finished task's row is not a complete answer (progress lines), or None."""
+    return outcome.error or row_failure(outcome.value)
+
+
+@dataclass(eq=False)
+class ScenePlan:
+    """One scene's table in the making: its ``results`` record (filled as rows arrive) and the
+    ``tasks`` that fill it, in table order."""
+
+    scene: object
+    out: Path
+    results: dict
+    tasks: list[MethodTask]
+
+    def jobs(self) -> list[Job]:
+        return [task_job(t) for t in self.tasks]
+
+    def record(self, task: MethodTask, rec: dict) -> None:
+        """Add a finished row; results.json is rewritten (rows in table order): nothing lost."""
+        rows = self.results["methods"]
+        rows[task.tag] = rec
+        order = [t.tag for t in self.tasks]
+        self.results["methods"] = {t: rows[t] for t in order if t in rows}
+        write_json_atomic(self.out / "results.json", self.results)
+
+    @property
+    def complete(self) -> bool:
+        return all(t.tag in self.results["methods"] for t in self.tasks)
+
+
+def plan_comparison(scene_spec: str, methods: list[str], out_dir: str | os.PathLike, *, seed: int = 0,
+                    arch: str = "cpu", preset: str = "default", force: bool = False,
+                    variants: list[tuple[str, str, dict]] | None = None,
+                    command: list[str] | str | None = None) -> ScenePlan:
+    """Read the scene, score the trivial predictors and list the tasks of its table (one per
+    method and variant); see :func:`run_comparison`."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     scene = load_scene(scene_spec)
@@ -333,17 +436,97 @@ def run_comparison(scene_spec: str, methods: list[str], out_dir: str | os.PathLi
     results["trivial"] = {k: score_predictions(scene, v) for k, v in triv.items()}
     runs = [(m, m, None) for m in methods] + [tuple(v) for v in (variants or [])]
     codes = {m: method_code_version(m) for m in dict.fromkeys(r[1] for r in runs)}  # once per run
-    bar = tqdm(total=len(runs), desc=f"{scene.name}", unit="method", disable=not progress)
-    for tag, method, overrides in runs:
-        bar.set_postfix_str(tag)
-        rec = run_method(scene, scene_spec, method, out, seed=seed, arch=arch, preset=preset,
-                         overrides=overrides, force=force, tag=tag, log=log, code=codes[method])
-        if overrides:
-            rec["variant_of"] = method
-        results["methods"][tag] = rec
-        write_json_atomic(out / "results.json", results)  # after every method: nothing lost
-        bar.update(1)
-    bar.close()
+    # absolute paths: a Ray worker need not share this process's working directory
+    spec = os.path.abspath(scene_spec) if os.path.exists(scene_spec) else str(scene_spec)
+    tasks = [MethodTask(scene_spec=spec, out=str(out.resolve()), method=method, tag=tag, seed=seed,
+                        preset=preset, arch=arch, overrides=overrides or None, force=force, code=codes[method],
+                        scene=scene.name)
+             for tag, method, overrides in runs]
+    return ScenePlan(scene, out, results, tasks)
+
+
+def run_comparison(scene_spec: str, methods: list[str], out_dir: str | os.PathLike, *, seed: int = 0,
+                   arch: str = "cpu", preset: str = "default", force: bool = False, progress: bool = True,
+                   variants: list[tuple[str, str, dict]] | None = None, snapshots: bool = True,
+                   command: list[str] | str | None = None, log=None, executor: Executor | None = None) -> dict:
+    """Run ``methods`` on one scene; write results.json, results.md, predictions/, snapshots.png.
+    ``variants``: extra rows (tag, method, config overrides), see :func:`parse_variant`.
+    ``command``: the command line recorded in ``provenance`` (default ``sys.argv``).
+    ``executor``: where the rows are computed (:mod:`gdcore.scheduler`; default one after
+    another in this process); the table is the same wherever they run.
+
+    ``results["outputs"]`` says what this run wrote (``written``), which prediction files are
+    a cached entry's (``from_cache``, checksums verified) and what was not written and why
+    (``skipped``); a snapshot that fails is a ``log`` warning line, never an exception."""
+    plan = plan_comparison(scene_spec, methods, out_dir, seed=seed, arch=arch, preset=preset, force=force,
+                           variants=variants, command=command)
+    for _, res in run_scenes([(scene_spec, lambda: plan, len(plan.tasks))], executor=executor,
+                             desc=plan.results["scene"], progress=progress, snapshots=snapshots, log=log):
+        if isinstance(res, Exception):
+            raise res
+        return res
+    raise AssertionError("run_scenes gave no result")  # pragma: no cover (one maker, one result)
+
+
+def run_scenes(makers, *, executor: Executor | None = None, desc: str = "tasks", progress: bool = True,
+               snapshots: bool = True, log=None):
+    """Several scenes' tables through one executor, the rows of all scenes in one stream (so a
+    suite keeps every worker busy), with one progress bar over all of them.
+
+    ``makers``: a sequence of (key, make, n) with ``make()`` -> :class:`ScenePlan` (called when
+    the executor asks for the scene's tasks) and ``n`` the rows planned for it. Yields (key,
+    results) as each scene's table completes (:func:`finish_comparison`), or (key, exception)
+    for a scene that could not be planned or finished. KeyboardInterrupt propagates."""
+    log = log or _log_stderr
+    executor = executor or SequentialExecutor()
+    makers = list(makers)
+    scenes: dict = {}  # scene_spec -> Scene read already, for in-process executors
+    owner: dict = {}  # task -> (key, plan)
+    ready: list[tuple] = []
+    bar = Progress(sum(n for _, _, n in makers), desc=desc, enabled=progress, log=log)
+
+    def finish(key, plan):
+        try:
+            ready.append((key, finish_comparison(plan, snapshots=snapshots, log=log)))
+        except Exception as e:  # a disk error of one scene's report: the other scenes go on
+            ready.append((key, e))
+
+    def jobs():
+        for key, make, n in makers:
+            try:
+                plan = make()
+            except Exception as e:  # the scene cannot be read or built: its rows never run
+                bar.drop(n)
+                ready.append((key, e))
+                continue
+            bar.drop(n - len(plan.tasks))
+            scenes.update({t.scene_spec: plan.scene for t in plan.tasks})
+            owner.update({t: (key, plan) for t in plan.tasks})
+            if not plan.tasks:
+                finish(key, plan)
+            yield from plan.jobs()
+
+    for job, outcome in run_jobs(executor, task_function(executor, log, scenes), jobs(), bar, row_outcome_failure):
+        task = job.payload
+        key, plan = owner.pop(task)
+        plan.record(task, task_row(task, outcome))
+        if plan.complete:
+            scenes.pop(task.scene_spec, None)
+            finish(key, plan)
+        yield from _drain(ready)
+    yield from _drain(ready)
+
+
+def _drain(ready: list):
+    while ready:
+        yield ready.pop(0)
+
+
+def finish_comparison(plan: ScenePlan, *, snapshots: bool = True, log=None) -> dict:
+    """Once every row of ``plan`` is in: results.md, snapshots.png and the ``outputs`` block
+    of results.json; returns the results record."""
+    log = log or _log_stderr
+    scene, out, results = plan.scene, plan.out, plan.results
     outputs: dict = {"written": ["results.json", "results.md"], "from_cache": [], "skipped": {}}
     for tag, rec in results["methods"].items():
         preds = [f for f in rec.get("files", {}) if f.startswith("predictions/")]
@@ -578,6 +761,7 @@ def add_run_arguments(p: argparse.ArgumentParser, out_default: str) -> None:
     p.add_argument("--variant", action="append", default=[], metavar="TAG=METHOD:JSON",
                    help="an extra row: METHOD with config overrides, e.g. "
                         "'gdgen+gate=gdgen:{\"fit\": {\"dirichlet_gate\": true}}' (repeatable)")
+    add_worker_arguments(p)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -602,6 +786,7 @@ def main(argv=None) -> int:
         wp.add_argument("--config", default="{}", help="JSON dict of config overrides")
         wp.add_argument("--cache-inputs", required=True, help="JSON of gdcore.cache.cache_inputs (the entry's key)")
         a = wp.parse_args(argv[1:])
+        die_with_parent()  # started by a Ray task: do not outlive it
         inputs = json.loads(a.cache_inputs)
         rec = run_worker(a.method, a.scene, a.out, a.seed, a.arch, a.preset, json.loads(a.config), tag=a.tag)
         rec.update(cache_key=cache_key(inputs), cache_inputs=inputs, code_version=CodeVersion(**inputs["code"]).label)
@@ -637,22 +822,34 @@ def _main(argv) -> int:
         print(f"error: --methods: unknown method(s) {', '.join(bad)}; choose from {', '.join(method_names())}", file=sys.stderr)
         return EXIT_BAD_INPUT
     preset = "quick" if args.quick else "default"
+    executor = None
     try:
         variants = [parse_variant(v) for v in args.variant]
         specs = scene_list(args.scene)
-        all_results = []
         incomplete = {}
         command = [sys.argv[0], *argv]
+        makers = []
         for spec in specs:
             name = Path(spec).stem if os.path.exists(spec) else spec
             # one scene: --out DIR as given; several: DIR/<scene>/ (default runs/<scene>/)
             out = args.out if (args.out and len(specs) == 1) else os.path.join(args.out or "runs", name)
-            r = run_comparison(spec, methods, out, seed=args.seed, arch=args.arch, preset=preset, force=args.force,
-                               variants=variants, snapshots=not args.no_snapshots, command=command)
+            make = functools.partial(plan_comparison, spec, methods, out, seed=args.seed, arch=args.arch,
+                                     preset=preset, force=args.force, variants=variants, command=command)
+            if not makers:  # bad input (scene, method module) is one line before anything starts
+                first = make()
+                make = functools.partial(lambda p: p, first)
+            makers.append((out, make, len(methods) + len(variants)))
+        executor = executor_from_args(args)
+        done = {}
+        for out, r in run_scenes(makers, executor=executor, desc=Path(specs[0]).stem if len(specs) == 1 else "scenes",
+                                 snapshots=not args.no_snapshots):
+            if isinstance(r, Exception):
+                raise r
             print(results_markdown(r))
             print("\n".join(outputs_report(r, out)), flush=True)
             incomplete.update({f"{r['scene']}/{k}" if len(specs) > 1 else k: v for k, v in incomplete_rows(r).items()})
-            all_results.append(r)
+            done[out] = r
+        all_results = [done[out] for out, _, _ in makers if out in done]  # table order: the scenes' order
         if len(all_results) > 1:
             tables = paper_tables(all_results, methods + [v[0] for v in variants])
             base = Path(args.out or "runs")
@@ -677,6 +874,9 @@ def _main(argv) -> int:
         print(f"error: internal error {type(e).__name__}: {' '.join(str(e).split())} "
               "(rerun with --debug for the traceback)", file=sys.stderr)
         return EXIT_INCOMPLETE
+    finally:
+        if executor is not None:
+            executor.close()
     if incomplete:
         print(f"incomplete table: {len(incomplete)} row(s) without results: "
               + "; ".join(f"{k} ({' '.join(str(v).split())[:200]})" for k, v in incomplete.items())

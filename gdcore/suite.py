@@ -7,9 +7,12 @@ are recorded when present) and ``load(name, force)`` builds one as a :class:`sce
 Built-in suites are registered by name (``zoo``: the procedural scene zoo of :mod:`scenes.zoo`,
 imported when asked for); any other is given as ``package.module:attr`` naming a :class:`Suite`.
 
-Each scene runs through the per-scene runner :func:`gdcore.comparison.run_comparison` in
+Each scene's table is planned and finished by the per-scene runner
+(:func:`gdcore.comparison.plan_comparison` / :func:`~gdcore.comparison.run_scenes`) in
 ``DIR/<scene name>/`` (the scene is written there as ``scene.h5`` for the worker processes), so
 a finished method on a scene is cached there and an interrupted suite resumes where it stopped.
+The (scene, method) tasks of all scenes form one stream for the executor (``--workers N``:
+on Ray, see :mod:`gdcore.scheduler`), so many scenes keep many workers busy.
 
 Score of a method on a scene and segment: ``ratio = Chamfer(method) / Chamfer(best trivial)``,
 the best trivial predictor being the smaller of the static rest shape and, for ``future``, the
@@ -40,7 +43,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from gdcore.comparison import SEGMENTS, add_run_arguments, parse_variant, run_comparison
+from gdcore.comparison import SEGMENTS, add_run_arguments, parse_variant, plan_comparison, run_scenes
+from gdcore.scheduler import Executor, executor_from_args
 from gdcore.io import atomic_path, write_json_atomic, write_text_atomic
 from gdcore.methods import method_names
 from gdcore.provenance import run_provenance
@@ -292,12 +296,15 @@ def failure_list(scenes: dict) -> list[dict]:
 def run_suite(suite: str | Suite, methods: list[str], out_dir: str | os.PathLike, *,
               families: Sequence[str] | None = None, limit: int | None = None, seed: int = 0, arch: str = "cpu",
               preset: str = "default", force: bool = False, variants: list[tuple[str, str, dict]] | None = None,
-              progress: bool = True, snapshots: bool = True, command: list[str] | str | None = None) -> dict:
+              progress: bool = True, snapshots: bool = True, command: list[str] | str | None = None,
+              executor: Executor | None = None) -> dict:
     """Run ``methods`` (plus ``variants``, see :func:`gdcore.comparison.parse_variant`) on the
     selected scenes of ``suite``; write DIR/suite.json (after every scene), suite.md and
     suite_ratios.png; returns the suite.json record. ``force`` recomputes cached methods;
     ``snapshots=False`` skips each scene's snapshots.png; ``command`` is recorded in the
-    record's ``provenance`` (default: this process's command line).
+    record's ``provenance`` (default: this process's command line); ``executor``: where the
+    (scene, method) tasks run (:mod:`gdcore.scheduler`; default one after another here), all
+    scenes' tasks in one stream.
 
     A scene that cannot be built or run is listed under ``scene_errors`` (its methods never
     ran, so it counts for none of them) and the suite goes on."""
@@ -313,19 +320,26 @@ def run_suite(suite: str | Suite, methods: list[str], out_dir: str | os.PathLike
                     "n_selected": len(specs), "complete": False, "scenes": {}, "scene_errors": {},
                     "provenance": run_provenance(command)}
     t0 = time.perf_counter()
-    for i, spec in enumerate(specs):
+
+    def maker(spec):
         d = scene_dir(out, spec.name)
-        if progress:
-            print(f"[{i + 1}/{len(specs)}] {spec.name}", file=sys.stderr, flush=True)
-        try:
+
+        def make():
             path = write_scene_input(src.load(spec.name, force=False), d / "scene.h5")
-            res = run_comparison(str(path), list(methods), d, seed=seed, arch=arch, preset=preset, force=force,
-                                 progress=progress, variants=variants, snapshots=snapshots, command=command)
-            record["scenes"][spec.name] = scene_record(spec, res, path)
-        except KeyboardInterrupt:
-            raise
-        except Exception as e:  # one broken scene must not cost the others
-            record["scene_errors"][spec.name] = f"{type(e).__name__}: {' '.join(str(e).split())}"
+            return plan_comparison(str(path), list(methods), d, seed=seed, arch=arch, preset=preset, force=force,
+                                   variants=variants, command=command)
+        return spec, make, len(rows)
+
+    order = [s.name for s in specs]
+    for spec, res in run_scenes([maker(s) for s in specs], executor=executor, desc=f"suite {src.name}",
+                                progress=progress, snapshots=snapshots):
+        if isinstance(res, Exception):  # one broken scene must not cost the others
+            record["scene_errors"][spec.name] = f"{type(res).__name__}: {' '.join(str(res).split())}"
+        else:
+            record["scenes"][spec.name] = scene_record(spec, res, Path(res["scene_spec"]))
+        # suite order, whichever scene finished first
+        record["scenes"] = {n: record["scenes"][n] for n in order if n in record["scenes"]}
+        record["scene_errors"] = {n: record["scene_errors"][n] for n in order if n in record["scene_errors"]}
         _finish(record)
         write_json_atomic(out / "suite.json", record)
     record["complete"] = True
@@ -514,11 +528,13 @@ def main(argv=None) -> int:
         return 2
     families = [f.strip() for f in args.families.split(",") if f.strip()] if args.families else None
     out = args.out or os.path.join("runs", "suite-" + re.sub(r"[^A-Za-z0-9._+-]", "_", args.suite))
+    executor = None
     try:
         variants = [parse_variant(v) for v in args.variant]
+        executor = executor_from_args(args)
         rec = run_suite(args.suite, methods, out, families=families, limit=args.limit, seed=args.seed,
                         arch=args.arch, preset="quick" if args.quick else "default", force=args.force,
-                        variants=variants, snapshots=not args.no_snapshots)
+                        variants=variants, snapshots=not args.no_snapshots, executor=executor)
     except ValueError as e:  # bad input: one line
         if args.debug:
             raise
@@ -533,6 +549,9 @@ def main(argv=None) -> int:
         print(f"error: internal error {type(e).__name__}: {' '.join(str(e).split())} "
               "(rerun with --debug for the traceback)", file=sys.stderr)
         return 1
+    finally:
+        if executor is not None:
+            executor.close()
     print(suite_markdown(rec))
     print(f"wrote {out}/suite.json, suite.md, suite_ratios.png")
     return 0

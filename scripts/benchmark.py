@@ -2,8 +2,9 @@
 """Run time against error: sweep each method's budget on a scene and chart (wall time, error).
 
 For every method with a ``budget_sweep()`` (see ``gdcore/methods.py``) each budget runs in its own
-worker (cached like compare.py runs). Time = fit + all rollouts (s, this machine); error = the
-chosen segment's Chamfer (rest-bbox-normalised). Writes DIR/sweep.csv and DIR/time_vs_error.png
+worker (cached like compare.py runs); ``--workers N`` runs N budgets at a time on Ray (each timed
+while it holds one CPU: with fewer free cores than N the times include contention). Time = fit +
+all rollouts (s, this machine); error = the chosen segment's Chamfer (rest-bbox-normalised). Writes DIR/sweep.csv and DIR/time_vs_error.png
 (log time axis).
 
 Example: python scripts/benchmark.py --scene cabinet --segment observed
@@ -18,9 +19,10 @@ os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
 
 
 def main(argv=None) -> int:
-    from gdcore.comparison import run_method
-    from scenes.resolve import load_scene
+    from gdcore.comparison import MethodTask, method_code_version, task_function, task_job, task_row
     from gdcore.methods import get_method, method_names
+    from gdcore.scheduler import Progress, add_worker_arguments, executor_from_args, run_jobs
+    from scenes.resolve import load_scene
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scene", required=True, help="registry name or observation .h5 path")
@@ -30,23 +32,38 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--arch", default="cpu")
     p.add_argument("--force", action="store_true")
+    add_worker_arguments(p)
     a = p.parse_args(argv)
     scene = load_scene(a.scene)
     out = Path(a.out or os.path.join("runs", Path(a.scene).stem, "sweep"))
     out.mkdir(parents=True, exist_ok=True)
     rows = []
-    from tqdm import tqdm
-
     jobs = []
+    spec = os.path.abspath(a.scene) if os.path.exists(a.scene) else a.scene
     for m in a.methods.split(","):
         sweep = getattr(get_method(m), "budget_sweep", None)
         if sweep is None:
             print(f"{m}: no budget_sweep(), skipped", file=sys.stderr)
             continue
-        jobs += [(m, label, ov) for label, ov in sweep()]
-    for m, label, ov in tqdm(jobs, desc="sweep", unit="run"):
-        rec = run_method(scene, a.scene, m, out, seed=a.seed, arch=a.arch, preset="default", overrides=ov,
-                         force=a.force, tag=f"{m}@{label}")
+        code = method_code_version(m)
+        jobs += [task_job(MethodTask(scene_spec=spec, out=str(out.resolve()), method=m, tag=f"{m}@{label}", seed=a.seed,
+                                     preset="default", arch=a.arch, overrides=ov, force=a.force, code=code,
+                                     scene=scene.name)) for label, ov in sweep()]
+    try:
+        executor = executor_from_args(a)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    recs = {}
+    try:
+        fn = task_function(executor, scenes={spec: scene})
+        for job, outcome in run_jobs(executor, fn, jobs, Progress(len(jobs), desc="sweep")):
+            recs[job.payload.tag] = task_row(job.payload, outcome)
+    finally:
+        executor.close()
+    for job in jobs:  # the sweep's order, whichever budget finished first
+        m, label = job.payload.method, job.payload.tag.split("@", 1)[1]
+        rec = recs[job.payload.tag]
         seg = rec.get("segments", {}).get(a.segment, {})
         if rec.get("status") != "ok" or seg.get("status") != "ok":
             rows.append(dict(method=m, budget=label, time_s="", chamfer="", l2="", status=rec.get("reason") or seg.get("reason", "")))

@@ -14,8 +14,9 @@ bottom up (``LAYERS``; a module belongs to the first group whose prefix matches 
   with the same Open3D snapshots as the comparison; snapshots knows no method).
 - ``baselines``: imports scenes, gdcore-base, and gdgen.sim / gdgen.fit (Simplicits reuses
   them) plus the modules those need.
-- ``gdcore-runner``: gdcore.comparison, gdcore.snapshots, gdcore.report and gdcore.suite; import scenes,
-  gdcore-base and each other only (methods are found by string in the registry).
+- ``gdcore-runner``: gdcore.comparison, gdcore.snapshots, gdcore.report, gdcore.suite,
+  gdcore.jobs, gdcore.scheduler and gdcore.ray_executor; import scenes, gdcore-base and each other only
+  (methods are found by string in the registry).
 - ``gdcore-tools``: gdcore.stability, the stability sweep over every solver: it may import
   any layer, and no layer imports it (only scripts/stress.py and the tests do).
 
@@ -35,7 +36,8 @@ PACKAGES = ("gdcore", "scenes", "gdgen", "baselines")
 
 #: (layer, module prefixes); first match wins, so the specific gdcore modules come first
 LAYERS = [
-    ("gdcore-runner", ("gdcore.comparison", "gdcore.snapshots", "gdcore.report", "gdcore.suite")),
+    ("gdcore-runner", ("gdcore.comparison", "gdcore.snapshots", "gdcore.report", "gdcore.suite",
+                       "gdcore.jobs", "gdcore.scheduler", "gdcore.ray_executor")),
     ("gdcore-tools", ("gdcore.stability",)),
     ("gdcore-base", ("gdcore",)),
     ("scenes", ("scenes",)),

@@ -33,3 +33,41 @@ class Crashes:
 
     def rollout(self, fitted, scene, segment):  # pragma: no cover
         raise AssertionError
+
+
+THREAD_VARS = ("OMP_NUM_THREADS", "GDGEN_TI_THREADS")
+
+
+class KillsWorkerOnce(FreeFall):
+    """Kills the process that started its worker (under Ray: the Ray worker running the task)
+    the first time, as the OOM killer would; config["marker"] is the file that remembers it.
+    On the next attempt it is FreeFall, and records the thread counts it was given."""
+
+    name = "kills_worker_once"
+
+    def fit(self, scene, config=None, seed=0):
+        import os
+        import signal
+        from pathlib import Path
+
+        marker = Path(config["marker"])
+        if not marker.exists():
+            marker.write_text(str(os.getpid()))
+            os.kill(os.getppid(), signal.SIGKILL)
+            os._exit(9)
+        return Fitted(self.name, payload=None, info={"threads": {k: os.environ.get(k) for k in THREAD_VARS}})
+
+
+class Sleeps(FreeFall):
+    """Writes its pid to config["pidfile"], then sleeps (a long fit, to be interrupted)."""
+
+    name = "sleeps"
+
+    def fit(self, scene, config=None, seed=0):
+        import os
+        import time
+        from pathlib import Path
+
+        Path(config["pidfile"]).write_text(str(os.getpid()))
+        time.sleep(120)
+        return super().fit(scene, config, seed)
