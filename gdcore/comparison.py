@@ -8,6 +8,13 @@ Each method runs in its own worker process (``python -m gdcore.comparison worker
 - a finished method's result is on disk (``DIR/methods/<method>/result.json`` plus its
   predictions) before the next one starts, so an interrupted run loses nothing.
 
+Each row is a task (:class:`MethodTask`: scene, method, seed, variant) run by :func:`run_task`
+(that is :func:`run_method`) on an executor of :mod:`gdcore.scheduler`: one after another in
+this process, or ``--workers N`` at a time on Ray, where a Ray worker calls the same function in
+the same run directory; a scene's table (:func:`plan_comparison`, :func:`finish_comparison`) is
+the same wherever its rows ran, and :func:`run_scenes` streams the rows of many scenes (a suite)
+through one executor.
+
 A rerun takes a row from that cache entry (:mod:`gdcore.cache`) only if it was made by the same
 code (:mod:`gdcore.provenance`: package version + the method's source files) for the same scene
 content and config, and every file reads back with the sha256 recorded when it was written;

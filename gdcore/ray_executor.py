@@ -5,7 +5,8 @@ Imported only when a run asks for more than one worker or for a cluster
 
 - Where: the cluster at ``address`` (``--ray-address`` or ``$RAY_ADDRESS``); else the Ray
   instance this process already started (``ray.init`` by the caller); else a local instance
-  with ``workers`` CPUs, started here and shut down by :meth:`RayExecutor.close`. On a
+  with ``workers`` CPUs whose workers run at the caller's priority (no niceness increment;
+  Ray's default adds 15), started here and shut down by :meth:`RayExecutor.close`. On a
   cluster every node needs this package (the same checkout) and the run directory on a
   filesystem all nodes see: a task writes its cache entry there as a sequential run does.
 - At most ``workers`` tasks are in flight; each is submitted with its ``num_cpus`` and its
@@ -57,7 +58,11 @@ class RayExecutor:
             ray.init(address=address, logging_level=logging.WARNING)
             self._place = f"cluster {address}"
         else:
-            ray.init(num_cpus=self.workers, include_dashboard=False, logging_level=logging.WARNING)
+            # Ray adds 15 to its workers' niceness by default; a method worker they start then
+            # yields to every other process, and on a shared machine a run on Ray is several
+            # times slower than the same run sequential (at the caller's niceness)
+            ray.init(num_cpus=self.workers, include_dashboard=False, logging_level=logging.WARNING,
+                     _system_config={"worker_niceness": 0})
             self._owned = True
             self._place = "local"
         mems = [n.get("Resources", {}).get("memory", 0.0) for n in ray.nodes() if n.get("Alive")]

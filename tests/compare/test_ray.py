@@ -59,7 +59,7 @@ def local_ray():
     old = os.environ.get("PYTHONPATH")
     os.environ["PYTHONPATH"] = os.pathsep.join([str(HERE), str(ROOT)] + ([old] if old else []))
     ray.init(num_cpus=2, include_dashboard=False, object_store_memory=80 * 2 ** 20, _node_ip_address="127.0.0.1",
-             logging_level="WARNING")
+             logging_level="WARNING", _system_config={"worker_niceness": 0})
     yield
     ray.shutdown()
     if old is None:
@@ -212,3 +212,20 @@ def scene_file(tmp_path):
     p = tmp_path / "fall.h5"
     write_observation(p, _fall("fall", 2, 30))
     return p
+
+
+def test_a_sequential_run_does_not_import_ray(scene_file, tmp_path):
+    """--workers 1 is the sequential path: neither the runner's modules nor a run import Ray."""
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "from gdcore.comparison import main\n"
+            f"rc = main(['--scene', {str(scene_file)!r}, '--methods', 'toy_method:FreeFall', '--out', "
+            f"{str(tmp_path / 'run')!r}, '--no-snapshots', '--workers', '1'])\n"
+            "print(rc, 'ray' in sys.modules)\n")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(HERE), str(ROOT)]))
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip().splitlines()[-1] == "0 False"
+    assert "1 task in this process, one at a time" in r.stderr
