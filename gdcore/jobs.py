@@ -49,12 +49,20 @@ class Outcome:
     traceback: str | None = None
 
 
+#: the fewest threads Taichi's CPU backend is given: with ``cpu_max_num_threads=1`` the MPM
+#: kernels of DiffMPM ran more than 7x slower than with 2 (a zoo door, quick preset: no fit
+#: within 400 s against 57 s), so a one-CPU task keeps two Taichi threads
+MIN_TAICHI_THREADS = 2
+
+
 def thread_env(n: int) -> dict[str, str]:
-    """The environment that keeps a process to ``n`` threads: OpenMP / Torch intra-op
-    (``OMP_NUM_THREADS``), MKL, OpenBLAS and Taichi's CPU backend (``GDGEN_TI_THREADS``, read
-    by :func:`gdcore.runtime.ensure_init` as ``cpu_max_num_threads``)."""
-    n = str(max(1, int(n)))
-    return {"OMP_NUM_THREADS": n, "MKL_NUM_THREADS": n, "OPENBLAS_NUM_THREADS": n, "GDGEN_TI_THREADS": n}
+    """The environment that keeps a process to about ``n`` threads: OpenMP / Torch intra-op
+    (``OMP_NUM_THREADS``), MKL and OpenBLAS get ``n``; Taichi's CPU backend
+    (``GDGEN_TI_THREADS``, read by :func:`gdcore.runtime.ensure_init` as
+    ``cpu_max_num_threads``) gets ``max(n, MIN_TAICHI_THREADS)``."""
+    n = max(1, int(n))
+    return {"OMP_NUM_THREADS": str(n), "MKL_NUM_THREADS": str(n), "OPENBLAS_NUM_THREADS": str(n),
+            "GDGEN_TI_THREADS": str(max(n, MIN_TAICHI_THREADS))}
 
 
 def die_with_parent() -> None:

@@ -1,21 +1,23 @@
 """Where a run's tasks execute: one after another in this process, or spread over Ray workers.
 
-A run (one scene's table, a suite, a budget sweep) is a stream of independent tasks. Each is a
-:class:`gdcore.jobs.Job`: a label for the progress line, a picklable payload, and the
-:class:`~gdcore.jobs.Resources` it holds while it runs. An executor calls ``fn(payload, threads)`` for every job and yields
-``(job, Outcome)`` as each one finishes:
+A run (one scene's table, a suite, a budget sweep) is a stream of independent tasks. Each is
+a :class:`gdcore.jobs.Job`: a label for the progress line, a picklable payload, and the
+:class:`~gdcore.jobs.Resources` it holds while it runs. An executor calls
+``fn(payload, threads)`` for every job and yields ``(job, Outcome)`` as each one finishes:
 
 - :class:`SequentialExecutor` (``--workers 1``): in order, in this process, ``threads=None``
   (the thread counts of the environment are left as they are);
 - ``gdcore.ray_executor.RayExecutor`` (``--workers N > 1`` or ``--ray-address``): at most N
   jobs in flight on a local Ray instance or an existing cluster; each declares its CPUs and
-  memory and runs with the thread counts of Torch, Taichi and the BLAS libraries set to its
-  CPUs (:func:`gdcore.jobs.thread_env`). Ray is imported only on that path (:func:`make_executor`).
+  memory and runs with the thread counts of Torch, Taichi and the BLAS libraries set from its
+  CPUs (:func:`gdcore.jobs.thread_env`). Ray is imported only on that path
+  (:func:`make_executor`).
 
 ``fn`` is the same function on both paths, so a task computes the same thing wherever it runs.
-A task that raises, runs out of memory or loses its worker is an :class:`~gdcore.jobs.Outcome` with an
-``error`` and the other tasks go on. :func:`run_jobs` draws one progress bar for the run
-(tasks done / total, ETA) and prints each failure as it happens.
+A task that raises, runs out of memory or loses its worker is an
+:class:`~gdcore.jobs.Outcome` with an ``error`` and the other tasks go on. :func:`run_jobs`
+draws one progress bar for the run (tasks done / total, ETA) and prints each failure as it
+happens.
 """
 from __future__ import annotations
 

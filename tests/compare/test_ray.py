@@ -18,6 +18,7 @@ import pytest
 
 from gdcore.cache import Entry
 from gdcore.comparison import run_comparison
+from gdcore.jobs import MIN_TAICHI_THREADS, thread_env
 from gdcore.scheduler import make_executor
 from gdcore.suite import Suite, main as suite_main
 from scenes.observation import write_observation
@@ -143,8 +144,8 @@ def test_a_killed_worker_is_retried_and_a_twice_killed_one_reported(local_ray, t
     rows = res["methods"]
     assert marker.exists()  # the first attempt ran and died
     assert rows["once"]["status"] == "ok" and rows["once"]["segments"]["observed"]["chamfer"] < 1e-10
-    # the task's worker ran with the thread counts of the one CPU it holds
-    assert rows["once"]["info"]["threads"] == {"OMP_NUM_THREADS": "1", "GDGEN_TI_THREADS": "1"}
+    # the task's worker ran with the thread counts of the one CPU it holds (Taichi: its minimum)
+    assert rows["once"]["info"]["threads"] == {"OMP_NUM_THREADS": "1", "GDGEN_TI_THREADS": str(MIN_TAICHI_THREADS)}
     assert rows["always"]["status"] == "failed" and "Ray worker died" in rows["always"]["reason"]
     assert rows["toy_method:FreeFall"]["status"] == "ok"
     md = (tmp_path / "run" / "results.md").read_text()
@@ -187,6 +188,13 @@ def test_ctrl_c_stops_the_ray_workers_and_keeps_the_cache_consistent(local_ray, 
     assert Entry(out, "sleeper").read() == (None, None)
     rec, why = Entry(out, "toy_method_FreeFall").read()
     assert why is None and rec["status"] == "ok"
+
+
+def test_thread_env_gives_the_task_its_cpus():
+    """Torch/BLAS threads = the task's CPUs; Taichi's never fewer than MIN_TAICHI_THREADS."""
+    assert thread_env(1) == {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
+                             "GDGEN_TI_THREADS": str(MIN_TAICHI_THREADS)}
+    assert thread_env(8)["OMP_NUM_THREADS"] == "8" and thread_env(8)["GDGEN_TI_THREADS"] == "8"
 
 
 def test_without_ray_a_parallel_run_is_a_one_line_error(monkeypatch):
