@@ -256,6 +256,15 @@ def axis_weights(fx):
 
 
 @ti.func
+def stencil_node(i, j: ti.template(), k: ti.template(), fx, dx, w0, w1, w2):
+    """(node offset vec3 i32, x_i - x_p, weight) of stencil node (i, j, k): i a loop index,
+    j, k unrolled; w0, w1, w2 from :func:`axis_weights`."""
+    wi = ti.select(i == 0, w0, ti.select(i == 1, w1, w2))
+    off = ti.Vector([i, j, k])
+    return off, (ti.cast(off, ti.f64) - fx) * dx, wi[0] * (w0, w1, w2)[j][1] * (w0, w1, w2)[k][2]
+
+
+@ti.func
 def node_weight_grad(off, fx, inv_dx):
     """(w, dw/dx_p) of :func:`node_weight` for the particle position x_p (fx = x_p/dx - base):
     dw/dx_p,d = N'_{off_d}(fx_d) prod_{e != d} N_{off_e}(fx_e) / dx with N'_0 = -(1.5 - f),
@@ -341,13 +350,8 @@ def scatter_particle(p, s_in, x: ti.template(), mass: ti.template(), mom: ti.tem
     fx = Xp - ti.cast(base, ti.f64)
     w0, w1, w2 = axis_weights(fx)
     for i in range(3):  # a loop over the first axis, the other two unrolled: small code, few selects
-        wi = ti.select(i == 0, w0, ti.select(i == 1, w1, w2))
         for j, k in ti.static(ti.ndrange(3, 3)):
-            wj = (w0, w1, w2)[j]
-            wk = (w0, w1, w2)[k]
-            off = ti.Vector([i, j, k])
-            dpos = (ti.cast(off, ti.f64) - fx) * dx
-            weight = wi[0] * wj[1] * wk[2]
+            off, dpos, weight = stencil_node(i, j, k, fx, dx, w0, w1, w2)
             I = base + off
             if ti.static(atomic):
                 grid_mv[I] += weight * (mom[p] + affine[p] @ dpos)
@@ -495,13 +499,8 @@ def gather_particle(xp, grid_v: ti.template(), origin, inv_dx):
     new_C = ti.Matrix.zero(ti.f64, 3, 3)
     w0, w1, w2 = axis_weights(fx)
     for i in range(3):  # as in scatter_particle
-        wi = ti.select(i == 0, w0, ti.select(i == 1, w1, w2))
         for j, k in ti.static(ti.ndrange(3, 3)):
-            wj = (w0, w1, w2)[j]
-            wk = (w0, w1, w2)[k]
-            off = ti.Vector([i, j, k])
-            dpos = (ti.cast(off, ti.f64) - fx) * dx
-            weight = wi[0] * wj[1] * wk[2]
+            off, dpos, weight = stencil_node(i, j, k, fx, dx, w0, w1, w2)
             g_v = grid_v[base + off]
             new_v += weight * g_v
             new_C += (4.0 * inv_dx * inv_dx * weight) * g_v.outer_product(dpos)

@@ -5,19 +5,24 @@ import json
 import numpy as np
 
 
-def test_run_snapshots_layout_and_error_colours(run_dir, tmp_path):
+def _copied_run(run_dir, tmp_path):
+    """(directory, scene, method records) of a copy of the run directory ``run_dir``."""
     import shutil
 
-    from PIL import Image
-
-    from gdcore.comparison import render_snapshots
-    from gdcore.snapshots import VIEWS, grid_margins
     from scenes.observation import read_observation
 
     d = tmp_path / "run"
     shutil.copytree(run_dir, d)
-    scene = read_observation(d / "bar.h5")
-    methods = json.loads((d / "results.json").read_text())["methods"]
+    return d, read_observation(d / "bar.h5"), json.loads((d / "results.json").read_text())["methods"]
+
+
+def test_run_snapshots_layout_and_error_colours(run_dir, tmp_path):
+    from PIL import Image
+
+    from gdcore.comparison import render_snapshots
+    from gdcore.snapshots import VIEWS, grid_margins
+
+    d, scene, methods = _copied_run(run_dir, tmp_path)
     assert render_snapshots(scene, d, methods, n_cols=3) == {}
     img = np.asarray(Image.open(d / "snapshots.png").convert("RGB")).astype(int)
     lab, top = (int(round(m * 100)) for m in grid_margins(True, None))
@@ -36,18 +41,12 @@ def test_run_snapshots_layout_and_error_colours(run_dir, tmp_path):
 
 
 def test_mesh_run_snapshots_draw_lit_meshes(mesh_run_dir, tmp_path):
-    import shutil
-
     from PIL import Image
 
     from gdcore.comparison import render_snapshots
     from gdcore.snapshots import VIEWS, grid_margins
-    from scenes.observation import read_observation
 
-    d = tmp_path / "run"
-    shutil.copytree(mesh_run_dir, d)
-    scene = read_observation(d / "bar.h5")
-    methods = json.loads((d / "results.json").read_text())["methods"]
+    d, scene, methods = _copied_run(mesh_run_dir, tmp_path)
     assert render_snapshots(scene, d, methods, n_cols=2) == {}
     img = np.asarray(Image.open(d / "snapshots.png").convert("RGB")).astype(int)
     lab, top = (int(round(m * 100)) for m in grid_margins(True, None))
