@@ -423,7 +423,8 @@ def test_code_version_found_when_the_checkout_is_not_on_sys_path(tmp_path):
     code = ("import json, sys\n"
             f"sys.path[:] = [p for p in sys.path if p not in ('', {str(root)!r})]\n"
             "import importlib.util\n"
-            "if importlib.util.find_spec('gdgen') is None: print('null'); raise SystemExit\n"
+            "spec = importlib.util.find_spec('gdgen')\n"
+            f"if spec is None or not spec.origin.startswith({str(root)!r}): print('null'); raise SystemExit\n"
             "from gdcore.provenance import source_files\n"
             "print(json.dumps([str(p) for p in source_files('gdgen.method')]))\n")
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
@@ -431,5 +432,5 @@ def test_code_version_found_when_the_checkout_is_not_on_sys_path(tmp_path):
     assert out.returncode == 0, out.stderr
     found = json.loads(out.stdout)
     if found is None:
-        pytest.skip("the project is not installed (only importable from the checkout)")
+        pytest.skip("this checkout is not the installed one (not installed, or another checkout is)")
     assert found == expected
