@@ -236,23 +236,18 @@ def p2g_particle(
 
 
 @ti.func
-def node_weight(off, fx):
-    """Quadratic B-spline weight prod_d N_{off_d}(fx_d) of stencil node ``off`` (vec3 i32, each
-    0..2, static or not) for fx = X/dx - base in [0.5, 1.5)^3:
-    N_0 = (1.5 - f)^2 / 2, N_1 = 0.75 - (f - 1)^2, N_2 = (f - 0.5)^2 / 2."""
-    w = 1.0
-    for d in ti.static(range(3)):
-        f = fx[d]
-        w *= ti.select(off[d] == 0, 0.5 * (1.5 - f) ** 2,
-                       ti.select(off[d] == 1, 0.75 - (f - 1.0) ** 2, 0.5 * (f - 0.5) ** 2))
-    return w
+def axis_weights(fx):
+    """(N_0(fx), N_1(fx), N_2(fx)) componentwise, three vec3: the quadratic B-spline weights of the
+    3 stencil nodes along each axis, fx = X/dx - base in [0.5, 1.5)^3:
+    N_0 = (1.5 - f)^2 / 2, N_1 = 0.75 - (f - 1)^2, N_2 = (f - 0.5)^2 / 2. A node's weight is
+    N_i(fx_0) N_j(fx_1) N_k(fx_2)."""
+    return 0.5 * (1.5 - fx) ** 2, 0.75 - (fx - 1.0) ** 2, 0.5 * (fx - 0.5) ** 2
 
 
 @ti.func
-def axis_weights(fx):
-    """(N_0(fx), N_1(fx), N_2(fx)) componentwise: the quadratic B-spline weights of the 3 stencil
-    nodes along each axis (see :func:`node_weight`), as three vec3."""
-    return 0.5 * (1.5 - fx) ** 2, 0.75 - (fx - 1.0) ** 2, 0.5 * (fx - 0.5) ** 2
+def axis_weight_derivatives(fx):
+    """(N_0'(fx), N_1'(fx), N_2'(fx)) componentwise: N_0' = f - 1.5, N_1' = -2 (f - 1), N_2' = f - 0.5."""
+    return fx - 1.5, -2.0 * (fx - 1.0), fx - 0.5
 
 
 @ti.func
@@ -266,16 +261,17 @@ def stencil_node(i, j: ti.template(), k: ti.template(), fx, dx, w0, w1, w2):
 
 @ti.func
 def node_weight_grad(off, fx, inv_dx):
-    """(w, dw/dx_p) of :func:`node_weight` for the particle position x_p (fx = x_p/dx - base):
-    dw/dx_p,d = N'_{off_d}(fx_d) prod_{e != d} N_{off_e}(fx_e) / dx with N'_0 = -(1.5 - f),
-    N'_1 = -2 (f - 1), N'_2 = f - 0.5 (the stencil base is piecewise constant in x_p)."""
+    """(w, dw/dx_p) of stencil node ``off`` (vec3 i32, each 0..2) for the particle position x_p
+    (fx = x_p/dx - base): w = prod_d N_{off_d}(fx_d), dw/dx_p,d = N'_{off_d}(fx_d)
+    prod_{e != d} N_{off_e}(fx_e) / dx (:func:`axis_weights`, :func:`axis_weight_derivatives`;
+    the stencil base is piecewise constant in x_p)."""
+    w0, w1, w2 = axis_weights(fx)
+    d0, d1, d2 = axis_weight_derivatives(fx)
     n = ti.Vector.zero(ti.f64, 3)
     dn = ti.Vector.zero(ti.f64, 3)
     for d in ti.static(range(3)):
-        f = fx[d]
-        n[d] = ti.select(off[d] == 0, 0.5 * (1.5 - f) ** 2,
-                         ti.select(off[d] == 1, 0.75 - (f - 1.0) ** 2, 0.5 * (f - 0.5) ** 2))
-        dn[d] = ti.select(off[d] == 0, f - 1.5, ti.select(off[d] == 1, -2.0 * (f - 1.0), f - 0.5))
+        n[d] = ti.select(off[d] == 0, w0[d], ti.select(off[d] == 1, w1[d], w2[d]))
+        dn[d] = ti.select(off[d] == 0, d0[d], ti.select(off[d] == 1, d1[d], d2[d]))
     w = n[0] * n[1] * n[2]
     return w, inv_dx * ti.Vector([dn[0] * n[1] * n[2], n[0] * dn[1] * n[2], n[0] * n[1] * dn[2]])
 

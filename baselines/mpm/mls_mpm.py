@@ -380,11 +380,16 @@ class MPMSolver:
     def _gather_args(self, s_in):
         return (s_in, self.x, self.grid_v, self._origin, 1.0 / self.model.dx, self.v_g, self.C_g)
 
+    def _particle_floor_args(self):
+        """(particle floor compiled in, floor z m, friction) of the G2P kernels: the particle
+        projection of floor_mode "particle", also the guard of "contact"."""
+        has_floor, fz, fr = self._floor_args()
+        return has_floor and self.model.floor_mode != "grid", fz, fr
+
     def _advect_args(self, s_in, s_out, dt):
         m = self.model
-        has_floor, fz, fr = self._floor_args()
         return (s_in, s_out, self.x, self.v, self.C, self.v_g, self.C_g, self.fixed, self.x_rest, self._origin,
-                m.dx, *(int(k) for k in m.shape), dt, has_floor and m.floor_mode != "grid", fz, fr)
+                m.dx, *(int(k) for k in m.shape), dt, *self._particle_floor_args())
 
     def grid_update(self, dt: float):
         """Grid velocities from the P2G momentum and mass, gravity and the grid boundary conditions."""
@@ -392,10 +397,8 @@ class MPMSolver:
 
     def g2p(self, s_in: int, s_out: int, dt: float):
         """Grid-to-particle: slot ``s_out``'s x, v, C from the grid velocities and slot ``s_in``."""
-        m = self.model
-        has_floor, fz, fr = self._floor_args()
-        K.g2p(s_in, s_out, self.x, self.v, self.C, self.grid_v, self.fixed, self.x_rest, self._origin, 1.0 / m.dx, dt,
-              has_floor and m.floor_mode != "grid", fz, fr)
+        K.g2p(s_in, s_out, self.x, self.v, self.C, self.grid_v, self.fixed, self.x_rest, self._origin,
+              1.0 / self.model.dx, dt, *self._particle_floor_args())
 
     def _contact_args(self, s_in, dt):
         m = self.model
