@@ -114,6 +114,11 @@ SCENES: dict[str, SceneSpec] = {s.name: s for s in [
               "point-cloud variant of cabinet (same points and motion)",
               dict(_CAB), n_points=1000, seed=5, novel_force=(0.0, -8.0, 0.0),
               novel_desc="8 N pull (-y, outward) on the door handle, under gravity"),
+    SceneSpec("cabinet_2000", "cabinet", "mesh",
+              "cabinet at the size of the end-to-end speed and memory targets: 2000 sample points, "
+              "50 observed + 30 future + 50 novel frames (not a table column)",
+              dict(_CAB, mesh=True), n_points=2000, seed=5, n_observed=50, n_future=30, n_novel=50,
+              novel_force=(0.0, -8.0, 0.0), novel_desc="8 N pull (-y, outward) on the door handle, under gravity"),
     SceneSpec("multi_object", "multi_object", "points",
               "five separate rigid bodies (box, sphere, cylinder, capsule, plank) released above a floor; "
               "they fall, collide and settle",

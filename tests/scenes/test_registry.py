@@ -90,8 +90,12 @@ def test_registry_is_data():
     assert SCENES["robot_arm"].representation == SCENES["cabinet"].representation == "mesh"
     for n in ("rope", "robot_arm_pc", "cabinet_pc", "multi_object"):
         assert SCENES[n].representation == "points"
-    for spec in SCENES.values():
-        assert 800 <= spec.n_points <= 1500
+    for name in TABLE_SCENES:  # the paper's scale (~1000 points)
+        assert 800 <= SCENES[name].n_points <= 1500
+    # the end-to-end target size: 2000 points, 50 + 30 + 50 frames
+    big = SCENES["cabinet_2000"]
+    assert (big.n_points, big.n_observed, big.n_future, big.n_novel) == (2000, 50, 30, 50)
+    assert big.name not in TABLE_SCENES
     # the hash changes with the spec
     a = SCENES["rope"]
     assert a.digest() != dataclasses.replace(a, seed=a.seed + 1).digest()
