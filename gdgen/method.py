@@ -23,13 +23,16 @@ class ReducedMethodConfig:
 
     ``fit``: overrides of :class:`gdgen.fit.FitConfig` (its ``preset`` follows ours);
     ``solver``: overrides of :class:`gdgen.sim.SolverConfig`; ``calib``: overrides of
-    :class:`gdgen.sim.calibrate.CalibConfig`; ``calibrate``: False keeps s = 1, gamma = 0
+    :class:`gdgen.sim.calibrate.CalibConfig`; ``future``: overrides of
+    :class:`gdgen.sim.future.FutureConfig` (the future rollout's start, settled-scene
+    equilibrium and blow-up guard); ``calibrate``: False keeps s = 1, gamma = 0
     (s = stiffness_scale, gamma = damping then)."""
 
     preset: str = "default"
     fit: dict = field(default_factory=dict)
     solver: dict = field(default_factory=dict)
     calib: dict = field(default_factory=dict)
+    future: dict = field(default_factory=dict)
     calibrate: bool = True
     calibrate_future: bool = True   # separate (s, gamma) for the future rollout (continuation fit)
     stiffness_scale: float = 1.0
@@ -52,8 +55,9 @@ class ReducedMethodConfig:
             raise ValueError(f"unknown preset '{cfg.preset}' (use 'default' or 'quick')")
         from gdgen.sim.calibrate import CalibConfig
         from gdgen.sim.config import SolverConfig
+        from gdgen.sim.future import FutureConfig
 
-        for key, klass in (("solver", SolverConfig), ("calib", CalibConfig)):
+        for key, klass in (("solver", SolverConfig), ("calib", CalibConfig), ("future", FutureConfig)):
             sub = getattr(cfg, key)
             if not isinstance(sub, dict):
                 raise ValueError(f"config '{key}': expected a dict of overrides, got {type(sub).__name__}")
@@ -73,6 +77,10 @@ class ReducedMethodConfig:
             raise ValueError(f"config solver.damping: expected a finite number >= 0, got {sv['damping']!r}")
         if not (np.isfinite(cfg.stiffness_scale) and cfg.stiffness_scale > 0) or not cfg.damping >= 0:
             raise ValueError("config stiffness_scale must be > 0 and damping >= 0")
+        try:
+            FutureConfig(**cfg.future).validate()
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"config future: {exc}") from None
         return cfg
 
 
@@ -160,7 +168,10 @@ def fit_reduced(name: str, scene, model, cfg: ReducedMethodConfig, info: dict, s
                      "future_calibration_loss": cal_future["loss"],
                      "future_calibration_time_s": cal_future["time_s"],
                      "future_calibration_fallback": cal_future.get("fallback")})
-    payload = {"model": model, "solver_cfg": solver_cfg, "future_cfg": future_cfg, "fit": info.pop("_fit", None)}
+    from gdgen.sim.future import FutureConfig
+
+    payload = {"model": model, "solver_cfg": solver_cfg, "future_cfg": future_cfg,
+               "future": FutureConfig(**cfg.future).validate(), "fit": info.pop("_fit", None)}
     return Fitted(method=name, payload=payload, info=info)
 
 
@@ -171,8 +182,15 @@ def rollout_reduced(fitted: Fitted, scene, segment: str) -> np.ndarray:
     cfg = fitted.payload["solver_cfg"]
     if segment == "future":
         cfg = fitted.payload.get("future_cfg", cfg)
-    res = segment_rollout(fitted.payload["model"], scene, segment, cfg)
+    res = segment_rollout(fitted.payload["model"], scene, segment, cfg, future=fitted.payload.get("future"))
     fitted.info.setdefault("newton", {})[segment] = dict(res.stats.summary(), time_s=time.perf_counter() - t0)
+    if segment == "future" and res.report:  # the start estimate, settled detection and blow-up guard
+        fitted.info["future_start"] = res.report
+        if res.report.get("blowup"):
+            note = f"future rollout held at its start pose (blow-up: {res.report['blowup']})"
+            skipped = fitted.info.setdefault("skipped", [])
+            if note not in skipped:
+                skipped.append(note)
     fitted.payload.setdefault("Zs", {})[segment] = res.Z  # (T,3,K) for covariances()
     return check_rollout(res.points, scene, segment)
 

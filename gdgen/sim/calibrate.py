@@ -33,12 +33,12 @@ what was done under ``"fallback"`` (None when the plain search succeeded) and wh
 settings the rollouts need under ``"solver_overrides"``. ``fallback=False`` raises
 :class:`gdcore.methods.Diverged` instead.
 
-Future rollouts start from the least-squares projection of the last two observed frames onto
-the reduced DOFs, Z_t = argmin |phi(Z) - x_t|^2_M, with the backward-Euler velocity
-(Z_T - Z_{T-1}) / dt (untracked observations: the end state of the simulated observed window
-instead), and use their own (s, gamma) from :func:`calibrate_continuation`: the same search
-scoring rollouts started from the projected middle frame of the observed window against its
-second half.
+Future rollouts start from the least-squares projection of the last observed frame onto the
+reduced DOFs, Z_T = argmin |phi(Z) - x_T|^2_M, with a velocity fitted to the last frames, held
+when the scene has settled (:mod:`gdgen.sim.future`; untracked observations: the end state of
+the simulated observed window instead), and use their own (s, gamma) from
+:func:`calibrate_continuation`: the same search scoring rollouts started from the projected
+middle frame of the observed window against its second half.
 """
 from __future__ import annotations
 
@@ -52,6 +52,7 @@ from scipy.optimize import minimize_scalar
 from gdcore.methods import Diverged
 from gdcore.metrics import score_segment
 from gdgen.sim.config import SolverConfig
+from gdgen.sim.future import FutureConfig, estimate_start, rollout_future
 from gdgen.sim.integrator import State
 from gdgen.sim.reduced_solver import ReducedSolver
 from gdgen.sim.rollout import RolloutResult
@@ -350,10 +351,13 @@ def calibrate_continuation(model, scene, solver_cfg: SolverConfig, calib: CalibC
                      center_scale=None if main is None else main["stiffness_scale"])
 
 
-def segment_rollout(model, scene, segment: str, solver_cfg: SolverConfig, progress: bool = False) -> RolloutResult:
+def segment_rollout(model, scene, segment: str, solver_cfg: SolverConfig, progress: bool = False,
+                    future: FutureConfig | None = None) -> RolloutResult:
     """Physics rollout of ``segment`` ('observed' | 'future' | 'novel') on the sample points with
     a fresh solver: a :class:`RolloutResult` (points (T,N,3) m, DOFs (T,3,K), Newton statistics).
-    observed / novel start from rest (frame 0 = rest); future continues from :func:`end_state`."""
+    observed / novel start from rest (frame 0 = rest); future continues from the last observed
+    frames (:func:`gdgen.sim.future.rollout_future` with ``future``, default
+    :class:`FutureConfig`; untracked observations: from the end of the simulated observed window)."""
     seg = scene.segment(segment)
     if seg is None:
         raise ValueError(f"scene '{scene.name}' has no '{segment}' segment")
@@ -362,16 +366,19 @@ def segment_rollout(model, scene, segment: str, solver_cfg: SolverConfig, progre
     if segment in ("observed", "novel"):
         return solver.simulate(seg.n_frames, solver.control(seg.gravity, seg.external_force(N)), progress=progress)
     g = seg.gravity if seg.gravity is not None else scene.observed.gravity
-    return solver.simulate(seg.n_frames, solver.control(g, seg.external_force(N)), end_state(solver, scene),
-                           include_start=False, progress=progress)
-
-
-def end_state(solver: ReducedSolver, scene) -> State:
-    """State (Z_T, V_T) at the end of the observed window (see module docstring)."""
+    control = solver.control(g, seg.external_force(N))
     obs = scene.observed
     if obs.tracked and obs.n_frames >= 2:
-        Z1 = solver.project_points(obs.points[-1])
-        Z0 = solver.project_points(obs.points[-2])
-        return State(Z1, (Z1 - Z0) / scene.dt)
+        return rollout_future(solver, scene, seg.n_frames, control, future, progress=progress)
+    return solver.simulate(seg.n_frames, control, end_state(solver, scene), include_start=False, progress=progress)
+
+
+def end_state(solver: ReducedSolver, scene, future: FutureConfig | None = None) -> State:
+    """State (Z_T, V_T) at the end of the observed window: tracked, the start estimate of
+    :func:`gdgen.sim.future.estimate_start`; untracked,
+    the end of the observed window simulated from rest."""
+    obs = scene.observed
+    if obs.tracked and obs.n_frames >= 2:
+        return estimate_start(solver, scene, future or FutureConfig()).state
     res = solver.simulate(obs.n_frames, solver.control(obs.gravity, obs.external_force(scene.n_points)))
     return State(res.Z[-1], res.V[-1])

@@ -3,7 +3,7 @@ returned as a :class:`RolloutResult` (trajectory, positions, the rollout's stati
 it stopped early if it diverged)."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from threadpoolctl import threadpool_limits
@@ -19,13 +19,15 @@ class RolloutResult:
 
     Z (T,3,K), V (T,3,K): DOFs and their velocities per frame; points (T,N,3) m: the sample
     points; stats: this rollout's Newton statistics; diverged: None, or the reason the rollout
-    stopped (the frames before it are kept)."""
+    stopped (the frames before it are kept); report: what a continuation's start estimate and
+    blow-up guard did (:func:`gdgen.sim.future.rollout_future`), else empty."""
 
     Z: np.ndarray
     V: np.ndarray
     points: np.ndarray
     stats: SolverStats
     diverged: str | None = None
+    report: dict = field(default_factory=dict)
 
 
 def simulate(solver, n_frames: int, control: Control, state0: State | None = None, include_start: bool = True,
