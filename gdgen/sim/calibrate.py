@@ -85,6 +85,9 @@ class CalibConfig:
     # quick preset on the loaded 2-core machine: 4.8 s (sequential) vs 54 s, future Chamfer
     # 2.5e-4 vs 1.5e-4
     joint_future: bool = False
+    # where the continuations of calibrate_continuation start, as fractions of the observed
+    # window (several: their losses averaged)
+    future_starts: tuple = (0.5,)
     joint_decades: float = 0.1      # half-width (decades of s) of a profile's Brent bracket
     joint_xtol: float = 1e-3        # Brent tolerance on log10 s
     joint_max_eval: int = 20        # cap on rollouts per Brent search (it stops at joint_xtol first, ~10)
@@ -162,12 +165,18 @@ class _Search:
         self.cache: dict[tuple[float, float], tuple[float, int, float]] = {}
 
     def score(self, log_s: float, gamma: float = 0.0) -> tuple[float, int, float]:
+        """(loss, frames finite, partial loss) of a candidate; with several start frames the
+        mean loss over their continuations (+inf if one diverged), the fewest frames finite and
+        the mean partial loss."""
         key = (round(float(log_s), 9), float(gamma))
         if key not in self.cache:
             self.solver.set_stiffness_scale(10.0**log_s)
             self.solver.set_damping(gamma)
-            n = None if self.start > 0 else self.calib.calib_frames
-            self.cache[key] = _window_score(self.solver, self.scene, n, self.start)
+            starts = self.start if isinstance(self.start, tuple) else (self.start,)
+            parts = [_window_score(self.solver, self.scene, None if st > 0 else self.calib.calib_frames, st)
+                     for st in starts]
+            self.cache[key] = parts[0] if len(parts) == 1 else (
+                float(np.mean([p[0] for p in parts])), min(p[1] for p in parts), float(np.mean([p[2] for p in parts])))
         return self.cache[key]
 
     def loss(self, log_s: float, gamma: float = 0.0) -> float:
@@ -269,7 +278,7 @@ def _search(search: _Search, grid: np.ndarray, gammas: list[float]) -> dict:
     return out
 
 
-def calibrate(model, scene, solver_cfg: SolverConfig, calib: CalibConfig | None = None, start: int = 0,
+def calibrate(model, scene, solver_cfg: SolverConfig, calib: CalibConfig | None = None, start: int | tuple = 0,
               damping_grid=None, center_scale: float | None = None) -> dict:
     """Fit the stiffness scale s and the damping gamma (s) on ``scene.observed`` (module docstring).
 
@@ -279,7 +288,7 @@ def calibrate(model, scene, solver_cfg: SolverConfig, calib: CalibConfig | None 
     ``fallback`` (None, or what the fallback did), ``solver_overrides`` (SolverConfig fields the
     rollouts need, {} without fallback), ``reference_scale``, ``start_frame``, the grid and its
     losses. ``start`` > 0: score continuations from projected frame ``start`` (see
-    :func:`observed_loss`). ``center_scale``: the grid centre (default :func:`reference_scale`).
+    :func:`observed_loss`); a tuple of frames: the mean of their continuations' losses. ``center_scale``: the grid centre (default :func:`reference_scale`).
     Raises Diverged when every candidate diverges and ``calib.fallback`` is False."""
     calib = calib or CalibConfig()
     t0 = time.perf_counter()
@@ -314,7 +323,7 @@ def calibrate(model, scene, solver_cfg: SolverConfig, calib: CalibConfig | None 
             # most frames finite, then the lower error over them, then the closer to s0
             (ls, g), (_, n_ok, part) = max(searches[-1].cache.items(), key=lambda kv: (
                 kv[1][1], -kv[1][2], -abs(kv[0][0] - math.log10(s0)), -kv[0][1]))
-            T = scene.observed.n_frames - start
+            T = scene.observed.n_frames - (max(start) if isinstance(start, tuple) else start)
             res.update(log_s=ls, damping=g, partial_loss=part, frames_finite=n_ok)
             how = (f"{n_ok} of {T} frames, loss {part:.3g} over them" if np.isfinite(part)
                    else "every one diverged in its first step")
@@ -334,8 +343,9 @@ def calibrate(model, scene, solver_cfg: SolverConfig, calib: CalibConfig | None 
 def calibrate_continuation(model, scene, solver_cfg: SolverConfig, calib: CalibConfig | None = None,
                            main: dict | None = None) -> dict | None:
     """Calibration for the future rollout: the same search, scoring rollouts that start from
-    the projected state of the middle observed frame (with its finite-difference velocity)
-    against the rest of the observed window, with a wider damping grid (up to 30 dt: heavy
+    the projected state of observed frames (with their finite-difference velocity) against the
+    rest of the observed window (the frames at the fractions ``calib.future_starts`` of the
+    window, their losses averaged), with a wider damping grid (up to 30 dt: heavy
     damping is how a physics rollout can hold a pose). None when the observation is
     untracked or too short (the future then uses the main calibration). With ``main`` (the
     result of :func:`calibrate`), the stiffness search spans +-1 decade around its scale."""
@@ -346,7 +356,9 @@ def calibrate_continuation(model, scene, solver_cfg: SolverConfig, calib: CalibC
     if main is not None:  # search +-1 decade around the main calibration, cheaper
         calib = replace(calib, decades=1.0, n_grid=max(3, calib.n_grid // 2 + 1), n_golden=max(1, calib.n_golden // 2))
     calib = replace(calib, joint=calib.joint and calib.joint_future)
-    return calibrate(model, scene, solver_cfg, calib, start=obs.n_frames // 2,
+    T = obs.n_frames
+    starts = tuple(sorted({min(max(1, int(f * T)), T - 3) for f in calib.future_starts}))
+    return calibrate(model, scene, solver_cfg, calib, start=starts[0] if len(starts) == 1 else starts,
                      damping_grid=tuple(calib.damping_grid) + (3.0, 10.0, 30.0),
                      center_scale=None if main is None else main["stiffness_scale"])
 

@@ -180,3 +180,23 @@ def test_invalid_future_settings_are_rejected_by_name(bad):
     key = next(iter(bad))
     with pytest.raises(ValueError, match=key):
         ReducedMethodConfig.from_dict({"future": bad})
+
+
+def test_continuation_calibration_over_several_starts_scores_the_mean_of_their_losses():
+    """CalibConfig.future_starts: the continuation calibration starts rollouts at each fraction
+    of the observed window and scores a candidate by the mean of their losses."""
+    from gdgen.sim.calibrate import CalibConfig, calibrate_continuation, make_solver, observed_loss
+
+    model, fixed = _cantilever()
+    scene = synthetic_scene(replace(model, E=model.E * 3.0), fixed, n_obs=20, n_future=2, n_novel=2,
+                            damping=0.3 * DT)
+    calib = CalibConfig(n_grid=5, n_golden=2, future_starts=(0.5, 0.75))
+    cfg = SolverConfig(n_cubature=10**9)
+    cal = calibrate_continuation(model, scene, cfg, calib)
+    assert cal["start_frame"] == (10, 15)
+    solver = make_solver(model, scene, replace(cfg, n_cubature=calib.calib_cubature, max_iter=calib.calib_max_iter))
+    solver.set_stiffness_scale(cal["stiffness_scale"])
+    solver.set_damping(cal["damping"])
+    losses = [observed_loss(solver, scene, start=st) for st in (10, 15)]
+    assert np.isfinite(cal["loss"]) and losses[0] != losses[1]
+    assert cal["loss"] == pytest.approx(np.mean(losses), rel=1e-9)
