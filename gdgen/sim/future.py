@@ -73,7 +73,8 @@ class FutureConfig:
     residual: bool = True
     # a diverged rollout is run again with this many x the substeps per frame (1: no retry)
     retry_substeps: int = 4
-    # blow-up: a point displaced by more than this x L from the start (0: only divergence)
+    # blow-up: a point displaced by more than this x L from the start (0: only divergence); the
+    # zoo's future rollouts move up to 0.87 L
     max_motion: float = 3.0
     # what a blow-up gives: "hold" (the start pose held, reported) or "raise" (Diverged)
     on_blowup: str = "hold"
