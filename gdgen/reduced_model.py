@@ -30,7 +30,10 @@ class ReducedModel:
     E (N,4) Pa = [E_iso, E_aniso_1..3] (zeros for isotropic-only models); nu Poisson ratio;
     axes (3,3) rows a_k of the anisotropy directions (world axes by default);
     joint_anchors: None or {"points" (k,3) m, "w" (k,J+1)}: points pinned in simulation like fixed
-    points (joint anchors inferred from an observation, :mod:`gdgen.fit.anchors`).
+    points (joint anchors inferred from an observation, :mod:`gdgen.fit.anchors`), and for a
+    prismatic joint "slide_direction" (3,), "slide_range" (2,) m, "slide_points" (P,3) m,
+    "slide_w" (P,J+1): points whose motion off the direction is penalised
+    (:func:`gdgen.sim.system.slide_penalty`).
     """
 
     rest_points: np.ndarray

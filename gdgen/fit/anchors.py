@@ -27,26 +27,49 @@ from __future__ import annotations
 
 import numpy as np
 
+from gdcore.geometry import nearest
+
 
 def detect_joint(rest: np.ndarray, frames: np.ndarray, fixed: np.ndarray, diag: float,
-                 still: float = 0.02) -> tuple[dict | None, str]:
+                 still: float = 0.02, detection: str = "kinematic") -> tuple[dict | None, str]:
     """The joint to the fixed body seen in a tracked observation (needs no eigenmodes, so the
     fit can decide before training whether to gate the modes).
 
     rest (N,3) m; frames (T,N,3) m tracked positions; fixed (N,) bool; diag (m) bbox diagonal;
-    still: see the module docstring. Returns ({"points": (k,3) m, "kind": "line" |
-    "point", "still": (N,) bool} or None, a one-line reason)."""
+    still: see the module docstring. First the still points (:func:`still_joint`); where they
+    show no joint and ``detection`` is "kinematic", the rigid motion of the part next to the
+    fixed body (:func:`kinematic_joint`: also prismatic joints and hinges whose axis no sample
+    point lies near, which have no still points); "still": the still points only. Returns
+    ({"points": (k,3) m, "kind": "line" | "point" | "slide", "still": (N,) bool, ...} or None,
+    a one-line reason)."""
+    if detection not in ("kinematic", "still"):
+        raise ValueError(f"detect_joint: detection must be 'kinematic' or 'still', got {detection!r}")
+    joint, why = still_joint(rest, frames, fixed, diag, still)
+    if joint is not None or detection == "still" or why in _NO_MOTION:
+        return joint, why
+    joint2, why2 = kinematic_joint(np.asarray(rest, float), np.asarray(frames, float), np.asarray(fixed, bool),
+                                   diag, still)
+    return (joint2, why2) if joint2 is not None else (None, f"{why}; {why2}")
+
+
+_NO_MOTION = ("no fixed points to be jointed to", "nothing moves in the observation")
+
+
+def still_joint(rest: np.ndarray, frames: np.ndarray, fixed: np.ndarray, diag: float,
+                still: float = 0.02) -> tuple[dict | None, str]:
+    """The joint from the still non-fixed points (see the module docstring); arguments and
+    result as :func:`detect_joint`."""
     rest = np.asarray(rest, float)
     frames = np.asarray(frames, float)
     if frames.ndim != 3 or frames.shape[1:] != rest.shape:
         raise ValueError(f"detect_joint: frames must be (T,{len(rest)},3) tracked positions, got {frames.shape}")
     fixed = np.asarray(fixed, bool)
     if not fixed.any():
-        return None, "no fixed points to be jointed to"
+        return None, _NO_MOTION[0]
     disp = np.linalg.norm(frames - rest[None], axis=2).max(0)
     moving_part = ~fixed
     if disp[moving_part].max(initial=0.0) < still * diag:
-        return None, "nothing moves in the observation"
+        return None, _NO_MOTION[1]
     cand = moving_part & (disp < still * diag)
     n = int(cand.sum())
     if n == 0:
@@ -70,6 +93,106 @@ def detect_joint(rest: np.ndarray, frames: np.ndarray, fixed: np.ndarray, diag: 
     return {"points": pts, "kind": kind, "still": cand}, f"{kind} joint from {n} still points"
 
 
+
+def rigid_motion(P0: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Least-squares rigid motion (Kabsch) x = R X + t from points P0 (n,3) m to P (n,3) m:
+    (R (3,3), t (3,) m, rms residual m)."""
+    c0, c = P0.mean(0), P.mean(0)
+    U, _, Vt = np.linalg.svd((P0 - c0).T @ (P - c))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    t = c - R @ c0
+    res = P - (P0 @ R.T + t)
+    return R, t, float(np.sqrt(np.mean(np.sum(res ** 2, 1))))
+
+
+def kinematic_joint(rest: np.ndarray, frames: np.ndarray, fixed: np.ndarray, diag: float, still: float = 0.02,
+                    near: float = 0.1) -> tuple[dict | None, str]:
+    """The joint of the rigid part next to the fixed body, from its observed motion.
+
+    The non-fixed points within ``near`` x diagonal of the fixed body's nearest approach (at
+    least 8) are that part's sample; a least-squares rigid motion (R_t, t_t) per frame must
+    fit them to ``still`` x diagonal (rms), else there is no rigid part (a soft body). The
+    part is every non-fixed point that follows (R_t, t_t) to that tolerance over the whole
+    window. Then, with ``tol`` = ``still`` x diagonal:
+
+    - the part does not move (max |t_t| and rotation arm < ``tol``): no joint;
+    - it does not turn (max_t angle(R_t) x the part's rms radius < ``tol``): translations on
+      a line (rms distance of the centroid path from its principal line < ``tol``) are a
+      prismatic joint (``"slide"``: direction d, the range [min, max] of the centroid's
+      travel along d), else none;
+    - it turns: the point p that moves least, argmin sum_t |(R_t - I) p + t_t|^2 (nearest to
+      the part's centroid where that is not unique), must stay within ``tol`` (rms), else no
+      joint (a part that floats). If the rotation axes agree (every point of the line through
+      p along the mean axis a, over the part's extent along a, stays within ``tol``), a hinge
+      (``"line"``: 3 anchor points on that line), else a ball joint at p (``"point"``).
+
+    Returns (joint dict as :func:`detect_joint`'s, plus "part" (N,) bool, and for a slide
+    "direction" (3,) and "range" (2,) m; or None, reason)."""
+    tol = still * diag
+    mov = ~fixed
+    iv = np.flatnonzero(mov)
+    d, _ = nearest(rest[iv], rest[fixed])
+    sel = iv[d <= d.min() + near * diag]
+    if len(sel) < 8:
+        sel = iv[np.argsort(d)[:min(8, len(iv))]]
+    if len(sel) < 4:
+        return None, f"{len(sel)} moving points next to the fixed body: too few for a rigid motion"
+    P0 = rest[sel]
+    fits = [rigid_motion(P0, f[sel]) for f in frames]
+    worst = max(r for _, _, r in fits)
+    if worst > tol:
+        return None, (f"the moving points next to the fixed body do not move rigidly (rms residual "
+                      f"{worst / diag:.3f} x diagonal)")
+    R = np.stack([f[0] for f in fits])
+    t = np.stack([f[1] for f in fits])
+    pred = np.einsum("tab,nb->tna", R, rest) + t[:, None]
+    part = mov & (np.linalg.norm(frames - pred, axis=2).max(0) < tol)
+    c = rest[part].mean(0)
+    radius = float(np.sqrt(np.mean(np.sum((rest[part] - c) ** 2, 1))))
+    ang = np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0))
+    shift = np.linalg.norm(frames[:, part].mean(1) - c, axis=1)
+    if shift.max() < tol and ang.max() * radius < tol:
+        return None, "the part next to the fixed body does not move"
+    base = {"part": part, "still": _mask(len(rest), sel)}
+    if ang.max() * radius < tol:
+        u = frames[:, part].mean(1) - c                        # (T,3) centroid path
+        _, sv, vt = np.linalg.svd(u, full_matrices=False)
+        perp = float(np.sqrt(np.sum(sv[1:] ** 2) / len(u)))
+        if perp > tol:
+            return None, f"the part translates off a line (rms {perp / diag:.3f} x diagonal): not a prismatic joint"
+        dvec = vt[0] * np.sign(u[np.argmax(np.abs(u @ vt[0]))] @ vt[0])
+        s = u @ dvec
+        return dict(base, kind="slide", points=np.zeros((0, 3)), direction=dvec,
+                    range=np.array([min(0.0, s.min()), s.max()])), \
+            f"prismatic joint from {int(part.sum())} rigidly moving points (travel {s.max():.3g} m)"
+    A = np.concatenate(list(R - np.eye(3)[None]), 0)          # (3T,3)
+    b = -np.concatenate(list(t + (R - np.eye(3)[None]) @ c), 0)
+    q = np.linalg.lstsq(A, b, rcond=1e-6)[0]
+    p = c + q
+    drift = float(np.sqrt(np.mean(np.sum(((R - np.eye(3)[None]) @ p + t) ** 2, 1))))
+    if drift > tol:
+        return None, f"the part turns about no fixed point (rms drift {drift / diag:.3f} x diagonal): not a joint"
+    big = ang > 0.5 * ang.max()
+    ax = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], 1)[big]
+    ax = ax / np.maximum(np.linalg.norm(ax, axis=1, keepdims=True), 1e-30)
+    ax = ax * np.sign(ax @ ax[0])[:, None]
+    a = ax.mean(0)
+    a = a / np.linalg.norm(a)
+    sa = (rest[part] - p) @ a
+    line = p[None] + np.linspace(sa.min(), sa.max(), 3)[:, None] * a[None]
+    off = np.linalg.norm(np.einsum("tab,nb->tna", R - np.eye(3)[None], line) + t[:, None], axis=2).max()
+    if off < tol:
+        return dict(base, kind="line", points=line), f"hinge joint from {int(part.sum())} rigidly moving points"
+    return dict(base, kind="point", points=p[None]), f"ball joint from {int(part.sum())} rigidly moving points"
+
+
+def _mask(n: int, idx: np.ndarray) -> np.ndarray:
+    m = np.zeros(n, bool)
+    m[idx] = True
+    return m
+
+
 def anchor_weights(joint: dict, rest: np.ndarray, w: np.ndarray) -> np.ndarray:
     """w (k,J+1) at the joint's anchor points: inverse-distance mean over the 3 nearest still
     points (the moving part's weights; the fixed body's may be gated to 0 right next to it)."""
@@ -84,12 +207,27 @@ def anchor_weights(joint: dict, rest: np.ndarray, w: np.ndarray) -> np.ndarray:
     return np.einsum("ak,akj->aj", inv, Wc[nn]) / inv.sum(1, keepdims=True)
 
 
+def model_anchors(joint: dict, rest: np.ndarray, w: np.ndarray) -> dict:
+    """The model's joint anchors for ``joint`` (:func:`detect_joint`) given the modes w (N,J+1)
+    on the rest points (N,3) m: {"points" (k,3) m, "w" (k,J+1)} pinned in simulation (none for
+    a slide), and for a prismatic joint "slide_direction" (3,), "slide_range" (2,) m,
+    "slide_points" (P,3) m and "slide_w" (P,J+1): the part's sample points, whose motion off
+    the direction is penalised (:class:`gdgen.sim.system.ReducedSystem`)."""
+    J1 = np.asarray(w).shape[1]
+    if joint["kind"] == "slide":
+        part = joint["part"]
+        return {"points": np.zeros((0, 3)), "w": np.zeros((0, J1)),
+                "slide_direction": np.asarray(joint["direction"], float),
+                "slide_range": np.asarray(joint["range"], float),
+                "slide_points": np.asarray(rest, float)[part], "slide_w": np.asarray(w, float)[part]}
+    return {"points": np.asarray(joint["points"], float), "w": anchor_weights(joint, rest, w)}
+
+
 def observed_anchors(rest: np.ndarray, frames: np.ndarray, w: np.ndarray, fixed: np.ndarray, diag: float,
-                     still: float = 0.02) -> tuple[dict | None, str]:
-    """:func:`detect_joint` + :func:`anchor_weights`: ({"points" (k,3) m, "w" (k,J+1), "kind",
-    "n_still"} or None, reason)."""
-    joint, why = detect_joint(rest, frames, fixed, diag, still)
+                     still: float = 0.02, detection: str = "kinematic") -> tuple[dict | None, str]:
+    """:func:`detect_joint` + :func:`model_anchors`: (the model's anchors + "kind", "n_still"
+    or None, reason)."""
+    joint, why = detect_joint(rest, frames, fixed, diag, still, detection)
     if joint is None:
         return None, why
-    return {"points": joint["points"], "w": anchor_weights(joint, rest, w), "kind": joint["kind"],
-            "n_still": int(joint["still"].sum())}, why
+    return dict(model_anchors(joint, rest, w), kind=joint["kind"], n_still=int(joint["still"].sum())), why

@@ -77,6 +77,17 @@ class FitConfig:
     # (gdgen.method.ReducedMethodConfig.joint_selection).
     joint_anchors: bool = True
     anchor_still: float = 0.02
+    # how the joint is found (gdgen.fit.anchors.detect_joint; an addition to the paper):
+    # "kinematic", where the still points show no joint, from the rigid motion of the part next
+    # to the fixed body (gdgen.fit.anchors.kinematic_joint): a prismatic joint (the part
+    # translates on a line; its motion off the line is penalised in simulation,
+    # gdgen.sim.system.slide_penalty, and its observed travel is its range,
+    # SolverConfig.joint_limits), a hinge / ball joint (it turns about a fixed line / point:
+    # anchors there); "still": the still points only. With a joint the modes get the hard
+    # Dirichlet gate, so pinning the fixed body leaves the part its DOF. Measured (quick preset,
+    # seed 0, docs/decisions.md "Joints without still points"): drawer-slide-limit-s0 physics
+    # end displacement / observed 0.00 -> 1.03 (observed Chamfer ratio 1.00 -> see there).
+    joint_detection: str = "kinematic"
     # which energy terms also train theta_w and T: "all" (the paper: every term trains
     # everything), "positive" (W(T_pos) only; 1/W(T_neg) trains theta_E only), "field" (W(T_pos)
     # trains theta_w, not T), "field_contrast" (both terms train theta_w, not T) or "none" (energy
@@ -148,6 +159,8 @@ class FitConfig:
         if not (isinstance(self.anchor_still, (int, float)) and math.isfinite(self.anchor_still)
                 and 0 < self.anchor_still < 1):
             bad("anchor_still", "a fraction of the bbox diagonal in (0, 1)")
+        if self.joint_detection not in ("kinematic", "still"):
+            bad("joint_detection", "'kinematic' or 'still'")
 
     @staticmethod
     def preset(name: str = "default", **overrides) -> "FitConfig":

@@ -69,7 +69,7 @@ def save_model(path, result, scene=None) -> None:
         "scene_name": result.scene_name or (scene.name if scene is not None else ""),
         "scene_source": result.scene_source or (getattr(scene, "source", "") if scene is not None else ""),
         "joint_anchors": None if result.joint_anchors is None else {
-            k: torch.as_tensor(np.asarray(result.joint_anchors[k], np.float64)) for k in ("points", "w")},
+            k: torch.as_tensor(np.asarray(v, np.float64)) for k, v in result.joint_anchors.items()},
     }
     tmp, commit = atomic_path(path)
     try:

@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from gdcore.geometry import median_spacing
-from gdgen.fit.anchors import anchor_weights, detect_joint
+from gdgen.fit.anchors import detect_joint, model_anchors
 from gdgen.fit.config import FitConfig
 from gdgen.fit.eigenmodes import EigenmodeField, evaluate
 from gdgen.fit.energy import energy_terms
@@ -76,7 +76,7 @@ class FitResult:
     fingerprint: str = ""
     scene_name: str = ""
     scene_source: str = ""
-    joint_anchors: dict | None = None  # joint anchors {"points" (k,3), "w" (k,J+1)} (gdgen.fit.anchors)
+    joint_anchors: dict | None = None  # joint anchors (gdgen.fit.anchors.model_anchors)
 
     @property
     def n_handles(self) -> int:
@@ -115,7 +115,7 @@ class FitResult:
                             volume=np.array(self.volume, float), mass=np.array(self.mass, float),
                             E=np.array(self.E, float), nu=float(self.nu), axes=np.array(self.axes, float),
                             info=info, joint_anchors=None if self.joint_anchors is None else
-                            {"points": np.array(self.joint_anchors["points"], float), "w": np.array(self.joint_anchors["w"], float)})
+                            {k: np.array(v, float) for k, v in self.joint_anchors.items()})
 
 
 # ---------------------------------------------------------------------------------- setup
@@ -233,7 +233,8 @@ def _detect_joint(scene, cfg: FitConfig):
     obs = scene.observed
     if obs is None or not obs.tracked:
         return None, "observation is not tracked"
-    return detect_joint(scene.rest_points, obs.points, scene.fixed, scene.bbox_diag, cfg.anchor_still)
+    return detect_joint(scene.rest_points, obs.points, scene.fixed, scene.bbox_diag, cfg.anchor_still,
+                        cfg.joint_detection)
 
 
 def _apply_dirichlet(field_net, scene, cfg: FitConfig) -> None:
@@ -559,7 +560,7 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
     result.kinematic_fit = kinematic_fit(result, scene, segments)
     if joint is not None:
         w_rest, _ = result.eigenmodes(s.rest)
-        result.joint_anchors = {"points": joint["points"], "w": anchor_weights(joint, s.rest, w_rest)}
+        result.joint_anchors = model_anchors(joint, s.rest, w_rest)
     result.info = {
         "fit_time_s": time.perf_counter() - t_start, "n_points": s.n_points, "J": s.n_handles,
         "n_trajectories": len(segments), "steps": [cfg.steps_stage1, cfg.steps_stage2], "seed": int(seed),

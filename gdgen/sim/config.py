@@ -45,6 +45,9 @@ class SolverConfig:
     # field gated to vanish on the pinned points over this many sample spacings (gdgen.sim.system.
     # PinEnrichment), so the clamp does not take the bending next to it along; 0: off
     pin_enrich: float = 0.0
+    # a prismatic joint's observed range (gdgen.sim.potential.SlideLimit) penalised beyond its
+    # ends like the pins (an addition to the paper). MEASURED below.
+    joint_limits: bool = True
     c_fix: float = 1e3              # residual fixed penalty relative to mass / h^2
     c_floor: float = 1e2            # floor penalty relative to mass / h^2
     friction_eps: float = 1e-3      # m/s, Huber velocity of the smoothed Coulomb friction

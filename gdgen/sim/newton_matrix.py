@@ -24,7 +24,7 @@ from gdcore.methods import Diverged
 from gdgen.sim.config import SolverConfig, SolverStats
 from gdgen.sim.elastic import ElasticTerm
 from gdgen.sim.lbfgs import InverseBFGS, SecantHistory
-from gdgen.sim.potential import FloorContact, StepContext
+from gdgen.sim.potential import Contacts, StepContext
 from gdgen.sim.system import ReducedSystem
 from gdgen.sim.warp import free_cluster_blocks, rotation_angles, warp_matrix
 
@@ -46,7 +46,7 @@ class LaggedNewtonMatrix:
     ``version``, bumped at every assembly and warp; ``warp_blocks`` (9k, r^2) each cluster's part
     (:func:`gdgen.sim.warp.free_cluster_blocks`). Assemblies and warps are counted in ``stats``."""
 
-    def __init__(self, system: ReducedSystem, elastic: ElasticTerm, floor: FloorContact | None,
+    def __init__(self, system: ReducedSystem, elastic: ElasticTerm, floor: Contacts | None,
                  cfg: SolverConfig, stats: SolverStats):
         self.system = system
         self.elastic = elastic

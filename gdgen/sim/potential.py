@@ -5,6 +5,7 @@ A step of length h from (Z_n, V_n) minimises
     E(Z) = 1/(2h^2) |Z - Z_n - h V_n|^2_M + s sum_c vol_c W(F_c(Z)) - <F_ext, Z>
            + gamma/(2h) sum_c D'_c(F_c(Z), F_c(Z_n))           (strain-rate damping)
            + c_fix/(2h^2) sum_{i fixed} m_i |Z h_i|^2          (residual fixed-point penalty)
+           + c_fix/(2h^2) sum_{i slide} m |(I - d d^T) Z h_i|^2  (a prismatic joint, if any)
            + floor penalty c_floor/(2h^2) m_i max(0, z_f - x_iz)^2 + lagged friction
 
 with |X|^2_M = sum_a X_a M X_a^T, M the reduced mass matrix and F_ext = sum_i (m_i g + f_i) h_i^T
@@ -23,7 +24,7 @@ import numpy as np
 
 from gdgen.sim.config import SolverConfig
 from gdgen.sim.elastic import ElasticTerm
-from gdgen.sim.system import ReducedSystem
+from gdgen.sim.system import ReducedSystem, point_basis
 
 
 @dataclass
@@ -65,7 +66,10 @@ class QuadraticTerms:
         if self._kron_key != key:
             I3 = np.eye(3)
             sys_ = self.system
-            self._kron = (np.kron(I3, sys_.M / h**2), np.kron(I3, self.cfg.c_fix / h**2 * sys_.dofs.M_fix))
+            fix = np.kron(I3, self.cfg.c_fix / h**2 * sys_.dofs.M_fix)
+            if sys_.P_slide is not None:  # a prismatic joint's off-slide motion, same stiffness
+                fix = fix + self.cfg.c_fix / h**2 * sys_.P_slide
+            self._kron = (np.kron(I3, sys_.M / h**2), fix)
             self._kron_key = key
         return self._kron
 
@@ -157,6 +161,64 @@ class FloorContact:
         return np.where(d > 0, self.cfg.c_floor / h**2 * sys_.mass * d, 0.0)
 
 
+class SlideLimit:
+    """A prismatic joint's range [s_lo, s_hi] m (``slide_range`` of the model's joint anchors,
+    ``SolverConfig.joint_limits``): s(Z) = d . Z hbar, the mean travel along d of the joint's
+    points (hbar (K,) their mean point basis), penalised beyond the range like the pins, c_fix/h^2
+    x the part's mass m: 1/2 c_fix/h^2 m ((s - s_hi)_+^2 + (s_lo - s)_+^2)."""
+
+    def __init__(self, system: ReducedSystem, cfg: SolverConfig):
+        a = system.model.joint_anchors
+        d = np.asarray(a["slide_direction"], float)
+        self.d = d / np.linalg.norm(d)
+        hs = point_basis(np.asarray(a["slide_points"], float), np.asarray(a["slide_w"], float))
+        self.hbar = np.concatenate([hs.mean(0), np.zeros(system.K - hs.shape[1])])
+        self.lo, self.hi = (float(x) for x in np.asarray(a["slide_range"], float))
+        self.m = float(system.mass.mean()) * len(hs)
+        self.cfg = cfg
+
+    def terms(self, Z, x_start, lam_n, order, h):
+        """Energy (J), grad (3,K), Hessian (3K,3K) (None for orders not asked) at Z (3,K)."""
+        s = float(self.d @ Z @ self.hbar)
+        over = s - self.hi if s > self.hi else (s - self.lo if s < self.lo else 0.0)
+        k = self.cfg.c_fix / h**2 * self.m
+        e = 0.5 * k * over * over
+        if order == 0:
+            return e, None, None
+        g = k * over * np.outer(self.d, self.hbar)
+        if order < 2:
+            return e, g, None
+        H = np.kron(np.outer(self.d, self.d), np.outer(self.hbar, self.hbar)) * (k if over != 0.0 else 0.0)
+        return e, g, H
+
+
+class Contacts:
+    """The non-quadratic penalties, summed: the floor (:class:`FloorContact`) and a prismatic
+    joint's range (:class:`SlideLimit`), either may be None; the Newton matrix adds their
+    Hessian at Z like the floor's."""
+
+    def __init__(self, floor: FloorContact | None, limit: SlideLimit | None):
+        self.contact = floor
+        self.limit = limit
+
+    def terms(self, Z, x_start, lam_n, order, h):
+        e, g, H = 0.0, None, None
+        for t in (self.contact, self.limit):
+            if t is None:
+                continue
+            e_t, g_t, H_t = t.terms(Z, x_start, lam_n, order, h)
+            e += e_t
+            g = g_t if g is None else (g if g_t is None else g + g_t)
+            H = H_t if H is None else (H if H_t is None else H + H_t)
+        return e, g, H
+
+    def normal_force(self, Z, h):
+        """The floor's lambda_n (N,) N (zeros without a floor)."""
+        if self.contact is None:
+            return np.zeros(0)
+        return self.contact.normal_force(Z, h)
+
+
 class IncrementalPotential:
     """Sum of the step's terms: :meth:`make_context` fixes a step, :meth:`energy` evaluates it."""
 
@@ -165,7 +227,12 @@ class IncrementalPotential:
         self.elastic = elastic
         self.cfg = cfg
         self.quadratic = QuadraticTerms(system, cfg)
-        self.floor = None if floor is None else FloorContact(system, floor, cfg)
+        contact = None if floor is None else FloorContact(system, floor, cfg)
+        anchors = getattr(system.model, "joint_anchors", None)
+        limit = (SlideLimit(system, cfg) if cfg.joint_limits and anchors is not None
+                 and anchors.get("slide_range") is not None else None)
+        # floor and joint range: terms whose Hessian changes with Z (the Newton matrix adds it)
+        self.floor = None if contact is None and limit is None else Contacts(contact, limit)
 
     def make_context(self, Zn: np.ndarray, Vn: np.ndarray, Fext: np.ndarray, h: float) -> StepContext:
         """The constants of a step of length h (s) from Z_n, V_n (3,K) under the load F_ext (3,K)
@@ -236,10 +303,15 @@ class IncrementalPotential:
         e = 0.0
         if self.system.has_pins:
             e += 0.5 * self.cfg.c_fix / h**2 * float(np.sum((Z @ self.system.dofs.M_fix) * Z))
-        if self.floor is not None:
-            d = float(self.floor.floor.z) - self.system.positions(Z)[:, 2]
+            if self.system.P_slide is not None:
+                z = Z.ravel()
+                e += 0.5 * self.cfg.c_fix / h**2 * float(z @ (self.system.P_slide @ z))
+        if self.floor is not None and self.floor.contact is not None:
+            d = float(self.floor.contact.floor.z) - self.system.positions(Z)[:, 2]
             pen = d > 0
             e += float(0.5 * self.cfg.c_floor / h**2 * np.sum(self.system.mass[pen] * d[pen] ** 2))
+        if self.floor is not None and self.floor.limit is not None:
+            e += self.floor.limit.terms(Z, None, None, 0, h)[0]
         return e
 
     def mechanical_energy(self, Z: np.ndarray, V: np.ndarray, Fext: np.ndarray) -> float:

@@ -220,6 +220,21 @@ def mass_orthonormal_dofs(hbasis: np.ndarray, mass: np.ndarray, G: np.ndarray, c
                      n_massless=n_massless, identity=False, pinned_fraction=frac, removed=removed)
 
 
+def slide_penalty(anchors: dict | None, K: int, mass: float) -> np.ndarray | None:
+    """P (3K,3K) kg of a prismatic joint: 1/2 z^T P z = 1/2 sum_i m |(I - d d^T) Z h_i|^2, z =
+    Z.ravel() for Z (3,K), over the joint's ``slide_points`` (weights ``slide_w``, each of mass
+    ``mass`` kg), d = ``slide_direction``: the mass-weighted squared motion of the part off its
+    slide. None without a slide in ``anchors``. Columns past the model's (SolverConfig.pin_enrich)
+    are 0 here (they vanish on the pins only, not on the part)."""
+    if anchors is None or anchors.get("slide_direction") is None:
+        return None
+    d = np.asarray(anchors["slide_direction"], float)
+    d = d / np.linalg.norm(d)
+    hs = point_basis(np.asarray(anchors["slide_points"], float), np.asarray(anchors["slide_w"], float))
+    hs = np.concatenate([hs, np.zeros((len(hs), K - hs.shape[1]))], 1)
+    return np.kron(np.eye(3) - np.outer(d, d), mass * hs.T @ hs)
+
+
 def dirichlet_gate(points: np.ndarray, pinned: np.ndarray, ramp: float) -> tuple[np.ndarray, np.ndarray]:
     """g (N,) and grad g (N,3) 1/m of the gate g(x) = S(d(x) / ramp), d the distance (m) of
     ``points`` (N,3) m to the nearest of ``pinned`` (P,3) m, S(t) = 3t^2 - 2t^3 (1 for t >= 1):
@@ -270,7 +285,8 @@ class ReducedSystem:
     n_clusters and cluster_bounds (k+1,) of the warp clusters; E (C,4) Pa moduli rows (E_iso,
     E_aniso_1..3) at the cubature points; axes (3,3) anisotropy axes (rows); nu Poisson ratio;
     fixed (N,) bool; dofs (:class:`FixedDOFs`): basis (K,r), n_removed, M_fix, n_anchors;
-    M_free (r,r) kg = B^T M B; Q (3K,3r) = I3 x basis; enrichment (:class:`PinEnrichment` or
+    M_free (r,r) kg = B^T M B; Q (3K,3r) = I3 x basis; P_slide (3K,3K) kg or None: a prismatic
+    joint's penalty metric (:func:`slide_penalty`); enrichment (:class:`PinEnrichment` or
     None): with ``SolverConfig.pin_enrich`` the gated eliminated directions appended as the last
     K - 4(J+1) columns of hbasis and G."""
 
@@ -347,6 +363,8 @@ class ReducedSystem:
         else:
             self.M_free = self.basis.T @ self.M @ self.basis
         self.Q = np.kron(np.eye(3), self.basis)          # (3K,3r) I3 x basis
+        # a prismatic joint: its part's motion off the slide direction, penalised like the pins' residual
+        self.P_slide = slide_penalty(anchors, self.K, float(self.mass.mean()))
 
     def _enrich(self, X, idx, vol, anchors, spacing, cfg):
         """Append the gated eliminated directions (:class:`PinEnrichment`) to the point and
@@ -390,7 +408,8 @@ class ReducedSystem:
 
     @property
     def has_pins(self) -> bool:
-        return self.dofs.has_pins
+        """Any pinned point, joint anchor or slide penalty (the penalty block of the potential)."""
+        return self.dofs.has_pins or self.P_slide is not None
 
     @property
     def n_anchors(self) -> int:

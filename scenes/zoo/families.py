@@ -31,7 +31,10 @@ class Family:
     novel kinds are cycled by seed: 'along' / 'against' (a force along / against the initial
     observed motion of the novel part, |F| = ``force_factor`` x the part's weight), 'push'
     (a horizontal force in a random direction, for scenes at rest) and 'tilt' (gravity tilted
-    by ``tilt`` rad toward a random azimuth, no force). static: the observed run starts at
+    by ``tilt`` rad toward a random azimuth, no force). A part released at one end of its
+    joint range (the limited doors and drawer) gets 'along' only (``LIMITED_NOVEL``): 'against'
+    and most tilts only press it into that stop (measured: zoo/door-hinge-z-limit-s1 'against'
+    and 'tilt' moved it 1e-4 x its size), and it reaches the other stop sooner. static: the observed run starts at
     equilibrium (no motion expected); settles: it ends at rest within the observed window.
     """
 
@@ -263,6 +266,9 @@ def _pile(v, rng):
                 restitution=v["restitution"])
 
 
+#: novel kinds of a family whose part starts at an end of its joint range
+LIMITED_NOVEL = ("along",)
+
 _DOOR = {"width": ("u", 0.25, 0.5), "height": ("u", 0.3, 0.6), "thickness": ("u", 0.015, 0.03),
          "density": ("u", 300.0, 900.0), "damping": ("log", 0.01, 0.2), "force_factor": ("u", 0.3, 1.0),
          "tilt_gravity": ("u", 0.25, 0.6)}
@@ -274,12 +280,12 @@ _FLEX = {"young": ("log", 1e3, 1e6), "poisson": ("u", 0.0, 0.49), "density": ("u
 
 FAMILIES: tuple[Family, ...] = (
     Family("door-hinge-z-limit", "door", 2, dict(_DOOR, tilt=("u", 0.25, 0.5), limit=("u", 0.4, 0.9)), _door("z", True),
-           ("mesh", "points"), description="door on a vertical hinge in a frame leaning forward; gravity swings it "
+           ("mesh", "points"), novel=LIMITED_NOVEL, description="door on a vertical hinge in a frame leaning forward; gravity swings it "
            "open until the joint limit stops it"),
     Family("door-hinge-z-free", "door", 1, dict(_DOOR, tilt=("u", 0.25, 0.5)), _door("z", False), ("gaussians",),
            description="door on a vertical hinge in a frame leaning forward, no limit: it swings open and back"),
     Family("door-hinge-x-limit", "door", 2, dict(_DOOR, **{"raise": ("u", 0.6, 1.2)}), _door("x", True),
-           ("points", "mesh"), description="flap on a horizontal hinge at its top edge, released raised outward; "
+           ("points", "mesh"), novel=LIMITED_NOVEL, description="flap on a horizontal hinge at its top edge, released raised outward; "
            "it swings down and the frame (a joint limit) stops it hanging"),
     Family("door-hinge-x-free", "door", 1, dict(_DOOR, **{"raise": ("u", 0.6, 1.2)}), _door("x", False), ("mesh",),
            description="flap on a horizontal top hinge, released raised outward, no limit: it swings through"),
@@ -287,7 +293,7 @@ FAMILIES: tuple[Family, ...] = (
            {"width": ("u", 0.25, 0.45), "depth": ("u", 0.25, 0.4), "height": ("u", 0.1, 0.2),
             "thickness": ("u", 0.012, 0.02), "tilt": ("u", 0.15, 0.35), "travel": ("u", 0.4, 0.7),
             "damping": ("log", 0.05, 0.5), "density": ("u", 300.0, 900.0), "force_factor": ("u", 0.3, 1.0),
-            "tilt_gravity": ("u", 0.25, 0.6)}, _drawer, ("mesh", "points"),
+            "tilt_gravity": ("u", 0.25, 0.6)}, _drawer, ("mesh", "points"), novel=LIMITED_NOVEL,
            description="drawer in a carcass tilted forward; it slides out along its prismatic joint to the end stop"),
     Family("slider-spring", "slide", 2,
            {"rail": ("u", 0.6, 0.9), "block": ("u", 0.06, 0.12), "incline": ("u", 0.3, 0.7), "omega": ("u", 5.5, 10.0),

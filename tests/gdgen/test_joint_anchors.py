@@ -135,3 +135,83 @@ def test_joint_selection_keeps_the_better_calibrated_model_on_a_clamped_rod():
     kept_anchors = fitted.payload["model"].joint_anchors is not None
     assert kept_anchors == (sel["kept"] == "anchors")
     assert fitted.info["calibration_loss"] == min(sel["loss_with_anchors"], sel["loss_without"])
+
+
+def _tilted_scene():
+    X0, is_door, vd = _block_and_door(n_door=(10, 12, 2))
+    R = _rot([0.3, -0.5, 1.0], 0.7)
+    diag = float(np.linalg.norm(X0.max(0) - X0.min(0)))
+    return X0 @ R.T, is_door, vd, R, diag
+
+
+def test_kinematic_joint_tells_slide_hinge_and_ball_apart():
+    """The rigid motion of the part next to the fixed body: a translation along d is a
+    prismatic joint (direction d, range [0, travel]); a rotation about a fixed axis a hinge on
+    that axis; a rotation about a fixed point with a turning axis a ball joint there; a
+    non-rigid motion no joint."""
+    from gdgen.fit.anchors import detect_joint, kinematic_joint
+
+    X, door, _, R, diag = _tilted_scene()
+    fixed = ~door
+    d = R @ np.array([0.0, 1.0, 0.2]) / np.hypot(1.0, 0.2)
+    slide = np.stack([np.where(door[:, None], X + s * d, X) for s in np.linspace(0, 0.08, 10)])
+    j, why = kinematic_joint(X, slide, fixed, diag)
+    assert j["kind"] == "slide" and len(j["points"]) == 0, why
+    assert abs(j["direction"] @ d) > 1 - 1e-9 and j["part"].sum() == door.sum()
+    np.testing.assert_allclose(j["range"], [0.0, 0.08], atol=1e-9)
+    # the still-point detection finds nothing here (no point of the drawer is still)
+    assert detect_joint(X, slide, fixed, diag, detection="still")[0] is None
+    assert detect_joint(X, slide, fixed, diag)[0]["kind"] == "slide"
+
+    axis = R @ np.array([1.0, 0.0, 0.0])
+    p0 = R @ np.array([0.0, -0.01, 0.0])        # off the door: no door point is still
+    hinge = np.stack([np.where(door[:, None], (X - p0) @ _rot(axis, th).T + p0, X) for th in np.linspace(0, 1.0, 10)])
+    j, why = kinematic_joint(X, hinge, fixed, diag)
+    assert j["kind"] == "line", why
+    q = j["points"] - p0
+    assert np.linalg.norm(q - np.outer(q @ axis, axis), axis=1).max() < 1e-9   # exactly on the axis
+    assert np.linalg.norm(j["points"][-1] - j["points"][0]) > 0.179    # spans the door points (0.18 m along x)
+
+    ball = np.stack([np.where(door[:, None], (X - p0) @ _rot([1.0, np.sin(3 * th), 0.5 * th], th).T + p0, X)
+                     for th in np.linspace(0, 1.0, 10)])
+    j, why = kinematic_joint(X, ball, fixed, diag)
+    assert j["kind"] == "point", why
+    assert np.linalg.norm(j["points"][0] - p0) < 1e-9
+
+    rng = np.random.default_rng(0)
+    soft = np.stack([np.where(door[:, None], X + s * rng.normal(size=X.shape), X) for s in (0.0, 0.02, 0.04)])
+    j, why = kinematic_joint(X, soft, fixed, diag)
+    assert j is None and "rigidly" in why
+
+
+@pytest.mark.parametrize("limited", [False, True])
+def test_slide_joint_keeps_the_part_on_its_slide(limited):
+    """A door plate on a prismatic joint along d (its weights 0 on the fixed block, as with the
+    Dirichlet gate) under gravity tilted off d: free along d, backward Euler moves it
+    sum_k k h^2 (g . d) = (g . d) h^2 n (n+1)/2; off d the penalty (stiffness c_fix m / h^2)
+    leaves at most the static offset |g_perp| h^2 / c_fix per point. With the range [0, s_hi]
+    it stops at s_hi, beyond it by at most the penalty's offset for the whole load g h^2 / c_fix
+    (+ the Newton tolerance)."""
+    X, door, vd, R, diag = _tilted_scene()
+    w = np.stack([np.ones(len(X)), door.astype(float)], 1)
+    model = model_from_weights(X, w, np.zeros((len(X), 2, 3)), vd, density=500.0, E=(1e6, 0, 0, 0))
+    d = R @ np.array([0.0, 1.0, 0.0])
+    g = -9.81 * (0.6 * d + 0.8 * R @ np.array([0.0, 0.0, 1.0]))  # |g| = 9.81, g . d = -5.886
+    s_hi = 0.01
+    model.joint_anchors = {"points": np.zeros((0, 3)), "w": np.zeros((0, 2)), "slide_direction": -d,
+                           "slide_range": np.array([0.0, s_hi if limited else 1e3]),
+                           "slide_points": X[door], "slide_w": w[door]}
+    dt, n = 1 / 30, 8
+    cfg = SolverConfig(tol=1e-8)
+    s = ReducedSolver(model, dt, fixed=~door, config=cfg)
+    Zs, _ = s.rollout(n + 1, g)
+    u = s.frames_to_points(Zs)[-1][door] - X[door]
+    along = u @ -d
+    perp = np.linalg.norm(u - np.outer(u @ d, d), axis=1)
+    gd = 9.81 * 0.6
+    assert perp.max() < 9.81 * 0.8 * dt**2 / cfg.c_fix * 1.01
+    if limited:
+        assert s_hi <= along.mean() < s_hi + 9.81 * dt**2 / cfg.c_fix * 1.01
+    else:
+        be = gd * dt**2 * n * (n + 1) / 2
+        assert abs(along.mean() - be) < 1e-3 * be

@@ -91,6 +91,11 @@ def check_zoo_scene(s, z):
     # the novel segment is a different motion
     k = min(s.observed.n_frames, s.novel.n_frames)
     assert np.abs(s.novel.points[:k] - s.observed.points[:k]).max() > 0.01 * diag
+    # ... and a motion: the non-fixed points' mean displacement from rest peaks above 5 % of the
+    # size (a force that only presses a part into its joint stop moves it ~1e-4 of the size)
+    free = ~s.fixed
+    nov_move = np.linalg.norm(s.novel.points[:, free] - s.rest_points[free], axis=2).mean(1).max()
+    assert nov_move > 0.05 * diag, f"{z.name}: the novel segment barely moves ({nov_move / diag:.3g} x size)"
     # novel influence: along / against the initial motion of one part, a push, or tilted gravity
     kind = s.attrs["zoo_novel"]
     kind = kind.decode() if isinstance(kind, bytes) else str(kind)
