@@ -31,9 +31,10 @@ class ReducedModel:
     axes (3,3) rows a_k of the anisotropy directions (world axes by default);
     joint_anchors: None or {"points" (k,3) m, "w" (k,J+1)}: points pinned in simulation like fixed
     points (joint anchors inferred from an observation, :mod:`gdgen.fit.anchors`), and for a
-    prismatic joint "slide_direction" (3,), "slide_range" (2,) m, "slide_points" (P,3) m,
-    "slide_w" (P,J+1): points whose motion off the direction is penalised
-    (:func:`gdgen.sim.system.slide_penalty`).
+    prismatic joint "slide_direction" (3,), "slide_points" (P,3) m, "slide_w" (P,J+1): points
+    whose motion off the direction is penalised (:func:`gdgen.sim.system.slide_penalty`); with
+    an observed stop "stop_direction", "stop_range", "stop_points", "stop_w"
+    (:class:`gdgen.sim.potential.JointStop`).
     """
 
     rest_points: np.ndarray

@@ -45,11 +45,18 @@ def detect_joint(rest: np.ndarray, frames: np.ndarray, fixed: np.ndarray, diag: 
     if detection not in ("kinematic", "still"):
         raise ValueError(f"detect_joint: detection must be 'kinematic' or 'still', got {detection!r}")
     joint, why = still_joint(rest, frames, fixed, diag, still)
-    if joint is not None or detection == "still" or why in _NO_MOTION:
-        return joint, why
-    joint2, why2 = kinematic_joint(np.asarray(rest, float), np.asarray(frames, float), np.asarray(fixed, bool),
-                                   diag, still)
-    return (joint2, why2) if joint2 is not None else (None, f"{why}; {why2}")
+    if detection == "kinematic" and why not in _NO_MOTION:
+        joint2, why2 = kinematic_joint(np.asarray(rest, float), np.asarray(frames, float), np.asarray(fixed, bool),
+                                       diag, still)
+        if joint is None:
+            joint, why = (joint2, why2) if joint2 is not None else (None, f"{why}; {why2}")
+        elif joint2 is not None:  # the still points' joint, on the rigid part the motion shows
+            joint["part"] = joint2["part"]
+    if joint is not None:
+        joint["stop"] = observed_stop(rest, frames, joint.get("part", ~np.asarray(fixed, bool)))
+        if joint["stop"] is not None:
+            why += f", stop at {joint['stop']['range'][1]:.3g} m travel"
+    return joint, why
 
 
 _NO_MOTION = ("no fixed points to be jointed to", "nothing moves in the observation")
@@ -119,8 +126,7 @@ def kinematic_joint(rest: np.ndarray, frames: np.ndarray, fixed: np.ndarray, dia
     - the part does not move (max |t_t| and rotation arm < ``tol``): no joint;
     - it does not turn (max_t angle(R_t) x the part's rms radius < ``tol``): translations on
       a line (rms distance of the centroid path from its principal line < ``tol``) are a
-      prismatic joint (``"slide"``: direction d, the range [min, max] of the centroid's
-      travel along d), else none;
+      prismatic joint (``"slide"``: direction d, oriented along the largest travel), else none;
     - it turns: the point p that moves least, argmin sum_t |(R_t - I) p + t_t|^2 (nearest to
       the part's centroid where that is not unique), must stay within ``tol`` (rms), else no
       joint (a part that floats). If the rotation axes agree (every point of the line through
@@ -128,7 +134,7 @@ def kinematic_joint(rest: np.ndarray, frames: np.ndarray, fixed: np.ndarray, dia
       (``"line"``: 3 anchor points on that line), else a ball joint at p (``"point"``).
 
     Returns (joint dict as :func:`detect_joint`'s, plus "part" (N,) bool, and for a slide
-    "direction" (3,) and "range" (2,) m; or None, reason)."""
+    "direction" (3,); or None, reason)."""
     tol = still * diag
     mov = ~fixed
     iv = np.flatnonzero(mov)
@@ -163,8 +169,7 @@ def kinematic_joint(rest: np.ndarray, frames: np.ndarray, fixed: np.ndarray, dia
             return None, f"the part translates off a line (rms {perp / diag:.3f} x diagonal): not a prismatic joint"
         dvec = vt[0] * np.sign(u[np.argmax(np.abs(u @ vt[0]))] @ vt[0])
         s = u @ dvec
-        return dict(base, kind="slide", points=np.zeros((0, 3)), direction=dvec,
-                    range=np.array([min(0.0, s.min()), s.max()])), \
+        return dict(base, kind="slide", points=np.zeros((0, 3)), direction=dvec), \
             f"prismatic joint from {int(part.sum())} rigidly moving points (travel {s.max():.3g} m)"
     A = np.concatenate(list(R - np.eye(3)[None]), 0)          # (3T,3)
     b = -np.concatenate(list(t + (R - np.eye(3)[None]) @ c), 0)
@@ -210,17 +215,25 @@ def anchor_weights(joint: dict, rest: np.ndarray, w: np.ndarray) -> np.ndarray:
 def model_anchors(joint: dict, rest: np.ndarray, w: np.ndarray) -> dict:
     """The model's joint anchors for ``joint`` (:func:`detect_joint`) given the modes w (N,J+1)
     on the rest points (N,3) m: {"points" (k,3) m, "w" (k,J+1)} pinned in simulation (none for
-    a slide), and for a prismatic joint "slide_direction" (3,), "slide_range" (2,) m,
-    "slide_points" (P,3) m and "slide_w" (P,J+1): the part's sample points, whose motion off
-    the direction is penalised (:class:`gdgen.sim.system.ReducedSystem`)."""
-    J1 = np.asarray(w).shape[1]
+    a slide); for a prismatic joint "slide_direction" (3,), "slide_points" (P,3) m and
+    "slide_w" (P,J+1): the part's sample points, whose motion off the direction is penalised
+    (:func:`gdgen.sim.system.slide_penalty`); with an observed stop "stop_direction" (3,),
+    "stop_range" (2,) m, "stop_points" (P,3) m, "stop_w" (P,J+1) (the part's centroid travel
+    limited to the range, :class:`gdgen.sim.potential.JointStop`)."""
+    rest = np.asarray(rest, float)
+    w = np.asarray(w, float)
     if joint["kind"] == "slide":
         part = joint["part"]
-        return {"points": np.zeros((0, 3)), "w": np.zeros((0, J1)),
-                "slide_direction": np.asarray(joint["direction"], float),
-                "slide_range": np.asarray(joint["range"], float),
-                "slide_points": np.asarray(rest, float)[part], "slide_w": np.asarray(w, float)[part]}
-    return {"points": np.asarray(joint["points"], float), "w": anchor_weights(joint, rest, w)}
+        out = {"points": np.zeros((0, 3)), "w": np.zeros((0, w.shape[1])),
+               "slide_direction": np.asarray(joint["direction"], float), "slide_points": rest[part],
+               "slide_w": w[part]}
+    else:
+        out = {"points": np.asarray(joint["points"], float), "w": anchor_weights(joint, rest, w)}
+    stop = joint.get("stop")
+    if stop is not None:
+        out.update(stop_direction=np.asarray(stop["direction"], float), stop_range=np.asarray(stop["range"], float),
+                   stop_points=rest[stop["part"]], stop_w=w[stop["part"]])
+    return out
 
 
 def observed_anchors(rest: np.ndarray, frames: np.ndarray, w: np.ndarray, fixed: np.ndarray, diag: float,
@@ -231,3 +244,32 @@ def observed_anchors(rest: np.ndarray, frames: np.ndarray, w: np.ndarray, fixed:
     if joint is None:
         return None, why
     return dict(model_anchors(joint, rest, w), kind=joint["kind"], n_still=int(joint["still"].sum())), why
+
+
+def observed_stop(rest: np.ndarray, frames: np.ndarray, part: np.ndarray, fast: float = 0.7, halt: float = 0.25,
+                  hold: float = 0.2, quiet: float = 0.02) -> dict | None:
+    """A joint stop the observation shows: the part (``part`` (N,) bool) moving at more than
+    ``fast`` x its peak centroid speed loses more than 1 - ``halt`` of that speed within 2
+    frames (an impact: a smooth turnaround or a damped settling decelerates over many frames),
+    and it ends at rest (speed < ``quiet`` x peak over the last ``hold`` of the frames) at 90 %
+    or more of its largest travel. Returns {"direction" (3,): the unit vector from the rest
+    centroid to the final one, "range" (2,) m: [min(0, least travel along it), final travel],
+    "part"} or None. The stop is linear in the part's centroid: exact for a slide; for a hinge
+    the travel along the chord grows monotonically with the angle up to half the final angle +
+    90 deg, so it stops the swing at the observed angle."""
+    part = np.asarray(part, bool)
+    c = np.asarray(frames, float)[:, part].mean(1)
+    u = c - np.asarray(rest, float)[part].mean(0)
+    if len(c) < 6:
+        return None
+    v = np.linalg.norm(np.diff(c, axis=0), axis=1)
+    peak = float(v.max())
+    n_hold = max(2, int(np.ceil(hold * len(v))))
+    end = np.linalg.norm(u[-1])
+    if peak <= 0 or end < 0.9 * np.linalg.norm(u, axis=1).max() or v[-n_hold:].max() > quiet * peak:
+        return None
+    if not np.any((v[:-2] > fast * peak) & (v[2:] < halt * v[:-2])):
+        return None
+    e = u[-1] / end
+    s = u @ e
+    return {"direction": e, "range": np.array([min(0.0, float(s.min())), float(end)]), "part": part}

@@ -88,6 +88,12 @@ class FitConfig:
     # seed 0, docs/decisions.md "Joints without still points"): drawer-slide-limit-s0 physics
     # end displacement / observed 0.00 -> 1.03 (observed Chamfer ratio 1.00 -> see there).
     joint_detection: str = "kinematic"
+    # with a joint whose part moves rigidly in the observation (gdgen.fit.anchors.kinematic_joint),
+    # the reduced model gets one more mode, the part's indicator (1 on it, 0 elsewhere, gradient
+    # 0): a rigid motion of the part is then exactly a motion of that handle, with no strain
+    # (the learned modes vary over the part, so turning it about its hinge strained them and the
+    # calibration stiffness held the door back). An addition to the paper. MEASURED below.
+    rigid_part_mode: bool = True
     # which energy terms also train theta_w and T: "all" (the paper: every term trains
     # everything), "positive" (W(T_pos) only; 1/W(T_neg) trains theta_E only), "field" (W(T_pos)
     # trains theta_w, not T), "field_contrast" (both terms train theta_w, not T) or "none" (energy

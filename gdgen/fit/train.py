@@ -108,6 +108,10 @@ class FitResult:
         from gdgen.reduced_model import ReducedModel
 
         w, gw = self.eigenmodes(self.rest_points)
+        part = None if self.joint_anchors is None else self.joint_anchors.get("rigid_part")
+        if part is not None:  # a jointed rigid part's indicator mode (FitConfig.rigid_part_mode), gradient 0
+            w = np.concatenate([w, np.asarray(part, float)[:, None]], 1)
+            gw = np.concatenate([gw, np.zeros((len(w), 1, 3))], 1)
         info = {"method": "gdgen", "J": self.field.n_handles, "E_scale": self.config.E_scale,
                 "isotropic": self.config.isotropic, "mode": self.config.mode,
                 "kinematic_fit": dict(self.kinematic_fit)}
@@ -560,7 +564,12 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
     result.kinematic_fit = kinematic_fit(result, scene, segments)
     if joint is not None:
         w_rest, _ = result.eigenmodes(s.rest)
+        part = joint.get("part") if cfg.rigid_part_mode else None
+        if part is not None:  # the rigid part's indicator as one more mode (FitConfig.rigid_part_mode)
+            w_rest = np.concatenate([w_rest, np.asarray(part, float)[:, None]], 1)
         result.joint_anchors = model_anchors(joint, s.rest, w_rest)
+        if part is not None:
+            result.joint_anchors["rigid_part"] = np.asarray(part, float)
     result.info = {
         "fit_time_s": time.perf_counter() - t_start, "n_points": s.n_points, "J": s.n_handles,
         "n_trajectories": len(segments), "steps": [cfg.steps_stage1, cfg.steps_stage2], "seed": int(seed),

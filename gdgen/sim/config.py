@@ -45,8 +45,10 @@ class SolverConfig:
     # field gated to vanish on the pinned points over this many sample spacings (gdgen.sim.system.
     # PinEnrichment), so the clamp does not take the bending next to it along; 0: off
     pin_enrich: float = 0.0
-    # a prismatic joint's observed range (gdgen.sim.potential.SlideLimit) penalised beyond its
-    # ends like the pins (an addition to the paper). MEASURED below.
+    # a joint's observed stop (gdgen.fit.anchors.observed_stop: the part halts abruptly and rests
+    # there) kept in simulation: the part's centroid travel along the stop direction penalised
+    # beyond the observed range like the pins (gdgen.sim.potential.JointStop; an addition to the
+    # paper). MEASURED below.
     joint_limits: bool = True
     c_fix: float = 1e3              # residual fixed penalty relative to mass / h^2
     c_floor: float = 1e2            # floor penalty relative to mass / h^2

@@ -161,19 +161,21 @@ class FloorContact:
         return np.where(d > 0, self.cfg.c_floor / h**2 * sys_.mass * d, 0.0)
 
 
-class SlideLimit:
-    """A prismatic joint's range [s_lo, s_hi] m (``slide_range`` of the model's joint anchors,
-    ``SolverConfig.joint_limits``): s(Z) = d . Z hbar, the mean travel along d of the joint's
-    points (hbar (K,) their mean point basis), penalised beyond the range like the pins, c_fix/h^2
-    x the part's mass m: 1/2 c_fix/h^2 m ((s - s_hi)_+^2 + (s_lo - s)_+^2)."""
+class JointStop:
+    """A joint's observed stop (``stop_*`` of the model's joint anchors, :func:`gdgen.fit.anchors.
+    observed_stop`; ``SolverConfig.joint_limits``): s(Z) = d . Z hbar, the travel along d of the
+    part's centroid (hbar (K,) the mean point basis of its points), penalised outside [s_lo,
+    s_hi] m like a floor contact, c_floor/h^2 x the part's mass m: 1/2 c_floor/h^2 m ((s -
+    s_hi)_+^2 + (s_lo - s)_+^2) (the pins' stiffness c_fix made impacts at the stop end steps
+    with an energy gain: Newton does not reach the minimiser within max_iter)."""
 
     def __init__(self, system: ReducedSystem, cfg: SolverConfig):
         a = system.model.joint_anchors
-        d = np.asarray(a["slide_direction"], float)
+        d = np.asarray(a["stop_direction"], float)
         self.d = d / np.linalg.norm(d)
-        hs = point_basis(np.asarray(a["slide_points"], float), np.asarray(a["slide_w"], float))
+        hs = point_basis(np.asarray(a["stop_points"], float), np.asarray(a["stop_w"], float))
         self.hbar = np.concatenate([hs.mean(0), np.zeros(system.K - hs.shape[1])])
-        self.lo, self.hi = (float(x) for x in np.asarray(a["slide_range"], float))
+        self.lo, self.hi = (float(x) for x in np.asarray(a["stop_range"], float))
         self.m = float(system.mass.mean()) * len(hs)
         self.cfg = cfg
 
@@ -181,7 +183,7 @@ class SlideLimit:
         """Energy (J), grad (3,K), Hessian (3K,3K) (None for orders not asked) at Z (3,K)."""
         s = float(self.d @ Z @ self.hbar)
         over = s - self.hi if s > self.hi else (s - self.lo if s < self.lo else 0.0)
-        k = self.cfg.c_fix / h**2 * self.m
+        k = self.cfg.c_floor / h**2 * self.m
         e = 0.5 * k * over * over
         if order == 0:
             return e, None, None
@@ -193,11 +195,11 @@ class SlideLimit:
 
 
 class Contacts:
-    """The non-quadratic penalties, summed: the floor (:class:`FloorContact`) and a prismatic
-    joint's range (:class:`SlideLimit`), either may be None; the Newton matrix adds their
+    """The non-quadratic penalties, summed: the floor (:class:`FloorContact`) and a joint's
+    observed stop (:class:`JointStop`), either may be None; the Newton matrix adds their
     Hessian at Z like the floor's."""
 
-    def __init__(self, floor: FloorContact | None, limit: SlideLimit | None):
+    def __init__(self, floor: FloorContact | None, limit: JointStop | None):
         self.contact = floor
         self.limit = limit
 
@@ -229,8 +231,8 @@ class IncrementalPotential:
         self.quadratic = QuadraticTerms(system, cfg)
         contact = None if floor is None else FloorContact(system, floor, cfg)
         anchors = getattr(system.model, "joint_anchors", None)
-        limit = (SlideLimit(system, cfg) if cfg.joint_limits and anchors is not None
-                 and anchors.get("slide_range") is not None else None)
+        limit = (JointStop(system, cfg) if cfg.joint_limits and anchors is not None
+                 and anchors.get("stop_range") is not None else None)
         # floor and joint range: terms whose Hessian changes with Z (the Newton matrix adds it)
         self.floor = None if contact is None and limit is None else Contacts(contact, limit)
 

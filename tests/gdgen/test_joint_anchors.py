@@ -146,7 +146,7 @@ def _tilted_scene():
 
 def test_kinematic_joint_tells_slide_hinge_and_ball_apart():
     """The rigid motion of the part next to the fixed body: a translation along d is a
-    prismatic joint (direction d, range [0, travel]); a rotation about a fixed axis a hinge on
+    prismatic joint (direction d); a rotation about a fixed axis a hinge on
     that axis; a rotation about a fixed point with a turning axis a ball joint there; a
     non-rigid motion no joint."""
     from gdgen.fit.anchors import detect_joint, kinematic_joint
@@ -158,7 +158,6 @@ def test_kinematic_joint_tells_slide_hinge_and_ball_apart():
     j, why = kinematic_joint(X, slide, fixed, diag)
     assert j["kind"] == "slide" and len(j["points"]) == 0, why
     assert abs(j["direction"] @ d) > 1 - 1e-9 and j["part"].sum() == door.sum()
-    np.testing.assert_allclose(j["range"], [0.0, 0.08], atol=1e-9)
     # the still-point detection finds nothing here (no point of the drawer is still)
     assert detect_joint(X, slide, fixed, diag, detection="still")[0] is None
     assert detect_joint(X, slide, fixed, diag)[0]["kind"] == "slide"
@@ -190,8 +189,7 @@ def test_slide_joint_keeps_the_part_on_its_slide(limited):
     Dirichlet gate) under gravity tilted off d: free along d, backward Euler moves it
     sum_k k h^2 (g . d) = (g . d) h^2 n (n+1)/2; off d the penalty (stiffness c_fix m / h^2)
     leaves at most the static offset |g_perp| h^2 / c_fix per point. With the range [0, s_hi]
-    it stops at s_hi, beyond it by at most the penalty's offset for the whole load g h^2 / c_fix
-    (+ the Newton tolerance)."""
+    it stops at s_hi, beyond it by at most the stop's offset for the whole load g h^2 / c_floor."""
     X, door, vd, R, diag = _tilted_scene()
     w = np.stack([np.ones(len(X)), door.astype(float)], 1)
     model = model_from_weights(X, w, np.zeros((len(X), 2, 3)), vd, density=500.0, E=(1e6, 0, 0, 0))
@@ -199,8 +197,10 @@ def test_slide_joint_keeps_the_part_on_its_slide(limited):
     g = -9.81 * (0.6 * d + 0.8 * R @ np.array([0.0, 0.0, 1.0]))  # |g| = 9.81, g . d = -5.886
     s_hi = 0.01
     model.joint_anchors = {"points": np.zeros((0, 3)), "w": np.zeros((0, 2)), "slide_direction": -d,
-                           "slide_range": np.array([0.0, s_hi if limited else 1e3]),
                            "slide_points": X[door], "slide_w": w[door]}
+    if limited:
+        model.joint_anchors.update(stop_direction=-d, stop_range=np.array([0.0, s_hi]), stop_points=X[door],
+                                   stop_w=w[door])
     dt, n = 1 / 30, 8
     cfg = SolverConfig(tol=1e-8)
     s = ReducedSolver(model, dt, fixed=~door, config=cfg)
@@ -211,7 +211,29 @@ def test_slide_joint_keeps_the_part_on_its_slide(limited):
     gd = 9.81 * 0.6
     assert perp.max() < 9.81 * 0.8 * dt**2 / cfg.c_fix * 1.01
     if limited:
-        assert s_hi <= along.mean() < s_hi + 9.81 * dt**2 / cfg.c_fix * 1.01
+        assert s_hi <= along.mean() < s_hi + 9.81 * dt**2 / cfg.c_floor * 1.01
     else:
         be = gd * dt**2 * n * (n + 1) / 2
         assert abs(along.mean() - be) < 1e-3 * be
+
+
+def test_observed_stop_is_an_impact_not_a_turnaround():
+    """A part that slides at constant speed into a stop and rests there shows a stop (range
+    [0, final travel]); one that swings back and forth (a cosine) or settles smoothly
+    (critically damped, 1 - (1 + t) e^-t) does not."""
+    from gdgen.fit.anchors import observed_stop
+
+    X, door, _, R, _ = _tilted_scene()
+    d = R @ np.array([0.0, 1.0, 0.0])
+    t = np.arange(40)
+
+    def run(s):
+        return np.stack([np.where(door[:, None], X + si * d, X) for si in s])
+
+    hit = np.minimum(t * 0.01, 0.15)
+    st = observed_stop(X, run(hit), door)
+    assert st is not None and abs(st["direction"] @ d) > 1 - 1e-9
+    np.testing.assert_allclose(st["range"], [0.0, 0.15], atol=1e-9)
+    assert observed_stop(X, run(0.1 * (1 - np.cos(2 * np.pi * t / 20))), door) is None
+    tau = t / 6.0
+    assert observed_stop(X, run(0.15 * (1 - (1 + tau) * np.exp(-tau))), door) is None

@@ -1,31 +1,21 @@
 """A pinned carcass leaves a hinged door, a prismatic drawer and a ball-joint pendulum their
 DOF: fitted on a zoo scene (quick preset, seed 0), the physics rollout of the observed window
-moves the part (the mean displacement of the non-fixed points from rest at the window's end) by
-at least 90 % of the observed displacement, and by at most 1.5x (a part that left its joint
-and falls free overshoots). Slow: one GDGen fit per scene (~30-60 s each on 2 cores)."""
+moves the part as far as observed. Measure: the mean displacement of the non-fixed points from
+rest, its largest value over the window (the end value of a swinging pendulum compares phases,
+not reach), physics / observed in [0.9, 1.5] (a part that left its joint and falls free
+overshoots). Slow: one GDGen fit per scene (~20-45 s each on 2 cores)."""
 import numpy as np
 import pytest
 
 pytestmark = [pytest.mark.slow, pytest.mark.filterwarnings("ignore::SyntaxWarning")]
 
-#: physics / observed end displacement measured at the quick preset where a case does not pass
-CASES = [
-    "zoo/drawer-slide-limit-s0",
-    pytest.param("zoo/door-hinge-z-limit-s0", marks=pytest.mark.xfail(strict=True, reason=(
-        "measured 0.20: the hinge anchors leave the door its rotation, but the calibrated stiffness "
-        "holds it back (s x 0.1 gives 1.10): without the observed stop the calibration uses the "
-        "stiffness to stop the door")),),
-    pytest.param("zoo/pendulum-ball-s0", marks=pytest.mark.xfail(strict=True, reason=(
-        "measured 0.66 (peak displacement 0.57 of the observed): the ball joint leaves the swing, "
-        "which the backward-Euler steps of 1/30 s and the linear-affine handles slow down")),),
-]
+
+def _reach(points, rest, free):
+    """max_t mean_i |x_t,i - X_i| (m) over the non-fixed points."""
+    return float(np.linalg.norm(points[:, free] - rest[free], axis=2).mean(1).max())
 
 
-def _end_displacement(points, rest, free):
-    return float(np.linalg.norm(points[-1, free] - rest[free], axis=1).mean())
-
-
-@pytest.mark.parametrize("name", CASES)
+@pytest.mark.parametrize("name", ["zoo/drawer-slide-limit-s0", "zoo/door-hinge-z-limit-s0", "zoo/pendulum-ball-s0"])
 def test_pinned_carcass_leaves_the_part_its_dof(name):
     from gdgen.method import GDGenMethod
     from scenes.resolve import load_scene
@@ -36,6 +26,5 @@ def test_pinned_carcass_leaves_the_part_its_dof(name):
     assert fitted.payload["model"].joint_anchors is not None, fitted.info["skipped"]
     x = m.rollout(fitted, scene, "observed")
     free = ~np.asarray(scene.fixed)
-    ratio = (_end_displacement(x, scene.rest_points, free)
-             / _end_displacement(scene.observed.points, scene.rest_points, free))
-    assert 0.9 <= ratio <= 1.5, f"{name}: physics / observed displacement {ratio:.3f}"
+    ratio = _reach(x, scene.rest_points, free) / _reach(scene.observed.points, scene.rest_points, free)
+    assert 0.9 <= ratio <= 1.5, f"{name}: physics / observed reach {ratio:.3f}"
