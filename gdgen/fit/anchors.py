@@ -123,7 +123,9 @@ def kinematic_joint(rest: np.ndarray, frames: np.ndarray, fixed: np.ndarray, dia
     part is every non-fixed point that follows (R_t, t_t) to that tolerance over the whole
     window. Then, with ``tol`` = ``still`` x diagonal:
 
-    - the part does not move (max |t_t| and rotation arm < ``tol``): no joint;
+    - the part does not move (max |t_t| and rotation arm < ``tol``), or no point of it moves
+      more than 5 ``tol`` (a region that barely moves fits a rigid motion whatever it is, the
+      links next to a rope's fixed end): no joint;
     - it does not turn (max_t angle(R_t) x the part's rms radius < ``tol``): translations on
       a line (rms distance of the centroid path from its principal line < ``tol``) are a
       prismatic joint (``"slide"``: direction d, oriented along the largest travel), else none;
@@ -160,6 +162,10 @@ def kinematic_joint(rest: np.ndarray, frames: np.ndarray, fixed: np.ndarray, dia
     shift = np.linalg.norm(frames[:, part].mean(1) - c, axis=1)
     if shift.max() < tol and ang.max() * radius < tol:
         return None, "the part next to the fixed body does not move"
+    reach = float(np.linalg.norm(frames[:, part] - rest[part], axis=2).max())
+    if reach < 5 * tol:  # within a few tolerances of rest any small region fits a rigid motion
+        return None, (f"the part next to the fixed body moves too little to tell a rigid joint (at most "
+                      f"{reach / diag:.3f} x diagonal)")
     base = {"part": part, "still": _mask(len(rest), sel)}
     if ang.max() * radius < tol:
         u = frames[:, part].mean(1) - c                        # (T,3) centroid path

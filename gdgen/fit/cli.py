@@ -64,8 +64,10 @@ def run(args) -> int:
     print(f"fitted {scene.name}: {res.info['fit_time_s']:.1f} s, kinematic fit {kf}; "
           f"E median {[f'{e:.3g}' for e in res.info.get('E_median_Pa', [res.E[:, 0].mean()])]} Pa")
     if res.info.get("joint"):
-        print(f"joint to the fixed body: {res.info['joint']}; its {len(res.joint_anchors['points'])} anchor "
-              f"points are pinned in simulation (--no-joints: off)")
+        ja = res.joint_anchors
+        held = (f"its {len(ja['points'])} anchor points are pinned" if len(ja["points"])
+                else "its part's motion off the slide is penalised")
+        print(f"joint to the fixed body: {res.info['joint']}; {held} in simulation (--no-joints: off)")
     print(f"wrote {out} and {png}")
     return 0
 

@@ -88,8 +88,10 @@ class FitConfig:
     # seed 0, docs/decisions.md "Joints without still points"): drawer-slide-limit-s0 physics
     # end displacement / observed 0.00 -> 1.03 (observed Chamfer ratio 1.00 -> see there).
     joint_detection: str = "kinematic"
-    # with a joint whose part moves rigidly in the observation (gdgen.fit.anchors.kinematic_joint),
-    # the reduced model gets one more mode, the part's indicator (1 on it, 0 elsewhere, gradient
+    # with a joint whose part, every non-fixed point, moves rigidly in the observation
+    # (gdgen.fit.anchors.kinematic_joint; not the first link of a chain, which the indicator
+    # would cut loose from the next: rope quick observed Chamfer 0.035 -> 0.14), the reduced
+    # model gets one more mode, the part's indicator (1 on it, 0 elsewhere, gradient
     # 0): a rigid motion of the part is then exactly a motion of that handle, with no strain
     # (the learned modes vary over the part, so turning it about its hinge strained them and the
     # calibration stiffness held the door back). An addition to the paper. MEASURED below.

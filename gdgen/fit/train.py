@@ -565,6 +565,8 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
     if joint is not None:
         w_rest, _ = result.eigenmodes(s.rest)
         part = joint.get("part") if cfg.rigid_part_mode else None
+        if part is not None and not np.asarray(part, bool)[~np.asarray(scene.fixed, bool)].all():
+            part = None  # the first of several links: its indicator would cut it loose from the next
         if part is not None:  # the rigid part's indicator as one more mode (FitConfig.rigid_part_mode)
             w_rest = np.concatenate([w_rest, np.asarray(part, float)[:, None]], 1)
         result.joint_anchors = model_anchors(joint, s.rest, w_rest)
