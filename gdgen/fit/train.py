@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from gdcore.geometry import median_spacing
-from gdgen.fit.anchors import anchor_weights, detect_joint
+from gdgen.fit.anchors import detect_joint, model_anchors
 from gdgen.fit.config import FitConfig
 from gdgen.fit.eigenmodes import EigenmodeField, evaluate
 from gdgen.fit.energy import energy_terms
@@ -76,7 +76,7 @@ class FitResult:
     fingerprint: str = ""
     scene_name: str = ""
     scene_source: str = ""
-    joint_anchors: dict | None = None  # joint anchors {"points" (k,3), "w" (k,J+1)} (gdgen.fit.anchors)
+    joint_anchors: dict | None = None  # joint anchors (gdgen.fit.anchors.model_anchors)
 
     @property
     def n_handles(self) -> int:
@@ -108,6 +108,10 @@ class FitResult:
         from gdgen.reduced_model import ReducedModel
 
         w, gw = self.eigenmodes(self.rest_points)
+        part = None if self.joint_anchors is None else self.joint_anchors.get("rigid_part")
+        if part is not None:  # a jointed rigid part's indicator mode (FitConfig.rigid_part_mode), gradient 0
+            w = np.concatenate([w, np.asarray(part, float)[:, None]], 1)
+            gw = np.concatenate([gw, np.zeros((len(w), 1, 3))], 1)
         info = {"method": "gdgen", "J": self.field.n_handles, "E_scale": self.config.E_scale,
                 "isotropic": self.config.isotropic, "mode": self.config.mode,
                 "kinematic_fit": dict(self.kinematic_fit)}
@@ -115,7 +119,7 @@ class FitResult:
                             volume=np.array(self.volume, float), mass=np.array(self.mass, float),
                             E=np.array(self.E, float), nu=float(self.nu), axes=np.array(self.axes, float),
                             info=info, joint_anchors=None if self.joint_anchors is None else
-                            {"points": np.array(self.joint_anchors["points"], float), "w": np.array(self.joint_anchors["w"], float)})
+                            {k: np.array(v, float) for k, v in self.joint_anchors.items()})
 
 
 # ---------------------------------------------------------------------------------- setup
@@ -233,7 +237,8 @@ def _detect_joint(scene, cfg: FitConfig):
     obs = scene.observed
     if obs is None or not obs.tracked:
         return None, "observation is not tracked"
-    return detect_joint(scene.rest_points, obs.points, scene.fixed, scene.bbox_diag, cfg.anchor_still)
+    return detect_joint(scene.rest_points, obs.points, scene.fixed, scene.bbox_diag, cfg.anchor_still,
+                        cfg.joint_detection)
 
 
 def _apply_dirichlet(field_net, scene, cfg: FitConfig) -> None:
@@ -559,7 +564,14 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
     result.kinematic_fit = kinematic_fit(result, scene, segments)
     if joint is not None:
         w_rest, _ = result.eigenmodes(s.rest)
-        result.joint_anchors = {"points": joint["points"], "w": anchor_weights(joint, s.rest, w_rest)}
+        part = joint.get("part") if cfg.rigid_part_mode else None
+        if part is not None and not np.asarray(part, bool)[~np.asarray(scene.fixed, bool)].all():
+            part = None  # the first of several links: its indicator would cut it loose from the next
+        if part is not None:  # the rigid part's indicator as one more mode (FitConfig.rigid_part_mode)
+            w_rest = np.concatenate([w_rest, np.asarray(part, float)[:, None]], 1)
+        result.joint_anchors = model_anchors(joint, s.rest, w_rest)
+        if part is not None:
+            result.joint_anchors["rigid_part"] = np.asarray(part, float)
     result.info = {
         "fit_time_s": time.perf_counter() - t_start, "n_points": s.n_points, "J": s.n_handles,
         "n_trajectories": len(segments), "steps": [cfg.steps_stage1, cfg.steps_stage2], "seed": int(seed),

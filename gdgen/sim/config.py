@@ -45,6 +45,11 @@ class SolverConfig:
     # field gated to vanish on the pinned points over this many sample spacings (gdgen.sim.system.
     # PinEnrichment), so the clamp does not take the bending next to it along; 0: off
     pin_enrich: float = 0.0
+    # a joint's observed stop (gdgen.fit.anchors.observed_stop: the part halts abruptly and rests
+    # there) kept in simulation: the part's centroid travel along the stop direction penalised
+    # beyond the observed range like the pins (gdgen.sim.potential.JointStop; an addition to the
+    # paper). MEASURED below.
+    joint_limits: bool = True
     c_fix: float = 1e3              # residual fixed penalty relative to mass / h^2
     c_floor: float = 1e2            # floor penalty relative to mass / h^2
     friction_eps: float = 1e-3      # m/s, Huber velocity of the smoothed Coulomb friction
