@@ -27,16 +27,24 @@ serial outer loop (kernel launches cost 0.1-0.5 ms each on a loaded CPU, the phy
 substep with a few thousand springs costs tens of microseconds). ``_substep`` is one
 substep with three parallel loops, written to obey Taichi's autodiff rules.
 
-Differentiation: with ``store=True`` every substep's state (x, v, f) is kept in (S+1, A)
-ndarrays. The default backward is ``_adjoint``, a hand-written reverse pass of the fused
-forward (one launch, serial); ``fused=False`` instead runs ``_substep`` per substep and
-differentiates it with Taichi's reverse-mode autodiff (``_substep.grad`` in reverse order,
-what ``ti.ad.Tape`` does). The tests check the two against each other and against central
-finite differences. The loss gradient w.r.t. the recorded frame positions is injected at
-the frame substeps, so any loss computable in NumPy (L2, Chamfer) can drive it; the chain
-rule to the per-node log parameters, dL/dtheta_a = sum_{e ni a} k_e/2 dL/dk_e, is done
-on the host. Memory: x, v, f (S+1, A, 3) f64, i.e. about 72 S A bytes (S = frames *
-substeps per frame) for the fused path, twice that with Taichi autodiff (gradient arrays).
+Differentiation: the default backward is ``_adjoint``, a hand-written reverse pass of the
+fused forward (one launch per call, serial). It needs the primal state (x, v, f) of every
+substep. With ``checkpoint=True`` (the default) ``simulate(store=True)`` keeps only the
+frame states (x, v) (T, A), and ``backward`` recomputes each frame's substeps from its
+checkpoint (the same ``_run`` kernel, so the recomputed states are the forward's bit for
+bit), last frame first, into an (n_sub+1, A) tape, and runs the adjoint over them: one
+extra forward pass for memory 48 T A + 72 (n_sub+1) A bytes instead of 72 S A (S = frames
+* substeps per frame; 2000 points, 330 nodes, 50 frames at 160 substeps: 0.8 + 3.8 MB
+instead of 186 MB, and the substep halvings of the divergence recovery no longer double
+a whole-rollout tape). ``checkpoint=False`` keeps every substep in (S+1, A) ndarrays (same
+gradient bit for bit; the tests check it). ``fused=False`` instead runs ``_substep`` per
+substep and differentiates it with Taichi's reverse-mode autodiff (``_substep.grad`` in
+reverse order, what ``ti.ad.Tape`` does; a whole-rollout tape with gradient arrays, 144 S A
+bytes). The tests check the paths against each other and against central finite
+differences. The loss gradient w.r.t. the recorded frame positions is injected at the
+frame substeps, so any loss computable in NumPy (L2, Chamfer) can drive it; the chain rule
+to the per-node log parameters, dL/dtheta_a = sum_{e ni a} k_e/2 dL/dk_e, is done on the
+host.
 
 Public API (used directly, without a Scene or fitting; SI units, A nodes, E springs):
 ``SpringSystem(rest (A,3) m, mass (A,) kg, pinned (A,) bool, springs (E,2) int,
@@ -188,14 +196,19 @@ def _run(
 @ti.kernel
 def _adjoint(
     x: _ND_V2, v: _ND_V2, f: _ND_V2, GX: _ND_V2, gx2: _ND_V2, gv2: _ND_V2, gf: _ND_V1,
-    gks: _ND_F1, gcs: _ND_F1, n_steps: ti.i32, n_sub: ti.i32,
+    gks: _ND_F1, gcs: _ND_F1, n_steps: ti.i32, n_sub: ti.i32, s_lo: ti.i32, s_hi: ti.i32, init: ti.i32,
     ends: _ND_I2, rest_len: _ND_F1, ks: _ND_F1, cs: _ND_F1, inv_mass: _ND_F1,
     gx: ti.f64, gy: ti.f64, gz: ti.f64, h: ti.f64, drag_factor: ti.f64, floor_z: ti.f64, friction: ti.f64, restitution: ti.f64, has_floor: ti.template(),
 ):
-    """Hand-written reverse pass of ``n_steps`` stored substeps in ONE launch.
+    """Hand-written reverse pass of the stored substeps s_hi - 1, ..., s_lo (of ``n_steps``
+    in the rollout) in ONE launch.
 
-    GX (T, A): dL/d(frame positions); gx2, gv2 (2, A): adjoint ping-pong of x, v; gf (A,):
-    adjoint of the force slot; gks, gcs (E,): accumulated dL/dk_e, dL/dc_e.
+    x, v, f: the primal states of substeps s_lo.. (tape slot s - s_lo): the whole rollout
+    (s_lo = 0, s_hi = n_steps) or one frame's substeps recomputed from its checkpoint.
+    GX (T, A): dL/d(frame positions); gx2, gv2 (2, A): adjoint ping-pong of x, v (slot s % 2
+    holds the adjoint of state s, carried from one call to the next); gf (A,): adjoint of
+    the force slot; gks, gcs (E,): accumulated dL/dk_e, dL/dc_e; init != 0 first seeds the
+    adjoint of the final state from GX (the call that starts the reverse pass).
     Mirrors :func:`_spring_force` and :func:`_advance` line by line (branch choices are
     taken from the stored primal state, as Taichi's autodiff does); checked against
     Taichi's autodiff of :func:`_substep` and finite differences in the tests."""
@@ -203,13 +216,15 @@ def _adjoint(
     E = ends.shape[0]
     alpha = friction * (1.0 + restitution)
     ti.loop_config(serialize=True)
-    for it in range(n_steps + 1):
+    for it in range(s_hi - s_lo + 1):
         if it == 0:
-            for j in range(A):
-                gx2[n_steps % 2, j] = GX[n_steps // n_sub, j]
-                gv2[n_steps % 2, j] = ti.Vector([0.0, 0.0, 0.0])
+            if init != 0:
+                for j in range(A):
+                    gx2[n_steps % 2, j] = GX[n_steps // n_sub, j]
+                    gv2[n_steps % 2, j] = ti.Vector([0.0, 0.0, 0.0])
         else:
-            s = n_steps - it
+            s = s_hi - it
+            ls = s - s_lo  # tape slot of substep s
             src = s % 2
             dst = 1 - src
             for j in range(A):
@@ -224,10 +239,10 @@ def _adjoint(
                 im = inv_mass[j]
                 gf[j] = ti.Vector([0.0, 0.0, 0.0])
                 if im > 0.0:
-                    xo = x[s, j]
-                    vo = v[s, j]
+                    xo = x[ls, j]
+                    vo = v[ls, j]
                     g = ti.Vector([gx, gy, gz])
-                    vt = (vo + h * (f[s, j] * im + g)) * drag_factor
+                    vt = (vo + h * (f[ls, j] * im + g)) * drag_factor
                     gxo = gxn
                     gvt = gvn + h * gxn
                     if ti.static(has_floor):
@@ -276,12 +291,12 @@ def _adjoint(
             for e in range(E):
                 a = ends[e, 0]
                 b = ends[e, 1]
-                d = x[s, b] - x[s, a]
+                d = x[ls, b] - x[ls, a]
                 length = ti.sqrt(d.dot(d) + 1e-30)
                 n = d / length
                 k = ks[e]
                 c = cs[e]
-                dv = v[s, b] - v[s, a]
+                dv = v[ls, b] - v[ls, a]
                 dvn = dv.dot(n)
                 mag = k * (length - rest_len[e]) + c * dvn
                 gfe = gf[a] - gf[b]
@@ -381,7 +396,8 @@ class SpringMassSolver:
     """
 
     def __init__(self, system: SpringSystem, contact: Contact | None = None, drag: float = 0.0,
-                 cfl: float = 0.5, min_substeps: int = 1, max_substeps: int = 2000, max_halvings: int = 4):
+                 cfl: float = 0.5, min_substeps: int = 1, max_substeps: int = 2000, max_halvings: int = 4,
+                 checkpoint: bool = True):
         global SERIAL
         ensure_init(current_arch())  # join whatever arch the process chose (cpu by default)
         SERIAL = current_arch() == "cpu"
@@ -392,6 +408,7 @@ class SpringMassSolver:
         self.min_substeps = int(min_substeps)
         self.max_substeps = int(max_substeps)
         self.max_halvings = int(max_halvings)
+        self.checkpoint = bool(checkpoint)  # fused store keeps frame states; backward recomputes substeps
         A = system.n_nodes
         self._ends = ti.ndarray(ti.i32, shape=(max(system.n_springs, 1), 2))
         self._rest_len = ti.ndarray(ti.f64, shape=(max(system.n_springs, 1),))
@@ -406,7 +423,7 @@ class SpringMassSolver:
         E1 = max(system.n_springs, 1)
         self._ks = ti.ndarray(ti.f64, shape=(E1,), needs_grad=True)  # per-spring k (N/m)
         self._cs = ti.ndarray(ti.f64, shape=(E1,), needs_grad=True)  # per-spring c (N s/m)
-        self._tape = None  # (x, v, f, S, n_sub, n_frames, args, fused) of the last stored run
+        self._tape = None  # (x, v, f, S, n_sub, n_frames, args, mode) of the last stored run
         self._buffers = {}
         self.last_substeps = None
 
@@ -487,8 +504,9 @@ class SpringMassSolver:
 
         gravity (3,) m/s^2, fext (A,3) N constant external force per node.
         Returns (X, V): (n_frames, A, 3) positions (m) and velocities (m/s), frame 0 = x0.
-        ``store=True`` keeps every substep for :meth:`backward`. The substep count is
-        ``n_sub`` or the stable choice; it is recorded in ``self.last_substeps``.
+        ``store=True`` keeps what :meth:`backward` needs: the frame states (``checkpoint``,
+        the default) or every substep. The substep count is ``n_sub`` or the stable choice;
+        it is recorded in ``self.last_substeps``.
         ``fused=False`` launches the per-substep autodiff kernel instead of the one-launch
         :func:`_run` (same arithmetic; used for Taichi-autodiff gradients and as a check).
         """
@@ -500,11 +518,13 @@ class SpringMassSolver:
         x0 = np.asarray(x0, np.float64)
         v0 = np.asarray(v0, np.float64).copy()
         v0[self.sys.pinned] = 0.0
-        nx = S + 1 if store else 2
+        frames_only = store and fused and self.checkpoint  # the frame states are the tape
+        full = store and not frames_only
+        nx = S + 1 if full else 2
         ng = store and not fused
         x = self._buffer("x", (nx, A), ng)
         v = self._buffer("v", (nx, A), ng)
-        f = self._buffer("f", (max(S, 1) if store else 1, A), ng)
+        f = self._buffer("f", (max(S, 1) if full else 1, A), ng)
         xs = np.zeros((nx, A, 3))
         xs[0] = x0
         vs = np.zeros((nx, A, 3))
@@ -515,7 +535,7 @@ class SpringMassSolver:
             XF = self._buffer("XF", (n_frames, A))
             VF = self._buffer("VF", (n_frames, A))
             if S > 0:
-                _run(x, v, f, XF, VF, S, n_sub, store, *self._pack(args))
+                _run(x, v, f, XF, VF, S, n_sub, full, *self._pack(args))
             X = XF.to_numpy()
             V = VF.to_numpy()
             X[0], V[0] = x0, v0
@@ -526,15 +546,35 @@ class SpringMassSolver:
                 _substep(x, v, f, s, s + 1, s, *self._pack(args))
             X = x.to_numpy()[::n_sub]
             V = v.to_numpy()[::n_sub]
-        self._tape = (x, v, f, S, n_sub, n_frames, args, fused) if store else None
+        mode = "frames" if frames_only else ("fused" if fused else "autodiff")
+        if frames_only:
+            x, v, f = X.copy(), V.copy(), None  # checkpoints (n_frames, A, 3) on the host
+        self._tape = (x, v, f, S, n_sub, n_frames, args, mode) if store else None
         self.last_substeps = n_sub
         return X, V
 
-    def _buffer(self, name, shape, needs_grad=False, dtype=None):
+    def tape_bytes(self) -> int:
+        """Bytes the last ``simulate(store=True)`` keeps for :meth:`backward` (x, v, f f64)
+        plus, with checkpoints, the one-frame tape the backward recomputes into (0 if none)."""
+        if self._tape is None:
+            return 0
+        _, _, _, S, n_sub, n_frames, _, mode = self._tape
+        A = self.sys.n_nodes
+        if mode == "frames":
+            return 48 * n_frames * A + 72 * (n_sub + 1) * A
+        return 72 * (S + 1) * A * (2 if mode == "autodiff" else 1)
+
+    def _buffer(self, name, shape, needs_grad=False, dtype=None, grow=False):
         """A reusable ndarray (Taichi does not hand freed ndarray memory back promptly, so a
-        fit that allocated a fresh tape every iteration would grow by S*A*72 bytes each)."""
+        fit that allocated a fresh tape every iteration would grow by S*A*72 bytes each).
+        ``grow``: any buffer of that name with at least ``shape[0]`` rows (and the same other
+        dimensions) is returned, so a kernel that is told its row count reuses the largest."""
         key = (name, tuple(shape), bool(needs_grad))
         arr = self._buffers.get(key)
+        if arr is None and grow:
+            for k, a in self._buffers.items():
+                if k[0] == name and k[2] == bool(needs_grad) and k[1][1:] == tuple(shape[1:]) and k[1][0] >= shape[0]:
+                    return a
         if arr is None:
             # one live buffer per name: drop other shapes of it
             for k in [k for k in self._buffers if k[0] == name]:
@@ -556,10 +596,10 @@ class SpringMassSolver:
         ``ti.ad.Tape`` does) after ``fused=False``."""
         if self._tape is None:
             raise RuntimeError("backward() needs a preceding simulate(..., store=True)")
-        x, v, f, S, n_sub, n_frames, args, fused = self._tape
+        x, v, f, S, n_sub, n_frames, args, mode = self._tape
         A = self.sys.n_nodes
         dL_dX = np.asarray(dL_dX, np.float64).reshape(n_frames, A, 3)
-        if fused:
+        if mode != "autodiff":
             GX = self._buffer("GX", (n_frames, A))
             GX.from_numpy(dL_dX)
             gx2 = self._buffer("gx2", (2, A))
@@ -569,9 +609,27 @@ class SpringMassSolver:
             gcs = self._buffer("gcs", self._cs.shape, dtype=ti.f64)
             gks.fill(0.0)
             gcs.fill(0.0)
-            _adjoint(x, v, f, GX, gx2, gv2, gf, gks, gcs, S, n_sub, args["ends"], args["rest_len"], args["ks"],
-                     args["cs"], args["inv_mass"], args["gx"], args["gy"], args["gz"], args["h"],
-                     args["drag_factor"], args["floor_z"], args["friction"], args["restitution"], args["has_floor"])
+            rest = (args["ends"], args["rest_len"], args["ks"], args["cs"], args["inv_mass"], args["gx"], args["gy"],
+                    args["gz"], args["h"], args["drag_factor"], args["floor_z"], args["friction"],
+                    args["restitution"], args["has_floor"])
+            if mode == "fused":
+                _adjoint(x, v, f, GX, gx2, gv2, gf, gks, gcs, S, n_sub, 0, S, 1, *rest)
+            elif S > 0:
+                # frame k's substeps recomputed from its checkpoint (x, v)[k], then reversed
+                lx = self._buffer("tape_x", (n_sub + 1, A), grow=True)
+                lv = self._buffer("tape_v", (n_sub + 1, A), grow=True)
+                lf = self._buffer("tape_f", (n_sub, A), grow=True)
+                XF = self._buffer("tape_XF", (2, A))
+                VF = self._buffer("tape_VF", (2, A))
+                hx = np.zeros((lx.shape[0], A, 3))
+                hv = np.zeros((lv.shape[0], A, 3))
+                for k in reversed(range(n_frames - 1)):
+                    hx[0], hv[0] = x[k], v[k]
+                    lx.from_numpy(hx)
+                    lv.from_numpy(hv)
+                    _run(lx, lv, lf, XF, VF, n_sub, n_sub, True, *self._pack(args))
+                    _adjoint(lx, lv, lf, GX, gx2, gv2, gf, gks, gcs, S, n_sub, k * n_sub, (k + 1) * n_sub,
+                             int(k == n_frames - 2), *rest)
             return self._to_node(gks.to_numpy(), gcs.to_numpy())
         gx = np.zeros((S + 1, A, 3))
         gx[::n_sub] = dL_dX

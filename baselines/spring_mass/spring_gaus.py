@@ -317,6 +317,7 @@ class SpringGausMethod:
         bar = tqdm(range(cfg.iters), desc="spring_gaus fit", disable=not (cfg.progress or sys.stderr.isatty()),
                    leave=False)
         budget_cut = None
+        tape_peak = 0
         for it in bar:
             if time.perf_counter() - t_adam > cfg.max_fit_seconds:
                 budget_cut = (f"wall-time cap max_fit_seconds = {cfg.max_fit_seconds:g} s reached after {it} of "
@@ -324,6 +325,7 @@ class SpringGausMethod:
                 break
             try:
                 X, _ = run(theta_k, theta_c, True)
+                tape_peak = max(tape_peak, solver.tape_bytes())
             except Diverged:
                 # back off towards the best parameters seen so far (halve the step)
                 theta_k = 0.5 * (theta_k + best_state[1])
@@ -382,7 +384,7 @@ class SpringGausMethod:
             stiffness_max=float(k_e.max()) if len(k_e) else 0.0, damping_median=float(np.median(c_e)) if len(c_e) else 0.0,
             fit_time_s=float(fit_time), config=asdict(cfg), skipped=skipped,
             node_mass_total=float(system.mass.sum()), scene_mass_total=float(scene.total_mass),
-            tape_bytes=int(72 * ((T - 1) * int(solver.last_substeps or 0) + 1) * A),  # x, v, f per substep (f64)
+            tape_bytes=int(tape_peak),  # largest backward tape of the fit (SpringMassSolver.tape_bytes)
         )
         model = SpringGausModel(system, skinning, theta_k, theta_c, cfg, scene.fingerprint(), (X[-1], V[-1]))
         return Fitted(self.name, model, info)

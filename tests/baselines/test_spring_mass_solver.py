@@ -148,6 +148,40 @@ def test_gradient_vs_finite_differences(floor):
     np.testing.assert_allclose(gc, gc2, rtol=1e-10, atol=1e-14 * scale)
 
 
+@pytest.mark.parametrize("floor", [False, True])
+def test_checkpointed_backward_equals_whole_tape(floor):
+    # The default backward keeps only the frame states and recomputes each frame's substeps
+    # from its checkpoint with the forward's own kernel: the states, hence the adjoint, are the
+    # whole-rollout tape's bit for bit. Frames are revisited last first with the adjoint carried
+    # between them, and a tape left from a longer run (more substeps) is reused, not reallocated.
+    rng = np.random.default_rng(7)
+    A = 7
+    sys_ = _complete_system(A, rng, pinned=np.array([True] + [False] * (A - 1)))
+    contact = Contact(z=sys_.rest[:, 2].min() - 0.01, friction=0.4, restitution=0.3) if floor else None
+    tk = np.log(60.0) + 0.3 * rng.normal(size=A)
+    tc = np.log(0.4) + 0.3 * rng.normal(size=A)
+    x0 = sys_.rest + rng.normal(size=(A, 3)) * 0.01
+    v0 = rng.normal(size=(A, 3)) * 0.1
+    v0[:, 2] -= 0.3
+    fext = rng.normal(size=(A, 3))
+    ckpt = SpringMassSolver(sys_, contact, drag=0.1)
+    whole = SpringMassSolver(sys_, contact, drag=0.1, checkpoint=False)
+    for n_sub in (9, 5):  # the second reuses the first's larger one-frame tape
+        target = sys_.rest + rng.normal(size=(10, A, 3)) * 0.05
+        X1, V1 = ckpt.simulate(tk, tc, x0, v0, G, fext, 10, 1 / 30, n_sub=n_sub, store=True)
+        X2, V2 = whole.simulate(tk, tc, x0, v0, G, fext, 10, 1 / 30, n_sub=n_sub, store=True)
+        np.testing.assert_array_equal(X1, X2)
+        np.testing.assert_array_equal(V1, V2)
+        g1 = ckpt.backward(X1 - target)
+        g2 = whole.backward(X2 - target)
+        assert np.abs(g1[0]).max() > 0 and np.abs(g1[1]).max() > 0
+        np.testing.assert_array_equal(g1[0], g2[0])
+        np.testing.assert_array_equal(g1[1], g2[1])
+        # frame states plus one frame's tape instead of every substep
+        assert ckpt.tape_bytes() == 48 * 10 * A + 72 * (n_sub + 1) * A
+        assert whole.tape_bytes() == 72 * (9 * n_sub + 1) * A
+
+
 def test_skinning_partition_of_unity_and_rest():
     rng = np.random.default_rng(5)
     pts = rng.uniform(size=(400, 3)) * [0.3, 0.2, 0.1]
