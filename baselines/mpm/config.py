@@ -74,6 +74,7 @@ class DiffMPMConfig:
     max_fit_seconds: float = 240.0  # wall-clock cap on the Adam loop (info["budget_cut"] says when it cut it)
     lr: float = 0.2  # Adam step on log E (and on the nu logit)
     fit_frames: int | None = 20  # first observed frames simulated in the fit (None = all)
+    checkpoint_frames: bool = True  # backward recomputes each frame's substeps from frame checkpoints (memory)
     frame_stride: int = 1  # loss on every k-th frame
     max_loss_points: int | None = 2000  # loss on a random subset of points (seeded)
     mpm: MPMConfig = None  # type: ignore[assignment]

@@ -16,14 +16,20 @@ What we changed for 3D point supervision, and why (the paper does the same, appe
   isotropic fixed-corotated (or Neo-Hookean) elasticity, the material our MLS-MPM shares
   with PhysGaussian; E is kept within [E_min, min(E_max, E_cfl)], E_cfl the stiffest E whose
   CFL substep fits ``max_substeps`` per frame (reported in ``info``);
-- gradient: Taichi reverse-mode autodiff of each substep kernel (``kernel.grad()``), one
-  particle-state slot per substep kept for the backward pass and the grid recomputed from
-  the stored slot before each substep's adjoint (difftaichi's recompute scheme);
+- gradient: Taichi reverse-mode autodiff of each substep kernel (``kernel.grad()``), the grid
+  recomputed from the stored particle slot before each substep's adjoint (difftaichi's
+  recompute scheme). With ``checkpoint_frames`` (the default) the forward keeps the particle
+  state (x, v, C, F) at the frames only, and the backward recomputes one frame's substeps
+  from its checkpoint at a time (last frame first, the state adjoint carried between
+  frames): one extra forward pass, the same gradient up to the summation order of the
+  atomic adds; without it one slot per substep of the whole fit window is kept;
 - only the first ``fit_frames`` observed frames are simulated in the fit (budget).
 
-Memory: per substep 2 x 24 float64 per particle (x, v, C, F and their adjoints) = 384 B per
-particle per substep; total = 384 N (n_steps + 1) B, stated in ``info['memory_per_step_bytes']``
-and ``info['state_buffer_mb']``.
+Memory: per slot 2 x 24 float64 per particle (x, v, C, F and their adjoints) = 384 B per
+particle; slots = substeps per frame + 1 with checkpoints (plus 192 B per particle and
+frame of checkpoints), else all substeps + 1 (2000 particles, 40 substeps x 19 frames:
+31 + 7 MB instead of 584 MB); stated in ``info['memory_per_step_bytes']`` and
+``info['state_buffer_mb']``.
 """
 from __future__ import annotations
 
@@ -78,25 +84,69 @@ class DiffMPMObjective:
             self.solver.set_control(self.control)
         return self.solver
 
+    @property
+    def checkpoint(self) -> bool:
+        return bool(getattr(self.cfg, "checkpoint_frames", True))
+
     def forward(self, E: float, nu: float) -> tuple[np.ndarray, list[int], list[float]]:
-        """Run the stored rollout; returns (positions of all slots (S,N,3), frame slots, substep dts)."""
+        """Run the rollout; returns (positions (S,N,3), frame slots into them, substep dts).
+        With checkpoints S is the number of frames (the frame states are kept in
+        ``self.checkpoints``); without, every substep's slot is returned."""
         n_sub = self.substeps(E, nu)
         spans = np.diff(self.times)
         n_steps = n_sub * len(spans)
-        s = self._ensure_solver(n_steps)
+        s = self._ensure_solver(n_sub if self.checkpoint else n_steps)
         s.set_material(E, nu)
         s.set_state(0, self.model.x_rest)
-        slot, frame_slots, dts = 0, [0], []
+        self.n_sub, self.n_steps = n_sub, n_steps
+        dts = [float(span) / n_sub for span in spans for _ in range(n_sub)]
+        if self.checkpoint:
+            self.checkpoints = [s.get_state(0)]
+            for span in spans:
+                dt = float(span) / n_sub
+                for i in range(n_sub):
+                    s.step(i, i + 1, None, dt)
+                st = s.get_state(n_sub)
+                self.checkpoints.append(st)
+                s.set_state(0, st["x"], st["v"], st["C"], st["F"])
+            return np.stack([c["x"] for c in self.checkpoints]), list(range(len(spans) + 1)), dts
+        slot, frame_slots = 0, [0]
         for span in spans:
             dt = float(span) / n_sub
             for _ in range(n_sub):
                 s.step(slot, slot + 1, None, dt)
-                dts.append(dt)
                 slot += 1
             frame_slots.append(slot)
-        self.n_sub, self.n_steps = n_sub, n_steps
         X = s.x.to_numpy()
         return X, frame_slots, dts
+
+    def _backward_checkpointed(self, grads: dict):
+        """Reverse pass frame by frame: frame k's substeps recomputed from checkpoint k, the
+        adjoint of the state at frame k + 1 carried in from the later frame (grads: frame
+        index -> dL/dx (N,3)); accumulates into the solver's E, nu grads."""
+        s, n_sub, N = self.solver, self.n_sub, self.model.n_particles
+        spans = np.diff(self.times)
+        s.zero_grad()
+        carry = None
+        shapes = {"x": (N, 3), "v": (N, 3), "C": (N, 3, 3), "F": (N, 3, 3)}
+        for k in reversed(range(len(spans))):
+            ck = self.checkpoints[k]
+            dt = float(spans[k]) / n_sub
+            s.set_state(0, ck["x"], ck["v"], ck["C"], ck["F"])
+            for i in range(n_sub):
+                s.step(i, i + 1, None, dt)
+            for name, shp in shapes.items():
+                g = np.zeros((s.n_slots, *shp))
+                if carry is not None:
+                    g[n_sub] = carry[name]
+                elif name == "x" and len(spans) in grads:
+                    g[n_sub] = grads[len(spans)]
+                if name == "x" and k in grads:
+                    g[0] = grads[k]
+                getattr(s, name).grad.from_numpy(g)
+            for i in reversed(range(n_sub)):
+                s.step_grad(i, i + 1, dt)
+            carry = {name: getattr(s, name).grad.to_numpy()[0] for name in shapes}
 
     def _loss_grad_frames(self, X, frame_slots):
         """Loss and dL/dx at the frame slots (dict slot -> (N,3))."""
@@ -129,6 +179,9 @@ class DiffMPMObjective:
         if not need_grad:
             return loss, None, None
         s = self.solver
+        if self.checkpoint:
+            self._backward_checkpointed(grads)
+            return loss, float(s.E.grad.to_numpy()[0]) * E, float(s.nu.grad.to_numpy()[0])
         s.zero_grad()
         G = np.zeros((s.n_slots, self.model.n_particles, 3))
         for slot, g in grads.items():
@@ -141,7 +194,12 @@ class DiffMPMObjective:
         return loss, dE * E, dnu
 
     def memory_bytes(self) -> int:
-        return 0 if self.solver is None else BYTES_PER_PARTICLE_STEP * self.model.n_particles * self.solver.n_slots
+        """Bytes of the differentiable state: the solver's slots and, with checkpoints, the
+        frame states (x, v, C, F: 24 float64 per particle and frame)."""
+        if self.solver is None:
+            return 0
+        ck = 24 * 8 * self.model.n_particles * len(getattr(self, "checkpoints", []) if self.checkpoint else [])
+        return BYTES_PER_PARTICLE_STEP * self.model.n_particles * self.solver.n_slots + ck
 
 
 class DiffMPMMethod(MPMMethodBase):

@@ -44,6 +44,34 @@ def test_autodiff_gradient_matches_central_differences(model):
     assert dnu == pytest.approx(fd_nu, rel=1e-5, abs=1e-9 * L)
 
 
+def test_checkpointed_backward_matches_whole_window_tape():
+    """The default fit keeps the particle state at the frames only and recomputes each frame's
+    substeps in the backward pass; the forward is the same arithmetic (bit for bit) and the
+    gradient equals the one through a tape of every substep up to the order of the backward
+    kernels' atomic sums (f64 round-off, rtol 1e-9). Frames of different lengths and the
+    floor contact are exercised; the memory is the slots of one frame plus the checkpoints."""
+    rng = np.random.default_rng(3)
+    g = cube(4, 0.1, (0, 0, 0.02))
+    sc = make_scene("c", "points", g, floor=Floor(0.0, 0.5))
+    times = np.array([0.0, 1 / 60, 2 / 60, 3.5 / 60, 4 / 60, 5 / 60])
+    targets = np.stack([g + 0.01 * rng.normal(size=g.shape)] * 6)
+    out = {}
+    for ck in (True, False):
+        cfg = resolve_config(DiffMPMConfig, {"checkpoint_frames": ck, "mpm": {"n_grid": 16, "max_substeps": 10}})
+        m = model_for_scene(sc, cfg.mpm, None)
+        obj = DiffMPMObjective(m, cfg, targets, times, MPMControl(np.array([0, 0, -9.81])), [1, 3, 5],
+                               np.arange(len(g)), sc.bbox_diag, 1.0)
+        X, slots, _ = obj.forward(2e3, 0.3)
+        out[ck] = (X[slots], obj.evaluate(math.log(2e3), 0.3), obj.memory_bytes(), obj.n_sub)
+    np.testing.assert_array_equal(out[True][0], out[False][0])
+    (L1, dE1, dnu1), (L0, dE0, dnu0) = out[True][1], out[False][1]
+    assert L1 == L0 and abs(dE0) > 0 and abs(dnu0) > 0
+    assert dE1 == pytest.approx(dE0, rel=1e-9) and dnu1 == pytest.approx(dnu0, rel=1e-9)
+    n_sub, N = out[True][3], len(g)
+    assert out[True][2] == 384 * N * (n_sub + 1) + 192 * N * 6
+    assert out[False][2] == 384 * N * (5 * n_sub + 1)
+
+
 def test_deformation_estimate_recovers_affine_map():
     rng = np.random.default_rng(1)
     X = cube(5, 0.1, (0, 0, 0))
