@@ -25,6 +25,22 @@ class ScaledFall(FreeFall):
         return scene.rest_points[None] + fitted.payload * (x - scene.rest_points[None])
 
 
+class SweptFall(ScaledFall):
+    """ScaledFall with a budget sweep (scripts/benchmark.py); the smaller budget reports a cut."""
+
+    name = "sweptfall"
+
+    @staticmethod
+    def budget_sweep():
+        return [("g0.5", {"g_scale": 0.5}), ("g1", {"g_scale": 1.0})]
+
+    def fit(self, scene, config=None, seed=0):
+        fitted = super().fit(scene, config, seed)
+        if fitted.payload < 1.0:
+            fitted.info["budget_cut"] = "toy: stopped at half gravity"
+        return fitted
+
+
 class Crashes:
     name = "crashes"
 
