@@ -71,7 +71,7 @@ class DiffMPMConfig:
     E_max: float = 1e8
     density: float | None = None
     iters: int = 12
-    max_fit_seconds: float = 240.0  # wall-clock cap on the Adam loop (info["budget_cut"] says when it cut it)
+    max_fit_seconds: float = 45.0  # wall-clock cap on the Adam loop (info["budget_cut"] says when it cut it)
     lr: float = 0.2  # Adam step on log E (and on the nu logit)
     fit_frames: int | None = 20  # first observed frames simulated in the fit (None = all)
     checkpoint_frames: bool = True  # backward recomputes each frame's substeps from frame checkpoints (memory)

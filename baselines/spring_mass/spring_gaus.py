@@ -74,7 +74,7 @@ class SpringGausConfig:
     lr: float = 0.05  # Adam step on log parameters
     fit_damping: bool = True
     patience: int = 4  # iterations without a new best before restarting from it with lr/2
-    max_fit_seconds: float = 120.0  # wall-clock cap on the Adam loop (info["budget_cut"] says when it cut it)
+    max_fit_seconds: float = 45.0  # wall-clock cap on the Adam loop (info["budget_cut"] says when it cut it)
     cfl: float = 0.7  # substep h = cfl * 2 / (omega_max + gamma_max) (the bound is conservative)
     min_substeps: int = 2
     max_substeps: int = 160  # per frame; bounds the stiffness that can be fitted
