@@ -128,3 +128,20 @@ def test_export_writes_each_rows_predicted_segments(scene_file, tmp_path):
                 "--export", "gs"], tmp_path)
     assert bad.returncode == 2 and "--export gs" in bad.stderr and bad.stderr.count("\n") == 1, bad.stderr
     assert not (tmp_path / "bad" / "methods").exists()
+
+
+def test_workers_start_with_few_malloc_arenas(scene_file, tmp_path):
+    # the worker's environment: MALLOC_ARENA_MAX=2 unless the caller's environment sets it
+    from gdcore.comparison import MALLOC_ARENAS, worker_env
+
+    assert worker_env({"A": "1"}) == {"A": "1", "MALLOC_ARENA_MAX": MALLOC_ARENAS}
+    assert worker_env({"MALLOC_ARENA_MAX": "8"})["MALLOC_ARENA_MAX"] == "8"
+    env = {k: v for k, v in os.environ.items() if k != "MALLOC_ARENA_MAX"}
+    env["PYTHONPATH"] = os.pathsep.join([os.path.join(ROOT, "tests", "compare"), ROOT])
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "compare.py"), "--scene", str(scene_file),
+                        "--methods", "toy_method:EnvProbe", "--out", str(out), "--no-snapshots"], cwd=tmp_path,
+                       env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    res = json.loads((out / "results.json").read_text())
+    assert res["methods"]["toy_method:EnvProbe"]["info"]["malloc_arena_max"] == MALLOC_ARENAS

@@ -41,6 +41,19 @@ class SweptFall(ScaledFall):
         return fitted
 
 
+class EnvProbe(ScaledFall):
+    """ScaledFall that records the worker's MALLOC_ARENA_MAX in its info (the runner sets it)."""
+
+    name = "envprobe"
+
+    def fit(self, scene, config=None, seed=0):
+        import os
+
+        fitted = super().fit(scene, config, seed)
+        fitted.info["malloc_arena_max"] = os.environ.get("MALLOC_ARENA_MAX")
+        return fitted
+
+
 class Crashes:
     name = "crashes"
 
