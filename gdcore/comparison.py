@@ -118,10 +118,10 @@ MALLOC_ARENAS = "2"
 def worker_env(base: dict | None = None) -> dict:
     """The environment of a method's worker process: ``base`` (default ``os.environ``) with
     ``MALLOC_ARENA_MAX`` = :data:`MALLOC_ARENAS` unless it is set there. glibc gives each
-    thread that allocates its own arena (up to 8 per core) and returns little of them; the
-    Torch fit with Taichi's and the interpreter's threads beside it ended GDGen's 2000-point
-    fit at 1064 MB peak RSS with the default, 813 MB with 2 arenas, same results (the
-    allocator only decides where memory comes from)."""
+    thread that allocates its own arena (up to 8 per core) and returns little of them. A
+    worker runs the Torch fit beside Taichi's thread pool: GDGen's peak RSS on a 2000-point
+    scene was 1041 and 1064 MB with the default, 813 and 1004 MB with 2 arenas (runs at load
+    10-14), with the same results (the allocator only decides where memory comes from)."""
     env = dict(os.environ if base is None else base)
     env.setdefault("MALLOC_ARENA_MAX", MALLOC_ARENAS)
     return env
