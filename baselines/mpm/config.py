@@ -70,7 +70,12 @@ class DiffMPMConfig:
     E_min: float = 1e2
     E_max: float = 1e8
     density: float | None = None
-    iters: int = 12
+    # Adam iterations. 6 fit inside the wall-time cap on a quiet 2-core machine (cabinet: ~7 s
+    # each), so the cap only binds under load or on larger scenes and the same seed gives the same
+    # table. Cabinet, observed / future / novel Chamfer: 12 iterations 0.00362 / 0.0217 / 0.00842,
+    # 6: 0.00364 / 0.00687 / 0.00838 (the fitted E softens with more iterations; static rest
+    # 0.0037 / 0.0093 / 0.0083)
+    iters: int = 6
     max_fit_seconds: float = 45.0  # wall-clock cap on the Adam loop (info["budget_cut"] says when it cut it)
     lr: float = 0.2  # Adam step on log E (and on the nu logit)
     fit_frames: int | None = 20  # first observed frames simulated in the fit (None = all)
