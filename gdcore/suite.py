@@ -57,7 +57,13 @@ RULE = ("ratio = method Chamfer / best trivial Chamfer of the same scene and seg
         "static rest shape and, for future, the last observed frame held); < 1 beats the trivial predictor. "
         "Median and worst (largest) ratio are taken over the scenes where the method produced a prediction; "
         "a scene where it failed (Diverged, NotApplicable, crash) is not dropped but counted as failed beside them. "
-        "A scene without a segment does not count for that segment.")
+        "A scene without a segment does not count for that segment. "
+        "Where the best trivial Chamfer is below 1e-9 (of the rest diagonal: the segment is static to round-off) "
+        "there is no ratio; the method's Chamfer is still listed.")
+
+#: best trivial Chamfers (relative to the rest diagonal) below this are round-off of a static
+#: segment, not a scale to divide by (a static door's held last frame: 1.3e-26)
+RATIO_FLOOR = 1e-9
 
 
 # --------------------------------------------------------------------------- suites
@@ -196,7 +202,8 @@ def _failure_kind(reason: str) -> str:
 def segment_outcome(rec: dict, seg: str, best: float) -> dict:
     """One method's result on one segment: {"status": "ok", "chamfer", "ratio"} or
     {"status": "failed", "kind" (one of :data:`FAILURE_KINDS`), "reason"}.
-    ``ratio`` is None where the best trivial Chamfer is 0 (no scale to compare with)."""
+    ``ratio`` is None where the best trivial Chamfer is below :data:`RATIO_FLOOR` (no scale to
+    compare with)."""
     status = rec.get("status")
     if status == "n/a":
         return {"status": "failed", "kind": "NotApplicable", "reason": rec.get("reason") or "n/a"}
@@ -212,9 +219,10 @@ def segment_outcome(rec: dict, seg: str, best: float) -> dict:
         reason = s.get("reason") or str(s.get("status"))
         return {"status": "failed", "kind": _failure_kind(reason), "reason": reason}
     c = float(s["chamfer"])
-    out = {"status": "ok", "chamfer": c, "ratio": c / best if best > 0 else None}
-    if best <= 0:
-        out["reason"] = "the best trivial predictor is exact (Chamfer 0): no ratio"
+    out = {"status": "ok", "chamfer": c, "ratio": c / best if best >= RATIO_FLOOR else None}
+    if best < RATIO_FLOOR:
+        out["reason"] = (f"the best trivial predictor is exact to round-off (Chamfer {best:.2g} < {RATIO_FLOOR:g}): "
+                         "no ratio")
     return out
 
 

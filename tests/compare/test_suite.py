@@ -213,6 +213,12 @@ def test_no_ratio_where_the_trivial_predictor_is_exact():
     assert still["ratio"] is None and "exact" in still["reason"]
     moved = segment_outcome({"status": "ok", "segments": {"observed": {"status": "ok", "chamfer": 0.2}}}, "observed", 0.1)
     assert moved["ratio"] == pytest.approx(2.0)
+    # a held last frame of a static segment exact to round-off is no scale either (4.5e-19 / 1.3e-26
+    # would read as a ratio of 3e7); just above the floor it is one
+    rounded = segment_outcome({"status": "ok", "segments": {"future": {"status": "ok", "chamfer": 4.5e-19}}}, "future", 1.3e-26)
+    assert rounded["ratio"] is None and "round-off" in rounded["reason"]
+    small = segment_outcome({"status": "ok", "segments": {"future": {"status": "ok", "chamfer": 4e-9}}}, "future", 2e-9)
+    assert small["ratio"] == pytest.approx(2.0)
     scenes = {"a": {"family": "f", "trivial": {"observed": {"best": best}}, "methods": {"m": {"segments": {"observed": still}}}},
               "b": {"family": "f", "trivial": {"observed": {"best": 0.1}}, "methods": {"m": {"segments": {"observed": moved}}}}}
     a = aggregate(scenes, ["m"])["observed"]["m"]["all"]
