@@ -56,7 +56,20 @@ def detect_joint(rest: np.ndarray, frames: np.ndarray, fixed: np.ndarray, diag: 
         joint["stop"] = observed_stop(rest, frames, joint.get("part", ~np.asarray(fixed, bool)))
         if joint["stop"] is not None:
             why += f", stop at {joint['stop']['range'][1]:.3g} m travel"
+        elif joint["kind"] == "slide" and _slides_back(rest, frames, joint):
+            return None, (f"{why}, but it slides back without a stop: a spring, which the gated modes "
+                          "would cut (no joint)")
     return joint, why
+
+
+def _slides_back(rest, frames, joint, back: float = 0.1) -> bool:
+    """The part's travel along its slide ends more than ``back`` x its largest travel short of
+    it: something pulls it back (a spring on the slide; zoo slider-spring), which the Dirichlet
+    gate would cut (measured: zoo/slider-spring-s0 observed Chamfer ratio 0.94 -> 2.9e3, the
+    block slides off)."""
+    part = joint["part"]
+    s = (np.asarray(frames, float)[:, part].mean(1) - np.asarray(rest, float)[part].mean(0)) @ joint["direction"]
+    return bool(s.max() - s[-1] > back * s.max())
 
 
 _NO_MOTION = ("no fixed points to be jointed to", "nothing moves in the observation")

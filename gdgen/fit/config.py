@@ -84,9 +84,11 @@ class FitConfig:
     # gdgen.sim.system.slide_penalty, and its observed travel is its range,
     # SolverConfig.joint_limits), a hinge / ball joint (it turns about a fixed line / point:
     # anchors there); "still": the still points only. With a joint the modes get the hard
-    # Dirichlet gate, so pinning the fixed body leaves the part its DOF. Measured (quick preset,
-    # seed 0, docs/decisions.md "Joints without still points"): drawer-slide-limit-s0 physics
-    # end displacement / observed 0.00 -> 1.03 (observed Chamfer ratio 1.00 -> see there).
+    # Dirichlet gate, so pinning the fixed body leaves the part its DOF; a slide that comes back
+    # without a stop (a spring the gate would cut) is no joint. Measured (quick preset, seed 0,
+    # with rigid_part_mode and SolverConfig.joint_limits; docs/decisions.md "Joints without still
+    # points, ..."): zoo drawer-slide-limit observed Chamfer ratio to static 1.00 -> 0.005, novel
+    # 1.00 -> 0.005; cabinet / rope / robot_arm unchanged by this switch alone.
     joint_detection: str = "kinematic"
     # with a joint whose part, every non-fixed point, moves rigidly in the observation
     # (gdgen.fit.anchors.kinematic_joint; not the first link of a chain, which the indicator
@@ -94,7 +96,10 @@ class FitConfig:
     # model gets one more mode, the part's indicator (1 on it, 0 elsewhere, gradient
     # 0): a rigid motion of the part is then exactly a motion of that handle, with no strain
     # (the learned modes vary over the part, so turning it about its hinge strained them and the
-    # calibration stiffness held the door back). An addition to the paper. MEASURED below.
+    # calibration stiffness held the door back). An addition to the paper. Measured (quick, with
+    # joint_limits): zoo door-hinge-z-limit observed ratio 0.585 -> 0.005, novel 0.21 -> 0.007,
+    # door-hinge-z-free 1.01 -> 0.075; cabinet observed Chamfer 0.0032 -> 0.0003 (default preset
+    # 0.0004 -> 0.0003); pendulum-ball-s0 observed 0.17 -> 0.07, novel 0.04 -> 0.19.
     rigid_part_mode: bool = True
     # which energy terms also train theta_w and T: "all" (the paper: every term trains
     # everything), "positive" (W(T_pos) only; 1/W(T_neg) trains theta_E only), "field" (W(T_pos)

@@ -48,7 +48,9 @@ class SolverConfig:
     # a joint's observed stop (gdgen.fit.anchors.observed_stop: the part halts abruptly and rests
     # there) kept in simulation: the part's centroid travel along the stop direction penalised
     # beyond the observed range like the pins (gdgen.sim.potential.JointStop; an addition to the
-    # paper). MEASURED below.
+    # paper). Measured (quick, zoo/door-hinge-z-limit-s0 physics / observed end displacement,
+    # rigid_part_mode on): off 0.90 with a peak of 2.1 (it swings through its stop), on 1.001;
+    # drawer-slide-limit-s0 2.33 -> 1.000 (docs/decisions.md).
     joint_limits: bool = True
     c_fix: float = 1e3              # residual fixed penalty relative to mass / h^2
     c_floor: float = 1e2            # floor penalty relative to mass / h^2

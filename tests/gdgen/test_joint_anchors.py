@@ -161,6 +161,10 @@ def test_kinematic_joint_tells_slide_hinge_and_ball_apart():
     # the still-point detection finds nothing here (no point of the drawer is still)
     assert detect_joint(X, slide, fixed, diag, detection="still")[0] is None
     assert detect_joint(X, slide, fixed, diag)[0]["kind"] == "slide"
+    # a slide that comes back without a stop has a spring the gated modes would cut: no joint
+    spring = np.stack([np.where(door[:, None], X + 0.04 * (1 - np.cos(a)) * d, X) for a in np.linspace(0, 4, 12)])
+    j, why = detect_joint(X, spring, fixed, diag)
+    assert j is None and "slides back" in why
 
     axis = R @ np.array([1.0, 0.0, 0.0])
     p0 = R @ np.array([0.0, -0.01, 0.0])        # off the door: no door point is still
