@@ -18,6 +18,14 @@ eigenmode weights w of the still points nearest to it (inverse-distance mean of 
 the moving part's handles, not the fixed body's. The simulator removes the anchors' DOF
 directions like those of fixed points (:class:`gdgen.sim.reduced_solver.ReducedSolver`).
 
+Joints without still points (:func:`kinematic_joint`, ``FitConfig.joint_detection``): a
+drawer has none, and a hinge axis may lie off every sample point. The rigid motion of the part
+next to the fixed body gives its joint: a translation on a line (prismatic: no anchor, the
+simulator penalises the part's motion off the line), a rotation about a fixed line (hinge) or
+point (ball). A part moving rigidly as a whole also gets its indicator as one more mode in the
+reduced model (``FitConfig.rigid_part_mode``), and a stop the observation shows
+(:func:`observed_stop`) is kept in simulation (``SolverConfig.joint_limits``).
+
 Still points beside a clamp can pass the test too (a stiff rod clamped at one end: its first
 layers barely move and lie on a line), which is why :class:`gdgen.method.GDGenMethod` keeps a
 joint only when the anchored model calibrates better on the observed window than the model
