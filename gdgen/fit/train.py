@@ -33,7 +33,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-from gdcore.geometry import median_spacing
+from gdcore.geometry import median_spacing, nearest
 from gdgen.fit.anchors import detect_joint, model_anchors
 from gdgen.fit.config import FitConfig
 from gdgen.fit.eigenmodes import EigenmodeField, evaluate
@@ -95,6 +95,18 @@ class FitResult:
         centres); column 0 is the constant handle. Float64, exact gradient by forward mode."""
         return evaluate(self.field, points)
 
+    def model_weights(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The reduced model's (w (M,K/4), grad_w (M,K/4,3) 1/m) at points (M,3) m: the
+        eigenmodes, plus, with a jointed rigid part (``FitConfig.rigid_part_mode``), its
+        indicator (that of the nearest rest sample point; gradient 0) as the last column."""
+        w, gw = self.eigenmodes(points)
+        part = None if self.joint_anchors is None else self.joint_anchors.get("rigid_part")
+        if part is not None:
+            _, k = nearest(np.asarray(points, float), np.asarray(self.rest_points, float))
+            w = np.concatenate([w, np.asarray(part, float)[k][:, None]], 1)
+            gw = np.concatenate([gw, np.zeros((len(w), 1, 3))], 1)
+        return w, gw
+
     def predict(self, handles: np.ndarray, points: np.ndarray | None = None) -> np.ndarray:
         """phi(x) (T,M,3) m for world handles (T,J+1,7) at points (default rest points)."""
         x = self.rest_points if points is None else np.asarray(points, float)
@@ -107,11 +119,7 @@ class FitResult:
         """:class:`gdgen.reduced_model.ReducedModel` on the rest sample points."""
         from gdgen.reduced_model import ReducedModel
 
-        w, gw = self.eigenmodes(self.rest_points)
-        part = None if self.joint_anchors is None else self.joint_anchors.get("rigid_part")
-        if part is not None:  # a jointed rigid part's indicator mode (FitConfig.rigid_part_mode), gradient 0
-            w = np.concatenate([w, np.asarray(part, float)[:, None]], 1)
-            gw = np.concatenate([gw, np.zeros((len(w), 1, 3))], 1)
+        w, gw = self.model_weights(self.rest_points)
         info = {"method": "gdgen", "J": self.field.n_handles, "E_scale": self.config.E_scale,
                 "isotropic": self.config.isotropic, "mode": self.config.mode,
                 "kinematic_fit": dict(self.kinematic_fit)}

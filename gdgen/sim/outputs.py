@@ -38,11 +38,11 @@ def deformation_gradients(Zs: np.ndarray, points: np.ndarray, w: np.ndarray, gra
 
 
 def mesh_vertex_basis(fit, vertices: np.ndarray, enrichment=None) -> np.ndarray:
-    """h (V,K): the fitted eigenmodes (``fit`` a :class:`gdgen.fit.FitResult`) at the rest mesh
-    vertices (V,3) m, in the DOF layout of :func:`gdgen.sim.system.point_basis`, plus the
+    """h (V,K): the fitted model's weights (``fit`` a :class:`gdgen.fit.FitResult`,
+    :meth:`~gdgen.fit.FitResult.model_weights`) at the rest mesh vertices (V,3) m, in the DOF layout of :func:`gdgen.sim.system.point_basis`, plus the
     columns of the solver system's ``enrichment`` (``SolverConfig.pin_enrich``) when it has one."""
     V = np.asarray(vertices, float)
-    w, _ = fit.eigenmodes(V)
+    w, _ = fit.model_weights(V)
     hb = point_basis(V, w)
     if enrichment is not None:
         hb = np.concatenate([hb, enrichment.point_columns(V, hb)], 1)

@@ -28,3 +28,20 @@ def test_pinned_carcass_leaves_the_part_its_dof(name):
     free = ~np.asarray(scene.fixed)
     ratio = _reach(x, scene.rest_points, free) / _reach(scene.observed.points, scene.rest_points, free)
     assert 0.9 <= ratio <= 1.5, f"{name}: physics / observed reach {ratio:.3f}"
+
+
+def test_rigid_part_mode_reaches_mesh_vertices():
+    """With a jointed rigid part (FitConfig.rigid_part_mode) the reduced model has one more
+    column than the eigenmode network; the fitted model's weights at any points carry it too, so
+    mesh vertices follow the part: at the rest sample points the mesh basis is the model's."""
+    from gdgen.fit import fit_gdgen
+    from gdgen.sim.outputs import mesh_vertex_basis
+    from gdgen.sim.system import point_basis
+    from scenes.resolve import load_scene
+
+    scene = load_scene("zoo/drawer-slide-limit-s0")
+    res = fit_gdgen(scene, {"preset": "quick", "steps_stage1": 20, "steps_stage2": 5}, progress=False)
+    model = res.reduced_model()
+    assert model.w.shape[1] == res.n_handles + 1
+    np.testing.assert_array_equal(model.w[:, -1], ~np.asarray(scene.fixed))  # the drawer's indicator
+    np.testing.assert_allclose(mesh_vertex_basis(res, scene.rest_points), point_basis(scene.rest_points, model.w))
