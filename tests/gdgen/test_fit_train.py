@@ -172,7 +172,9 @@ def test_fixed_point_term_localises_modes_away_from_fixed_points():
     scene = make_scene("hinge_fixed", "points", pts, fixed=fixed, observed=_seg(_hinge_motion(pts, part, T), T))
 
     def ratio(wf):
-        res = fit_gdgen(scene, {"preset": "quick", "w_fixed": wf}, seed=0, progress=False)
+        # without joint detection: the hinge would be found from the motion and its Dirichlet
+        # gate makes the modes exactly 0 on the fixed part whatever w_fixed
+        res = fit_gdgen(scene, {"preset": "quick", "w_fixed": wf, "joint_anchors": False}, seed=0, progress=False)
         w = res.eigenmodes(pts)[0][:, 1:]
         return np.abs(w[fixed]).mean() / np.abs(w[~fixed]).mean(), res.losses["fixed"]
 
