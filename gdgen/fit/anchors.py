@@ -18,6 +18,14 @@ eigenmode weights w of the still points nearest to it (inverse-distance mean of 
 the moving part's handles, not the fixed body's. The simulator removes the anchors' DOF
 directions like those of fixed points (:class:`gdgen.sim.reduced_solver.ReducedSolver`).
 
+Joints without still points (:func:`kinematic_joint`, ``FitConfig.joint_detection``): a
+drawer has none, and a hinge axis may lie off every sample point. The rigid motion of the part
+next to the fixed body gives its joint: a translation on a line (prismatic: no anchor, the
+simulator penalises the part's motion off the line), a rotation about a fixed line (hinge) or
+point (ball). A part moving rigidly as a whole also gets its indicator as one more mode in the
+reduced model (``FitConfig.rigid_part_mode``), and a stop the observation shows
+(:func:`observed_stop`) is kept in simulation (``SolverConfig.joint_limits``).
+
 Still points beside a clamp can pass the test too (a stiff rod clamped at one end: its first
 layers barely move and lie on a line), which is why :class:`gdgen.method.GDGenMethod` keeps a
 joint only when the anchored model calibrates better on the observed window than the model
@@ -56,7 +64,20 @@ def detect_joint(rest: np.ndarray, frames: np.ndarray, fixed: np.ndarray, diag: 
         joint["stop"] = observed_stop(rest, frames, joint.get("part", ~np.asarray(fixed, bool)))
         if joint["stop"] is not None:
             why += f", stop at {joint['stop']['range'][1]:.3g} m travel"
+        elif joint["kind"] == "slide" and _slides_back(rest, frames, joint):
+            return None, (f"{why}, but it slides back without a stop: a spring, which the gated modes "
+                          "would cut (no joint)")
     return joint, why
+
+
+def _slides_back(rest, frames, joint, back: float = 0.1) -> bool:
+    """The part's travel along its slide ends more than ``back`` x its largest travel short of
+    it: something pulls it back (a spring on the slide; zoo slider-spring), which the Dirichlet
+    gate would cut (measured: zoo/slider-spring-s0 observed Chamfer ratio 0.94 -> 2.9e3, the
+    block slides off)."""
+    part = joint["part"]
+    s = (np.asarray(frames, float)[:, part].mean(1) - np.asarray(rest, float)[part].mean(0)) @ joint["direction"]
+    return bool(s.max() - s[-1] > back * s.max())
 
 
 _NO_MOTION = ("no fixed points to be jointed to", "nothing moves in the observation")
