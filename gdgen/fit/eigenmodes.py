@@ -24,6 +24,14 @@ def _elu_and_grad(z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.where(pos, z, ez - 1.0), torch.where(pos, torch.ones_like(z), ez)
 
 
+def _nearest_index(x: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
+    """Index (M,) of the nearest row of P (S,3) for each row of x (M,3) (a k-d tree on
+    detached copies: the index carries no gradient)."""
+    from gdcore.geometry import nearest
+
+    return torch.as_tensor(nearest(x.detach().cpu().double().numpy(), P.detach().cpu().double().numpy())[1])
+
+
 class EigenmodeField(nn.Module):
     """MLP eigenmode field with built-in rest-bbox normalisation.
 
@@ -77,12 +85,10 @@ class EigenmodeField(nn.Module):
         P = self.dir_points.to(x.dtype)
         ramp = float(self.dir_ramp) if self.dir_ramp is not None else 0.0
         if ramp <= 0:
-            idx = torch.cat([torch.cdist(x[s:s + 4096], P).argmin(1) for s in range(0, len(x), 4096)])
-            g = self.dir_free.to(x.dtype)[idx].unsqueeze(-1)
+            g = self.dir_free.to(x.dtype)[_nearest_index(x, P)].unsqueeze(-1)
             return (g, torch.zeros_like(x)) if with_grad else g
         Pf = P[self.dir_free < 0.5]
-        idx = torch.cat([torch.cdist(x[s:s + 4096], Pf).argmin(1) for s in range(0, len(x), 4096)])
-        diff = x - Pf[idx]
+        diff = x - Pf[_nearest_index(x, Pf)]
         d = diff.norm(dim=-1, keepdim=True)
         # d below 1e-6 ramp: the point is a fixed point (stored at float32 it is ~1e-9 m away)
         u = torch.where(d < 1e-6 * ramp, torch.zeros_like(d), (d / ramp).clamp(max=1.0))

@@ -50,7 +50,7 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 
 from gdcore.methods import Diverged
-from gdcore.metrics import score_segment
+from gdcore.metrics import score_segment, tracked_l2
 from gdgen.sim.config import SolverConfig
 from gdgen.sim.integrator import State
 from gdgen.sim.reduced_solver import ReducedSolver
@@ -140,8 +140,10 @@ def _window_score(solver: ReducedSolver, scene, n_frames: int | None, start: int
     n_ok = int(len(res.points))
     if n_ok < 2:
         return float("inf"), n_ok, float("inf")
-    s = score_segment(res.points, _truncate(seg, start + n_ok, start), scene.bbox_diag)
-    partial = float(s.get("l2", s["chamfer"]))
+    ref = _truncate(seg, start + n_ok, start)
+    # tracked: the L2 alone (the Chamfer, a kd-tree query per frame, would go unused)
+    partial = float(tracked_l2(res.points, ref.points, scene.bbox_diag) if seg.tracked
+                    else score_segment(res.points, ref, scene.bbox_diag)["chamfer"])
     return (float("inf") if res.diverged is not None else partial), n_ok, partial
 
 
