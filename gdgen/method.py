@@ -9,6 +9,7 @@ gives Sigma' = F Sigma F^T for splat scenes.
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
 
@@ -39,6 +40,11 @@ class ReducedMethodConfig:
     # anchors and keep the model whose calibrated observed-window loss is lower (a clamped
     # elastic rod's still points near the clamp can look like a hinge; see gdgen.fit.anchors)
     joint_selection: bool = True
+    # ... unless the joint is clear-cut: the moving part turns as one rigid body about it (its
+    # rigid-turn residual, gdgen.fit.joint_rigidity, below this). A rigid turn about still
+    # points by the fixed body is a hinge, not a clamp, and the second fit cannot win there
+    # (cabinet: residual 0.015, anchors 10x better; clamped rod: residual 1.0). 0: always both fits
+    joint_rigid_tol: float = 0.1
 
     @classmethod
     def from_dict(cls, config: dict | None) -> "ReducedMethodConfig":
@@ -71,6 +77,8 @@ class ReducedMethodConfig:
                 raise ValueError(f"config solver.{k}: expected a finite number > 0, got {sv[k]!r}")
         if "damping" in sv and not (np.isfinite(sv["damping"]) and sv["damping"] >= 0):
             raise ValueError(f"config solver.damping: expected a finite number >= 0, got {sv['damping']!r}")
+        if not (isinstance(cfg.joint_rigid_tol, (int, float)) and 0 <= cfg.joint_rigid_tol < math.inf):
+            raise ValueError(f"config joint_rigid_tol: expected a finite number >= 0, got {cfg.joint_rigid_tol!r}")
         if not (np.isfinite(cfg.stiffness_scale) and cfg.stiffness_scale > 0) or not cfg.damping >= 0:
             raise ValueError("config stiffness_scale must be > 0 and damping >= 0")
         return cfg
@@ -235,25 +243,52 @@ class GDGenMethod(ReducedOrderMethod):
 
     def fit(self, scene, config: dict | None = None, seed: int = 0) -> Fitted:
         """Fit (eigenmodes, material, calibration); with a joint found and ``joint_selection``,
-        also the fit without joint anchors, keeping the lower calibrated observed-window loss."""
+        also the fit without joint anchors, keeping the lower calibrated observed-window loss,
+        unless the joint is clear-cut (:meth:`rigid_turn_residual` below ``joint_rigid_tol``)."""
         t0 = time.perf_counter()
         fitted = super().fit(scene, config, seed)
         cfg = ReducedMethodConfig.from_dict(config)
         if not (cfg.joint_selection and cfg.calibrate and fitted.payload["model"].joint_anchors is not None):
+            return fitted
+        rho = self.rigid_turn_residual(scene, cfg)
+        joint = fitted.payload["fit"].info.get("joint")
+        if rho < cfg.joint_rigid_tol:
+            fitted.info["joint_selection"] = {"joint": joint, "rigid_turn_residual": rho,
+                                              "loss_with_anchors": float(fitted.info["calibration_loss"]),
+                                              "loss_without": None, "kept": "anchors",
+                                              "why": f"clear-cut joint (rigid-turn residual {rho:.3g} < "
+                                                     f"{cfg.joint_rigid_tol:g}): no fit without anchors"}
             return fitted
         plain_cfg = dict(config or {})
         plain_cfg["fit"] = dict(plain_cfg.get("fit", {}), joint_anchors=False)
         plain = super().fit(scene, plain_cfg, seed)
         la, lp = float(fitted.info["calibration_loss"]), float(plain.info["calibration_loss"])
         keep = fitted if not lp < la else plain
-        keep.info["joint_selection"] = {"joint": fitted.payload["fit"].info.get("joint"),
+        keep.info["joint_selection"] = {"joint": joint, "rigid_turn_residual": rho,
                                         "loss_with_anchors": la, "loss_without": lp,
-                                        "kept": "anchors" if keep is fitted else "no anchors"}
+                                        "kept": "anchors" if keep is fitted else "no anchors",
+                                        "why": "the lower calibrated observed-window loss"}
         if keep is plain:
             keep.info["skipped"] = list(keep.info.get("skipped", [])) + [
                 f"no joint anchors (the fit without them calibrates better: {lp:.4g} < {la:.4g})"]
         keep.info["total_fit_time_s"] = time.perf_counter() - t0
         return keep
+
+    @staticmethod
+    def rigid_turn_residual(scene, cfg: ReducedMethodConfig) -> float:
+        """The observed motion's rigid-turn residual about the joint the fit detects
+        (:func:`gdgen.fit.joint_rigidity.rigid_turn_residual`; inf without a tracked
+        observation or a joint)."""
+        from gdgen.fit.anchors import detect_joint
+        from gdgen.fit.config import FitConfig
+        from gdgen.fit.joint_rigidity import rigid_turn_residual
+
+        obs = scene.observed
+        if obs is None or not obs.tracked:
+            return math.inf
+        still = FitConfig.coerce(dict(cfg.fit, preset=cfg.preset)).anchor_still
+        joint, _ = detect_joint(scene.rest_points, obs.points, scene.fixed, scene.bbox_diag, still)
+        return math.inf if joint is None else rigid_turn_residual(scene.rest_points, obs.points, scene.fixed, joint)
 
     def eigenmodes(self, scene, cfg: ReducedMethodConfig, seed: int):
         from gdgen.fit import fit_gdgen
