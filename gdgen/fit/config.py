@@ -97,6 +97,17 @@ class FitConfig:
     lr_handles: float = 1e-2  # Adam, handle quaternions/translations
     lr_decay: float = 0.1  # cosine decay to lr * lr_decay over each stage
     stage2_field_lr: float = 0.1  # field/handle lr factor in stage 2 (= lr_decay: continues where stage 1 ended)
+    # stage 1 may stop early (available, off by default): checked every stage1_stop_window
+    # steps (from the second window on) on the mean recon loss of the last window, it stops
+    # when that is <= stage1_stop_frac^2 x the recon loss of the rest shape (the fit then
+    # explains the observed motion to ~stage1_stop_frac of its rms size) or improved by less
+    # than stage1_stop_plateau (relative) on the window before. 0 windows: always steps_stage1.
+    # Measured with window 50, frac 0.01 (default preset, seed 0): cabinet_2000 stops after 550
+    # steps, ~8 CPU s less, but the Chamfer is worse (observed +7 %, novel +21 %; cabinet
+    # observed +26 %, future +27 %), so it stays off (docs/decisions.md "Fit and calibration cost")
+    stage1_stop_window: int = 0
+    stage1_stop_frac: float = 0.01
+    stage1_stop_plateau: float = 0.02
     # --- sub-sampling (per step, seeded)
     batch_points: int = 512  # points in the reconstruction term
     batch_frames: int = 32  # frames per step (recon and energy)
@@ -127,7 +138,7 @@ class FitConfig:
             v = getattr(self, name, 1)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 bad(name, "an integer >= 1")
-        for name in ("steps_stage1", "steps_stage2", "steps_notraj", "attn_layers"):
+        for name in ("steps_stage1", "steps_stage2", "steps_notraj", "attn_layers", "stage1_stop_window"):
             v = getattr(self, name, 0)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 bad(name, "an integer >= 0")
@@ -145,6 +156,10 @@ class FitConfig:
             bad("closed_form_power", "a number in (0, 4]")
         if not (isinstance(self.nu, (int, float)) and 0.0 <= self.nu < 0.5):
             bad("nu", "a Poisson ratio in [0, 0.5)")
+        for name in ("stage1_stop_frac", "stage1_stop_plateau"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v < 1):
+                bad(name, "a number in [0, 1)")
         if not (isinstance(self.anchor_still, (int, float)) and math.isfinite(self.anchor_still)
                 and 0 < self.anchor_still < 1):
             bad("anchor_still", "a fraction of the bbox diagonal in (0, 1)")

@@ -39,8 +39,8 @@ from gdgen.fit.config import FitConfig
 from gdgen.fit.eigenmodes import EigenmodeField, evaluate
 from gdgen.fit.energy import energy_terms
 from gdgen.fit.handles import deform, deform_with_F, handles_to_z, quat_to_matrix, to_world
-from gdgen.fit.losses import (ContrastiveSchedule, ObservedFrames, closed_form_moduli, contrast_loss,
-                              cubature_weights, fixed_loss, inv_E_loss, mean_energy, ortho_loss, recon_loss)
+from gdgen.fit.losses import (ContrastiveSchedule, ObservedFrames, chamfer_loss, closed_form_moduli,
+                              contrast_loss, cubature_weights, fixed_loss, inv_E_loss, mean_energy, ortho_loss, recon_loss)
 from gdgen.fit.material_field import (MaterialField, knn_indices, local_variance, lsq_gradient,
                                       lsq_gradient_operator)
 
@@ -224,6 +224,43 @@ def _fixed_sampler(scene, xw, gen, n: int):
         return xw[fx[torch.randperm(len(fx), generator=gen)[:n]]]
 
     return sample
+
+
+def _fixed_term(field_net, sample_fixed, w_fixed: float, dtype) -> torch.Tensor | None:
+    """L_fixed on this step's fixed points, or None when ``w_fixed`` is 0 (the field is then
+    not evaluated there; the points are drawn either way, so the random stream is the same)."""
+    points = sample_fixed()
+    return None if w_fixed == 0 else fixed_loss(field_net, points, dtype)
+
+
+def rest_recon(obs: ObservedFrames, xn: torch.Tensor) -> float:
+    """L_recon of the rest shape (identity handles on every frame, units s^2): the mean over
+    frames of mean_i |x~_i - x_ti|^2 (tracked) or the Chamfer of rest vs frame (untracked,
+    every observed point) -- the size of the observed motion in the recon loss's units."""
+    vals = []
+    if obs.tracked is not None:
+        vals += ((obs.tracked - xn[None]) ** 2).sum(-1).mean(-1).tolist()
+    with torch.no_grad():
+        vals += [float(chamfer_loss(xn, pts)) for pts in obs.untracked]
+    return float(np.mean(vals)) if vals else 0.0
+
+
+def stage1_stop(recon: list, window: int, target: float, plateau: float) -> str | None:
+    """Why stage 1 stops after ``len(recon)`` steps, or None to go on (``FitConfig.stage1_stop_*``).
+
+    recon: the recon loss per step so far; checked only after a whole number (>= 2) of windows
+    of ``window`` steps: stop when the last window's mean is <= ``target`` or is not lower than
+    (1 - ``plateau``) x the window before's (window 0: never)."""
+    n = len(recon)
+    if window <= 0 or n < 2 * window or n % window:
+        return None
+    last = float(np.mean(recon[n - window:]))
+    prev = float(np.mean(recon[n - 2 * window:n - window]))
+    if last <= target:
+        return f"recon {last:.3g} <= target {target:.3g} after {n} steps"
+    if last > (1.0 - plateau) * prev:
+        return f"recon plateau after {n} steps ({prev:.3g} -> {last:.3g})"
+    return None
 
 
 def _detect_joint(scene, cfg: FitConfig):
@@ -449,6 +486,9 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
         return recon_loss(deform(s.xn[pid], w, R, t), fr, pid, obs, s.gen, cfg.chamfer_points)
 
     # -------------------------------------------------------------- stage 1: recon + ortho
+    t_stage1 = time.perf_counter()
+    stop_target = cfg.stage1_stop_frac ** 2 * rest_recon(obs, s.xn) if cfg.stage1_stop_window else 0.0
+    recon_hist, stopped = [], None
     opt = torch.optim.Adam([{"params": field_net.parameters(), "lr": cfg.lr},
                             {"params": [handles.q, handles.t], "lr": cfg.lr_handles}])
     base_lrs = [g["lr"] for g in opt.param_groups]
@@ -460,18 +500,26 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
         pid, w, _ = sampler.points(0)
         l_rec = recon(fr, R, t, pid, w)
         l_orth = ortho_loss(w[:, 1:])
-        l_fix = fixed_loss(field_net, sample_fixed(), s.dtype)
-        loss = cfg.w_recon * l_rec + cfg.w_ortho * l_orth + cfg.w_fixed * l_fix
-        _check_finite(loss, "stage 1", step, recon=l_rec, ortho=l_orth, fixed=l_fix)
+        l_fix = _fixed_term(field_net, sample_fixed, cfg.w_fixed, s.dtype)
+        fix = {} if l_fix is None else {"fixed": l_fix}
+        loss = cfg.w_recon * l_rec + cfg.w_ortho * l_orth + (0.0 if l_fix is None else cfg.w_fixed * l_fix)
+        _check_finite(loss, "stage 1", step, recon=l_rec, ortho=l_orth, **fix)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        log.record(total=loss, recon=l_rec, ortho=l_orth, fixed=l_fix)
+        log.record(total=loss, recon=l_rec, ortho=l_orth, **fix)
         if step % 20 == 0:
             bar.set_postfix(stage=1, recon=f"{l_rec.item():.2e}", ortho=f"{l_orth.item():.2e}")
         bar.update(1)
+        if cfg.stage1_stop_window:
+            recon_hist.append(l_rec.item())
+            stopped = stage1_stop(recon_hist, cfg.stage1_stop_window, stop_target, cfg.stage1_stop_plateau)
+            if stopped:
+                break
+    steps1 = len(log.v["recon"])
 
     # -------------------------------------------------------------- stage 2: full loss
+    t_stage2 = time.perf_counter()
     mat_in = _MaterialInputs(s, cfg, field_net, handles, obs.n)
     with _f32_init():
         material = MaterialField(s.n_handles, cfg.material_inputs, cfg.attn_dim, cfg.attn_layers, cfg.isotropic)
@@ -514,14 +562,15 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
         W_neg = mean_energy(F_neg, E_c, vc, cfg.nu, s.axes, cfg.stable)
         l_con = contrast_loss(W_neg, W_pos, cfg.contrast_form, cfg.contrast_floor)
         l_invE = inv_E_loss(E_c, n_E)
-        l_fix = fixed_loss(field_net, sample_fixed(), s.dtype)
+        l_fix = _fixed_term(field_net, sample_fixed, cfg.w_fixed, s.dtype)
+        fix = {} if l_fix is None else {"fixed": l_fix}
         loss = (cfg.w_recon * l_rec + cfg.w_ortho * l_orth + cfg.w_energy * W_pos
-                + cfg.w_contrast * l_con + cfg.w_inv_E * l_invE + cfg.w_fixed * l_fix)
+                + cfg.w_contrast * l_con + cfg.w_inv_E * l_invE + (0.0 if l_fix is None else cfg.w_fixed * l_fix))
         _check_finite(loss, "stage 2", step, recon=l_rec, ortho=l_orth, energy=W_pos, contrast=l_con, inv_E=l_invE)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        log.record(total=loss, recon=l_rec, ortho=l_orth, energy=W_pos, contrast=l_con, inv_E=l_invE, fixed=l_fix)
+        log.record(total=loss, recon=l_rec, ortho=l_orth, energy=W_pos, contrast=l_con, inv_E=l_invE, **fix)
         if step % 20 == 0:
             bar.set_postfix(stage=2, recon=f"{l_rec.item():.2e}", W=f"{W_pos.item():.2e}",
                             invE=f"{l_invE.item():.2e}")
@@ -530,6 +579,7 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
             with torch.no_grad():
                 E_all = mat_in.moduli_all(material)
     bar.close()
+    stage_time_s = [t_stage2 - t_stage1, time.perf_counter() - t_stage2]
     losses = log.lists()
 
     with torch.no_grad():
@@ -562,7 +612,8 @@ def fit_gdgen(scene, config: FitConfig | dict | None = None, seed: int = 0, prog
         result.joint_anchors = {"points": joint["points"], "w": anchor_weights(joint, s.rest, w_rest)}
     result.info = {
         "fit_time_s": time.perf_counter() - t_start, "n_points": s.n_points, "J": s.n_handles,
-        "n_trajectories": len(segments), "steps": [cfg.steps_stage1, cfg.steps_stage2], "seed": int(seed),
+        "n_trajectories": len(segments), "steps": [steps1, cfg.steps_stage2], "seed": int(seed),
+        "stage_time_s": stage_time_s, "stage1_stop": stopped,
         "final_losses": {k: (float(np.nanmean(v[-20:])) if len(v) and not np.all(np.isnan(v[-20:])) else None)
                          for k, v in losses.items()},
         "E_median_Pa": np.median(E, 0).tolist(), "kinematic_fit": dict(result.kinematic_fit),
