@@ -304,8 +304,9 @@ class GDGenMethod(ReducedOrderMethod):
         obs = scene.observed
         if obs is None or not obs.tracked:
             return math.inf
-        still = FitConfig.coerce(dict(cfg.fit, preset=cfg.preset)).anchor_still
-        joint, _ = detect_joint(scene.rest_points, obs.points, scene.fixed, scene.bbox_diag, still)
+        fit_cfg = FitConfig.coerce(dict(cfg.fit, preset=cfg.preset))
+        joint, _ = detect_joint(scene.rest_points, obs.points, scene.fixed, scene.bbox_diag, fit_cfg.anchor_still,
+                                fit_cfg.joint_detection)
         return math.inf if joint is None else rigid_turn_residual(scene.rest_points, obs.points, scene.fixed, joint)
 
     def eigenmodes(self, scene, cfg: ReducedMethodConfig, seed: int):

@@ -22,7 +22,9 @@ Kabsch rotation of the centred point sets. The residual is
     rho = sqrt( sum_ti |c + R_t (p_i - c) - x_ti|^2 / sum_ti |x_ti - p_i|^2 ),
 
 the part of the observed motion a rigid turn about the joint does not explain (0: a rigid
-hinged part; ~1: nothing of the motion is such a turn).
+hinged part; ~1: nothing of the motion is such a turn). For a prismatic joint (kind "slide",
+direction a, no joint points) the rigid motion is a translation along a,
+x_ti = p_i + s_t a with s_t = mean_i (x_ti - p_i).a, and rho is the same ratio for it.
 """
 from __future__ import annotations
 
@@ -51,13 +53,21 @@ def rigid_turn_residual(rest: np.ndarray, frames: np.ndarray, fixed: np.ndarray,
 
     rest (N,3) m; frames (T,N,3) m tracked positions; fixed (N,) bool; joint: a
     :func:`~gdgen.fit.anchors.detect_joint` result ({"points" (k,3) m, "kind" "line" |
-    "point"}). inf when the moving part does not move at all."""
+    "point", or "kind" "slide" with "direction" (3,)}). inf when the moving part does not move at all."""
     rest = np.asarray(rest, float)
     frames = np.asarray(frames, float)
     if frames.ndim != 3 or frames.shape[1:] != rest.shape:
         raise ValueError(f"rigid_turn_residual: frames must be (T,{len(rest)},3) tracked positions, "
                          f"got {frames.shape}")
     moving = ~np.asarray(fixed, bool)
+    if joint.get("kind") == "slide":  # the best translation along the slide per frame
+        a = np.asarray(joint["direction"], float)
+        a = a / np.linalg.norm(a)
+        disp = frames[:, moving] - rest[moving][None]                  # (T,M,3)
+        s_t = (disp @ a).mean(1)                                       # (T,)
+        res2 = float(np.sum((disp - s_t[:, None, None] * a) ** 2))
+        mot2 = float(np.sum(disp ** 2))
+        return float(np.sqrt(res2 / mot2)) if mot2 > 0 else float("inf")
     pts = np.asarray(joint["points"], float)
     c = pts.mean(0)
     u = rest[moving] - c

@@ -138,3 +138,24 @@ def test_joint_rigid_tol_is_validated():
         ReducedMethodConfig.from_dict({"joint_rigid_tol": -1.0})
     with pytest.raises(ValueError, match="joint_rigid_tol"):
         ReducedMethodConfig.from_dict({"joint_rigid_tol": float("nan")})
+
+
+def test_a_prismatic_joint_residual_is_that_of_a_translation_along_its_slide():
+    """kind "slide" (a prismatic joint has no joint points): the best motion is x_ti = p_i + s_t a
+    with s_t = mean_i (x_ti - p_i).a. A drawer translating along a: rho = 0 to round-off; the
+    same drawer also sagging by b_t along z, orthogonal to a and uniform over the part: the
+    translation along a explains only the a-component, rho^2 = sum b_t^2 / sum (s_t^2 + b_t^2)."""
+    X, is_door = _door()
+    a = np.array([0.0, 1.0, 0.0])
+    s = np.linspace(0, 0.08, 8)
+    slide = np.stack([X + np.outer(is_door * v, a) for v in s])
+    joint = {"points": np.zeros((0, 3)), "kind": "slide", "direction": a}
+    assert rigid_turn_residual(X, slide, ~is_door, joint) < 1e-12
+    b = 0.5 * s
+    sag = np.stack([X + np.outer(is_door * v, a) + np.outer(is_door * w, [0, 0, 1.0]) for v, w in zip(s, b)])
+    expected = np.sqrt(np.sum(b ** 2) / np.sum(s ** 2 + b ** 2))
+    assert rigid_turn_residual(X, sag, ~is_door, joint) == pytest.approx(expected, rel=1e-12)
+    # a detected slide (gdgen.fit.anchors.detect_joint) gets the same residual
+    found, why = detect_joint(X, slide, ~is_door, _diag(X), 0.03)
+    assert found is not None and found["kind"] == "slide", why
+    assert rigid_turn_residual(X, slide, ~is_door, found) < 1e-9
