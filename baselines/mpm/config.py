@@ -70,9 +70,9 @@ class DiffMPMConfig:
     E_min: float = 1e2
     E_max: float = 1e8
     density: float | None = None
-    # Adam iterations. 6 fit inside the wall-time cap on a quiet 2-core machine (cabinet: ~7 s
-    # each), so the cap only binds under load or on larger scenes and the same seed gives the same
-    # table. Cabinet, observed / future / novel Chamfer: 12 iterations 0.00362 / 0.0217 / 0.00842,
+    # Adam iterations. ~7 s each on cabinet on an idle 2-core machine, so 6 fit inside the
+    # wall-time cap there; at load ~3 an iteration takes ~11 s and the cap cuts the fit after 4
+    # (the table footnotes it). Cabinet, observed / future / novel Chamfer: 12 iterations 0.00362 / 0.0217 / 0.00842,
     # 6: 0.00364 / 0.00687 / 0.00838 (the fitted E softens with more iterations; static rest
     # 0.0037 / 0.0093 / 0.0083)
     iters: int = 6
