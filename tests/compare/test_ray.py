@@ -169,9 +169,15 @@ def test_ctrl_c_stops_the_ray_workers_and_keeps_the_cache_consistent(local_ray, 
     pidfile = tmp_path / "sleeper.pid"
     out = tmp_path / "run"
 
+    ready = []
+
     def interrupt_when_running():
-        for _ in range(600):
+        # Ray's start-up takes 8-14 s on an idle 2-core machine and far longer under load: wait
+        # for the state under test (the sleeper running, the other row committed) for up to
+        # 5 min, well inside the sleeper's 10 min
+        for _ in range(3000):
             if pidfile.exists() and (out / "methods" / "toy_method_FreeFall" / "result.json").exists():
+                ready.append(True)
                 break
             time.sleep(0.1)
         _thread.interrupt_main()
@@ -180,6 +186,7 @@ def test_ctrl_c_stops_the_ray_workers_and_keeps_the_cache_consistent(local_ray, 
     with pytest.raises(KeyboardInterrupt):
         run_comparison(str(scene_file), ["toy_method:FreeFall"], out, progress=False, snapshots=False,
                        executor=make_executor(2), variants=[("sleeper", "toy_method:Sleeps", {"pidfile": str(pidfile)})])
+    assert ready, "the sleeper and the finished row were not both seen within 5 min"
     pid = int(pidfile.read_text())
     deadline = time.time() + 20
     while _alive(pid) and time.time() < deadline:

@@ -98,5 +98,5 @@ class Sleeps(FreeFall):
         from pathlib import Path
 
         Path(config["pidfile"]).write_text(str(os.getpid()))
-        time.sleep(120)
+        time.sleep(600)
         return super().fit(scene, config, seed)
