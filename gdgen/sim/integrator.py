@@ -108,7 +108,7 @@ class BackwardEulerNewton:
         allowed = tol2 / (2.0 * h * h) + 1e-10 * (abs(e_n) + abs(e)) + self.potential.roundoff_energy()
         if not math.isfinite(e_n) or e - e_n > allowed:
             raise Diverged(f"the step raised its incremental potential from {e_n:.6g} J at Z_n to {e:.6g} J "
-                           f"(allowed by the Newton tolerance: {allowed:.3g} J): energy gain")
+                           f"(by {e - e_n:.3g} J; allowed by the Newton tolerance: {allowed:.3g} J): energy gain")
 
     def initial_guess(self, state: State, Zpred: np.ndarray, h: float) -> np.ndarray:
         """Newton start: Z_n + h V_n, plus h (V_n - V_{n-1}) (constant-acceleration predictor)

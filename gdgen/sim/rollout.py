@@ -99,8 +99,9 @@ def simulate(solver, n_frames: int, control: Control, state0: State | None = Non
                     allowed = (e_pen0 + n_done * tol2 / h**2 + 1e-10 * (abs(e_mech0) + e_scale)
                                + n_done * solver.potential.roundoff_energy())
                     if e_mech - e_mech0 > allowed:
-                        raise Diverged(f"mechanical energy grew from {e_mech0:.6g} J to {e_mech:.6g} J in {n_done} "
-                                       f"steps (backward Euler allows {allowed:.3g} J: the penalties' start energy "
+                        raise Diverged(f"mechanical energy grew from {e_mech0:.6g} J to {e_mech:.6g} J (by "
+                                       f"{e_mech - e_mech0:.3g} J) in {n_done} steps (backward Euler allows "
+                                       f"{allowed:.3g} J: the penalties' start energy "
                                        "and the Newton tolerance): energy gain")
                 elif e_mech - e_mech0 > 10.0 * e_scale:
                     raise Diverged(f"mechanical energy grew from {e_mech0:.3g} J to {e_mech:.3g} J "
