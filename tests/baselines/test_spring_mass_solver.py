@@ -107,21 +107,28 @@ def test_pinned_nodes_stay_put():
     assert np.abs(X[-1, ~pinned] - sys_.rest[~pinned]).max() > 1e-3  # the others moved
 
 
+def _random_problem(rng, A, floor, k, c):
+    """A complete A-node system with node 0 pinned, an optional floor just under it, log
+    stiffness / damping around ``k`` / ``c``, a perturbed start moving down and an external
+    force: (system, contact, theta_k, theta_c, x0, v0, fext), drawn in that order from ``rng``."""
+    sys_ = _complete_system(A, rng, pinned=np.array([True] + [False] * (A - 1)))
+    contact = Contact(z=sys_.rest[:, 2].min() - 0.01, friction=0.4, restitution=0.3) if floor else None
+    tk = np.log(k) + 0.3 * rng.normal(size=A)
+    tc = np.log(c) + 0.3 * rng.normal(size=A)
+    x0 = sys_.rest + rng.normal(size=(A, 3)) * 0.01
+    v0 = rng.normal(size=(A, 3)) * 0.1
+    v0[:, 2] -= 0.3
+    return sys_, contact, tk, tc, x0, v0, rng.normal(size=(A, 3))
+
+
 @pytest.mark.parametrize("floor", [False, True])
 def test_gradient_vs_finite_differences(floor):
     # dL/dtheta from the hand-written one-launch adjoint and from Taichi's autodiff of the
     # substep kernel vs central differences (error O(eps^2) ~ 1e-12 relative + round-off).
     rng = np.random.default_rng(4)
     A = 6
-    sys_ = _complete_system(A, rng, pinned=np.array([True] + [False] * (A - 1)))
-    contact = Contact(z=sys_.rest[:, 2].min() - 0.01, friction=0.4, restitution=0.3) if floor else None
+    sys_, contact, tk, tc, x0, v0, fext = _random_problem(rng, A, floor, 50.0, 0.5)
     sol = SpringMassSolver(sys_, contact, drag=0.2)
-    tk = np.log(50.0) + 0.3 * rng.normal(size=A)
-    tc = np.log(0.5) + 0.3 * rng.normal(size=A)
-    x0 = sys_.rest + rng.normal(size=(A, 3)) * 0.01
-    v0 = rng.normal(size=(A, 3)) * 0.1
-    v0[:, 2] -= 0.3
-    fext = rng.normal(size=(A, 3))
     target = sys_.rest + rng.normal(size=(12, A, 3)) * 0.05
 
     def loss(tk, tc, fused=True):
@@ -156,14 +163,7 @@ def test_checkpointed_backward_equals_whole_tape(floor):
     # between them, and a tape left from a longer run (more substeps) is reused, not reallocated.
     rng = np.random.default_rng(7)
     A = 7
-    sys_ = _complete_system(A, rng, pinned=np.array([True] + [False] * (A - 1)))
-    contact = Contact(z=sys_.rest[:, 2].min() - 0.01, friction=0.4, restitution=0.3) if floor else None
-    tk = np.log(60.0) + 0.3 * rng.normal(size=A)
-    tc = np.log(0.4) + 0.3 * rng.normal(size=A)
-    x0 = sys_.rest + rng.normal(size=(A, 3)) * 0.01
-    v0 = rng.normal(size=(A, 3)) * 0.1
-    v0[:, 2] -= 0.3
-    fext = rng.normal(size=(A, 3))
+    sys_, contact, tk, tc, x0, v0, fext = _random_problem(rng, A, floor, 60.0, 0.4)
     ckpt = SpringMassSolver(sys_, contact, drag=0.1)
     whole = SpringMassSolver(sys_, contact, drag=0.1, checkpoint=False)
     for n_sub in (9, 5):  # the second reuses the first's larger one-frame tape
