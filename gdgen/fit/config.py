@@ -147,7 +147,12 @@ class FitConfig:
     notraj_input_gain: float = 1.0  # smooth (low-frequency) modes, as Simplicits
     # --- misc
     dtype: str = "float32"  # training precision; evaluation for the reduced model is float64
-    threads: int = 1  # torch intra-op threads (1 is fastest on a shared 2-core box)
+    # Torch intra-op threads; 0: automatic, $OMP_NUM_THREADS where set (the parallel runners set
+    # it to the CPUs a task holds), else every CPU this process may run on. Measured, fit of
+    # cabinet_2000 (default preset, idle 2-core box): 1 thread 17.0 s, 2 threads 15.3 s, the
+    # same losses to the last digit there (a reduction split over threads may round differently:
+    # the same seed and thread count give the same fit)
+    threads: int = 0
     init_w_std: float = 0.3  # std of the last-layer init of the eigenmode MLP
 
     def __post_init__(self):
@@ -158,11 +163,11 @@ class FitConfig:
             raise ValueError(f"FitConfig.{name}: expected {expected} (got {getattr(self, name)!r})")
 
         for name in ("n_handles", "mlp_layers", "mlp_width", "knn", "attn_dim", "n_global_keys", "wprev_every",
-                     "batch_points", "batch_frames", "cubature_points", "chamfer_points", "threads"):
+                     "batch_points", "batch_frames", "cubature_points", "chamfer_points"):
             v = getattr(self, name, 1)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 bad(name, "an integer >= 1")
-        for name in ("steps_stage1", "steps_stage2", "steps_notraj", "attn_layers", "stage1_stop_window"):
+        for name in ("steps_stage1", "steps_stage2", "steps_notraj", "attn_layers", "stage1_stop_window", "threads"):
             v = getattr(self, name, 0)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 bad(name, "an integer >= 0")

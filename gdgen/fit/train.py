@@ -27,6 +27,7 @@ Simplicits-like, energy + ortho under random affine handle perturbations, consta
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import dataclass, replace
 
@@ -172,10 +173,25 @@ def _normalisation(rest: np.ndarray) -> tuple[np.ndarray, float]:
     return centre, max(scale, 1e-12)
 
 
+def auto_threads() -> int:
+    """Torch threads of ``FitConfig.threads = 0``: $OMP_NUM_THREADS where it is a positive
+    integer, else the CPUs this process may run on."""
+    try:
+        n = int(os.environ.get("OMP_NUM_THREADS", ""))
+    except ValueError:
+        n = 0
+    if n >= 1:
+        return n
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
 def make_setup(scene, cfg: FitConfig, seed: int) -> FitSetup:
     """Set torch's threads and seeds (the global seed drives the network inits, the returned
     generator every per-step draw) and convert the scene's rest samples to ``cfg.dtype``."""
-    torch.set_num_threads(max(1, cfg.threads))
+    torch.set_num_threads(cfg.threads or auto_threads())
     dtype = getattr(torch, cfg.dtype)
     gen = torch.Generator().manual_seed(int(seed))
     torch.manual_seed(int(seed))

@@ -67,6 +67,59 @@ def test_deformation_gradient_matches_central_differences():
     np.testing.assert_allclose(F.detach().numpy(), Fa.numpy(), rtol=1e-11, atol=1e-11)
 
 
+def _deform_reference(x, w, R, t):
+    """phi(x) = x + sum_h w_h (R_h x + t_h - x), one handle at a time (slow reference)."""
+    out = x[None].expand(R.shape[0], -1, -1).clone()
+    for h in range(R.shape[1]):
+        Tx = torch.einsum("bij,mj->bmi", R[:, h], x) + t[:, h, None]
+        out = out + w[None, :, h, None] * (Tx - x[None])
+    return out
+
+
+def test_deform_matches_the_per_handle_reference_forward_and_backward():
+    """The GEMM form of phi equals the per-handle sum, and so do its gradients with respect to
+    the weights, the quaternions and the translations (float64: round-off only)."""
+    rng = np.random.default_rng(3)
+    B, M, H = 5, 40, 7
+    x = torch.as_tensor(rng.normal(size=(M, 3)))
+    leaves = [torch.as_tensor(rng.normal(size=s)).requires_grad_(True) for s in ((M, H), (B, H, 4), (B, H, 3))]
+    up = torch.as_tensor(rng.normal(size=(B, M, 3)))
+    outs, grads = [], []
+    for fn in (deform, _deform_reference):
+        w, q, t = leaves
+        phi = fn(x, w, quat_to_matrix(q), t)
+        outs.append(phi.detach())
+        grads.append(torch.autograd.grad((phi * up).sum(), leaves))
+    np.testing.assert_allclose(outs[0].numpy(), outs[1].numpy(), rtol=0, atol=1e-12)
+    for ga, gb in zip(*grads):
+        np.testing.assert_allclose(ga.numpy(), gb.numpy(), rtol=1e-10, atol=1e-11)
+
+
+def test_dirichlet_gate_follows_new_and_changed_gate_points():
+    """The hard gate is 0 exactly at the points nearest a fixed gate point, after the gate is
+    set again with other points and after its points are changed in place (load_state_dict)."""
+    rng = np.random.default_rng(4)
+    f = _field(J=3)
+    x = torch.as_tensor(rng.uniform(-0.5, 0.5, (60, 3)))
+
+    def expected_zero(P, fixed):  # brute force: is the nearest gate point of each x fixed?
+        d = np.linalg.norm(x.numpy()[:, None] - P[None], axis=-1)
+        return fixed[d.argmin(1)]
+
+    for k in range(2):
+        P = rng.uniform(-0.5, 0.5, (50, 3))
+        fixed = P[:, k] < 0.0
+        f.set_dirichlet(P, fixed)
+        zero = (f(x) == 0).all(1).numpy()
+        assert zero.any() and np.array_equal(zero, expected_zero(P, fixed))
+    P2 = rng.uniform(-0.5, 0.5, (50, 3))
+    state = f.state_dict()
+    state["dir_points"] = torch.as_tensor(P2)
+    f.load_state_dict(state)  # copies into the same buffer
+    zero = (f(x) == 0).all(1).numpy()
+    assert np.array_equal(zero, expected_zero(P2, fixed))
+
+
 def test_identity_handles_give_rest_shape_exactly():
     f = _field(2)
     x = torch.randn(25, 3, dtype=torch.float64)
