@@ -26,7 +26,9 @@ class ReducedMethodConfig:
     ``solver``: overrides of :class:`gdgen.sim.SolverConfig`; ``calib``: overrides of
     :class:`gdgen.sim.calibrate.CalibConfig`; ``future``: overrides of
     :class:`gdgen.sim.future.FutureConfig` (the future rollout's start, settled-scene
-    equilibrium and blow-up guard); ``calibrate``: False keeps s = 1, gamma = 0
+    equilibrium and blow-up guard); ``guard``: overrides of
+    :class:`gdgen.sim.guard.GuardConfig` (the observed and novel rollouts' guard: a diverged
+    rollout rerun with more substeps, then held at rest); ``calibrate``: False keeps s = 1, gamma = 0
     (s = stiffness_scale, gamma = damping then)."""
 
     preset: str = "default"
@@ -34,6 +36,7 @@ class ReducedMethodConfig:
     solver: dict = field(default_factory=dict)
     calib: dict = field(default_factory=dict)
     future: dict = field(default_factory=dict)
+    guard: dict = field(default_factory=dict)
     calibrate: bool = True
     calibrate_future: bool = True   # separate (s, gamma) for the future rollout (continuation fit)
     stiffness_scale: float = 1.0
@@ -62,8 +65,10 @@ class ReducedMethodConfig:
         from gdgen.sim.calibrate import CalibConfig
         from gdgen.sim.config import SolverConfig
         from gdgen.sim.future import FutureConfig
+        from gdgen.sim.guard import GuardConfig
 
-        for key, klass in (("solver", SolverConfig), ("calib", CalibConfig), ("future", FutureConfig)):
+        for key, klass in (("solver", SolverConfig), ("calib", CalibConfig), ("future", FutureConfig),
+                           ("guard", GuardConfig)):
             sub = getattr(cfg, key)
             if not isinstance(sub, dict):
                 raise ValueError(f"config '{key}': expected a dict of overrides, got {type(sub).__name__}")
@@ -85,10 +90,11 @@ class ReducedMethodConfig:
             raise ValueError(f"config joint_rigid_tol: expected a finite number >= 0, got {cfg.joint_rigid_tol!r}")
         if not (np.isfinite(cfg.stiffness_scale) and cfg.stiffness_scale > 0) or not cfg.damping >= 0:
             raise ValueError("config stiffness_scale must be > 0 and damping >= 0")
-        try:
-            FutureConfig(**cfg.future).validate()
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"config future: {exc}") from None
+        for key, klass in (("future", FutureConfig), ("guard", GuardConfig)):
+            try:
+                klass(**getattr(cfg, key)).validate()
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"config {key}: {exc}") from None
         return cfg
 
 
@@ -177,9 +183,11 @@ def fit_reduced(name: str, scene, model, cfg: ReducedMethodConfig, info: dict, s
                      "future_calibration_time_s": cal_future["time_s"],
                      "future_calibration_fallback": cal_future.get("fallback")})
     from gdgen.sim.future import FutureConfig
+    from gdgen.sim.guard import GuardConfig
 
     payload = {"model": model, "solver_cfg": solver_cfg, "future_cfg": future_cfg,
-               "future": FutureConfig(**cfg.future).validate(), "fit": info.pop("_fit", None)}
+               "future": FutureConfig(**cfg.future).validate(), "guard": GuardConfig(**cfg.guard).validate(),
+               "fit": info.pop("_fit", None)}
     return Fitted(method=name, payload=payload, info=info)
 
 
@@ -190,15 +198,22 @@ def rollout_reduced(fitted: Fitted, scene, segment: str) -> np.ndarray:
     cfg = fitted.payload["solver_cfg"]
     if segment == "future":
         cfg = fitted.payload.get("future_cfg", cfg)
-    res = segment_rollout(fitted.payload["model"], scene, segment, cfg, future=fitted.payload.get("future"))
+    res = segment_rollout(fitted.payload["model"], scene, segment, cfg, future=fitted.payload.get("future"),
+                          guard=fitted.payload.get("guard"))
     fitted.info.setdefault("newton", {})[segment] = dict(res.stats.summary(), time_s=time.perf_counter() - t0)
     if segment == "future" and res.report:  # the start estimate, settled detection and blow-up guard
         fitted.info["future_start"] = res.report
-        if res.report.get("blowup"):
-            note = f"future rollout held at its start pose (blow-up: {res.report['blowup']})"
-            skipped = fitted.info.setdefault("skipped", [])
-            if note not in skipped:
-                skipped.append(note)
+    # what the rollout guard (gdgen.sim.guard) did, in the info and the row's skipped items
+    guard = {k: res.report[k] for k in ("retry", "retry_reason", "blowup") if k in res.report}
+    if guard:
+        fitted.info.setdefault("guard", {})[segment] = guard
+        skipped = fitted.info.setdefault("skipped", [])
+        notes = []
+        if "retry" in guard:
+            notes.append(f"{segment} rollout {guard['retry']}")
+        if "blowup" in guard:
+            notes.append(f"{segment} rollout held at its start pose (blow-up: {guard['blowup']})")
+        skipped.extend(n for n in notes if n not in skipped)
     fitted.payload.setdefault("Zs", {})[segment] = res.Z  # (T,3,K) for covariances()
     return check_rollout(res.points, scene, segment)
 

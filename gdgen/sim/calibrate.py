@@ -53,6 +53,7 @@ from gdcore.methods import Diverged
 from gdcore.metrics import score_segment, tracked_l2
 from gdgen.sim.config import SolverConfig
 from gdgen.sim.future import FutureConfig, estimate_start, rollout_future
+from gdgen.sim.guard import GuardConfig, guarded_simulate
 from gdgen.sim.integrator import State
 from gdgen.sim.reduced_solver import ReducedSolver
 from gdgen.sim.rollout import RolloutResult
@@ -366,19 +367,25 @@ def calibrate_continuation(model, scene, solver_cfg: SolverConfig, calib: CalibC
 
 
 def segment_rollout(model, scene, segment: str, solver_cfg: SolverConfig, progress: bool = False,
-                    future: FutureConfig | None = None) -> RolloutResult:
+                    future: FutureConfig | None = None, guard: GuardConfig | None = None) -> RolloutResult:
     """Physics rollout of ``segment`` ('observed' | 'future' | 'novel') on the sample points with
-    a fresh solver: a :class:`RolloutResult` (points (T,N,3) m, DOFs (T,3,K), Newton statistics).
-    observed / novel start from rest (frame 0 = rest); future continues from the last observed
-    frames (:func:`gdgen.sim.future.rollout_future` with ``future``, default
-    :class:`FutureConfig`; untracked observations: from the end of the simulated observed window)."""
+    a fresh solver: a :class:`RolloutResult` (points (T,N,3) m, DOFs (T,3,K), Newton statistics,
+    ``report``: what the guard did). observed / novel start from rest (frame 0 = rest) under
+    the rollout guard ``guard`` (default :class:`GuardConfig`, :mod:`gdgen.sim.guard`); future
+    continues from the last observed frames (:func:`gdgen.sim.future.rollout_future` with
+    ``future``, default :class:`FutureConfig`; untracked observations: from the end of the
+    simulated observed window)."""
     seg = scene.segment(segment)
     if seg is None:
         raise ValueError(f"scene '{scene.name}' has no '{segment}' segment")
     solver = make_solver(model, scene, solver_cfg)
     N = scene.n_points
     if segment in ("observed", "novel"):
-        return solver.simulate(seg.n_frames, solver.control(seg.gravity, seg.external_force(N)), progress=progress)
+        def begin(s):
+            return s.rest_state(), s.control(seg.gravity, seg.external_force(N)), None
+
+        return guarded_simulate(solver, seg.n_frames, begin, guard or GuardConfig(), segment,
+                                progress=progress).result
     g = seg.gravity if seg.gravity is not None else scene.observed.gravity
     control = solver.control(g, seg.external_force(N))
     obs = scene.observed

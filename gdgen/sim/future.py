@@ -27,22 +27,22 @@ Pipeline (each step a :class:`FutureConfig` switch; ``FutureConfig.paper()`` tur
    frame the reduced space does not represent; the future's points are
    x_T + phi(Z_t) - phi(Z_T) = phi(Z_t) + r, so a held state reproduces x_T rather than its
    projection.
-4. guard (``retry_substeps``, ``max_motion``, ``on_blowup``): a rollout that diverges (the
-   solver's energy guard, non-finite or unbounded states) is run again with ``retry_substeps``
-   x the substeps per frame (the calibration's robust fallback); a rollout that still diverges,
-   or whose largest point displacement from the start exceeds ``max_motion`` x L, is a blow-up:
+4. guard (``retry_substeps``, ``max_motion``, ``on_blowup``; :mod:`gdgen.sim.guard`, the one
+   shared with the rollouts from rest): a rollout that diverges (the solver's energy guard,
+   non-finite or unbounded states) is run again with ``retry_substeps`` x the substeps per
+   frame (the start estimated again for the shorter step); a rollout that still diverges, or
+   whose largest point displacement from the start exceeds ``max_motion`` x L, is a blow-up:
    ``on_blowup = "raise"`` raises Diverged; "hold" returns the start pose held. The report
    (which the method copies into ``Fitted.info``) says which happened.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from gdcore.methods import Diverged
+from gdgen.sim.guard import GuardConfig, guarded_simulate
 from gdgen.sim.integrator import Control, State
-from gdgen.sim.reduced_solver import ReducedSolver
 from gdgen.sim.rollout import RolloutResult
 
 
@@ -90,16 +90,14 @@ class FutureConfig:
         for name in ("velocity_frames", "settle_frames"):
             if int(getattr(self, name)) < 2:
                 raise ValueError(f"FutureConfig.{name} must be >= 2, got {getattr(self, name)!r}")
-        if int(self.retry_substeps) < 1:
-            raise ValueError(f"FutureConfig.retry_substeps must be >= 1, got {self.retry_substeps!r}")
         if not (np.isfinite(self.settle_speed) and self.settle_speed >= 0):
             raise ValueError(f"FutureConfig.settle_speed must be a finite number >= 0 (1/s), got {self.settle_speed!r}")
-        if not (np.isfinite(self.max_motion) and self.max_motion >= 0):
-            raise ValueError(f"FutureConfig.max_motion must be a finite number >= 0 (x bbox diag), got "
-                             f"{self.max_motion!r}")
-        if self.on_blowup not in ("hold", "raise"):
-            raise ValueError(f"FutureConfig.on_blowup must be 'hold' or 'raise', got {self.on_blowup!r}")
+        self.guard().validate("FutureConfig")
         return self
+
+    def guard(self) -> GuardConfig:
+        """The future rollout's guard settings (:mod:`gdgen.sim.guard`)."""
+        return GuardConfig(self.retry_substeps, self.max_motion, self.on_blowup)
 
 
 @dataclass
@@ -194,38 +192,19 @@ def rollout_future(solver, scene, n_frames: int, control: Control, cfg: FutureCo
     """``n_frames`` frames continuing the observed window (frame 0 = one frame after its last):
     module docstring. ``RolloutResult.report`` says what the start estimate and the guard did."""
     cfg = (cfg or FutureConfig()).validate()
-    start = estimate_start(solver, scene, cfg)
-    ctrl = control if start.balance is None else Control(control.gravity, control.forces, control.load + start.balance)
-    res = solver.simulate(n_frames, ctrl, start.state, include_start=False, progress=progress, raise_diverged=False)
-    report = dict(start.report)
-    if res.diverged is not None and int(cfg.retry_substeps) > 1:
-        substeps = max(1, int(solver.cfg.substeps)) * int(cfg.retry_substeps)
-        report["retry"] = f"diverged after {len(res.Z)} of {n_frames} frames ({res.diverged}); rerun with {substeps} substeps"
-        scale = solver.stiffness_scale
-        solver = ReducedSolver(solver.model, solver.dt, solver.fixed, solver.floor,
-                               replace(solver.cfg, substeps=substeps))
-        solver.set_stiffness_scale(scale)
-        control = solver.control(control.gravity, control.forces)
-        start = estimate_start(solver, scene, cfg)  # the penalties' balance depends on h
-        ctrl = control if start.balance is None else Control(control.gravity, control.forces,
-                                                             control.load + start.balance)
-        res = solver.simulate(n_frames, ctrl, start.state, include_start=False, progress=progress,
-                              raise_diverged=False)
-    blowup = None
-    if res.diverged is not None:
-        blowup = f"diverged after {len(res.Z)} of {n_frames} frames: {res.diverged}"
-    elif cfg.max_motion > 0 and len(res.points):
-        x0 = solver.frames_to_points(start.state.Z[None])[0]
-        motion = float(np.linalg.norm(res.points - x0[None], axis=2).max()) / solver.scale_len
-        report["max_motion_rel"] = motion
-        if motion > cfg.max_motion:
-            blowup = f"a point moved {motion:.3g} x the body size (max_motion {cfg.max_motion:g})"
-    if blowup is not None:
-        if cfg.on_blowup == "raise":
-            raise Diverged(f"future rollout: {blowup}")
-        report["blowup"] = blowup
-        Z = np.repeat(start.state.Z[None], n_frames, 0)
-        res = RolloutResult(Z, np.zeros_like(Z), solver.frames_to_points(Z), res.stats)
+
+    first = solver
+
+    def begin(s):  # the penalties' balance depends on h: estimated again for a retry's solver
+        start = estimate_start(s, scene, cfg)
+        ctl = control if s is first else s.control(control.gravity, control.forces)
+        if start.balance is not None:
+            ctl = Control(ctl.gravity, ctl.forces, ctl.load + start.balance)
+        return start.state, ctl, start
+
+    run = guarded_simulate(solver, n_frames, begin, cfg.guard(), "future", include_start=False, progress=progress)
+    res, solver, start = run.result, run.solver, run.start
+    report = dict(start.report, **run.report)
     points = res.points
     if cfg.residual:  # x_T + (phi(Z_t) - phi(Z_T)): exactly x_T while the state stays at Z_T
         x0 = solver.frames_to_points(start.state.Z[None])[0]
