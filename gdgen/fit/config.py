@@ -148,11 +148,12 @@ class FitConfig:
     # --- misc
     dtype: str = "float32"  # training precision; evaluation for the reduced model is float64
     # Torch intra-op threads; 0: automatic, $OMP_NUM_THREADS where set (the parallel runners set
-    # it to the CPUs a task holds), else every CPU this process may run on. Measured, fit of
-    # cabinet_2000 (default preset, idle 2-core box): 1 thread 17.0 s, 2 threads 15.3 s, the
-    # same losses to the last digit there (a reduction split over threads may round differently:
-    # the same seed and thread count give the same fit)
-    threads: int = 0
+    # it to the CPUs a task holds), else every CPU this process may run on. 1 by default: on an
+    # idle 2-core box 2 threads fit cabinet_2000 (default preset) in 15.3 s against 17.0 s with
+    # the same losses, but beside a pytest run (2 busy threads) the duck fit took 68 s and 349 s
+    # in two runs (OpenMP threads waiting for a core); one thread degrades gracefully. The same seed
+    # and thread count give the same fit
+    threads: int = 1
     init_w_std: float = 0.3  # std of the last-layer init of the eigenmode MLP
 
     def __post_init__(self):

@@ -90,8 +90,12 @@ class CalibConfig:
     # window (several: their losses averaged)
     future_starts: tuple = (0.5,)
     joint_decades: float = 0.1      # half-width (decades of s) of a profile's Brent bracket
-    joint_xtol: float = 1e-3        # Brent tolerance on log10 s
-    joint_max_eval: int = 20        # cap on rollouts per Brent search (it stops at joint_xtol first, ~10)
+    # Brent tolerance on log10 s (0.01 decades: s to 2.3 %). Against 1e-3, measured on five
+    # default-preset fits (cabinet_2000 and zoo door-hinge-z-limit-s0, soft-solid-s0, rope-s1,
+    # pendulum-ball-s1): rollouts 48/63/48/34/35 -> 40/39/38/27/26, the final solver's observed
+    # loss within -0.6 % .. +0.35 % (docs/decisions.md "Joint (s, gamma) calibration search")
+    joint_xtol: float = 1e-2
+    joint_max_eval: int = 20        # cap on rollouts per Brent search (it stops at joint_xtol first, ~6)
     joint_max_moves: int = 4        # bracket moves per profile when its minimum is at an edge
     # when every candidate diverges: robust solver, then an extended grid (False: raise Diverged)
     fallback: bool = True
