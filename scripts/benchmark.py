@@ -87,6 +87,7 @@ def plot(rows: list[dict], scenes: list[str], segment: str, path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter, NullFormatter
 
     n = len(scenes)
     cols = min(n, 3)
@@ -100,6 +101,9 @@ def plot(rows: list[dict], scenes: list[str], segment: str, path: Path) -> None:
                 ax.plot(*zip(*pts), "o-", label=m)
         ax.set_xscale("log")
         ax.set_yscale("log")
+        # plain labels at the decades only (minor labels such as "2 x 10^0" overlap on a span of 1-2 decades)
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.xaxis.set_minor_formatter(NullFormatter())
         ax.set_xlabel("wall time: fit + rollouts (s, log)")
         ax.set_ylabel(f"{segment} Chamfer (/ bbox diag)")
         ax.set_title(f"{sc}: run time against error", fontsize=9)
