@@ -7,19 +7,36 @@ from __future__ import annotations
 import numpy as np
 
 
+class PointTree:
+    """A k-d tree of ``points`` (K,3), built once, for repeated queries of the same point set."""
+
+    def __init__(self, points: np.ndarray):
+        from scipy.spatial import cKDTree
+
+        self.points = np.asarray(points, float)
+        self._tree = cKDTree(self.points)
+
+    def knn(self, query: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """As :func:`knn` against this tree's points."""
+        q = np.asarray(query, float)
+        if not 1 <= k <= len(self.points):
+            raise ValueError(f"knn: k must be in [1, {len(self.points)}] (the number of points), got {k}")
+        d, i = self._tree.query(q, k=k)
+        return np.asarray(d, float).reshape(len(q), k), np.asarray(i, np.int64).reshape(len(q), k)
+
+    def nearest(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """As :func:`nearest` against this tree's points."""
+        d, i = self.knn(query, 1)
+        return d[:, 0], i[:, 0]
+
+
 def knn(query: np.ndarray, points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` nearest rows of ``points`` (K,3), 1 <= k <= K, for each row of ``query`` (M,3),
     nearest first: distances (M,k) and indices (M,k) into ``points``.
 
     With ``query`` = ``points`` every point's own index comes first (distance 0; for an exact
     duplicate either copy can come first); drop column 0 for "the k - 1 nearest others"."""
-    from scipy.spatial import cKDTree
-
-    pts, q = np.asarray(points, float), np.asarray(query, float)
-    if not 1 <= k <= len(pts):
-        raise ValueError(f"knn: k must be in [1, {len(pts)}] (the number of points), got {k}")
-    d, i = cKDTree(pts).query(q, k=k)
-    return np.asarray(d, float).reshape(len(q), k), np.asarray(i, np.int64).reshape(len(q), k)
+    return PointTree(points).knn(query, k)
 
 
 def nearest(query: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -16,6 +16,8 @@ import torch
 from torch import nn
 from torch.nn import functional as Fn
 
+from gdcore.geometry import PointTree
+
 
 def _elu_and_grad(z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """ELU(z) and ELU'(z) (alpha = 1): z>0 -> (z, 1); else (e^z - 1, e^z)."""
@@ -26,19 +28,18 @@ def _elu_and_grad(z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 class _NearestIndex:
     """Index (M,) of the nearest row of P (S,3) for each row of x (M,3): a k-d tree of P
-    (detached: the index carries no gradient), built once and reused while P is the same tensor,
-    unmodified (every fit step queries the gate's points). Copies and pickles start empty."""
+    (:class:`gdcore.geometry.PointTree`; detached: the index carries no gradient), built once and
+    reused while P is the same tensor, unmodified (every fit step queries the gate's points).
+    Copies and pickles start empty."""
 
     def __init__(self):
         self._P, self._version, self._tree = None, None, None
 
     def __call__(self, x: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
-        from scipy.spatial import cKDTree
-
         if P is not self._P or P._version != self._version:
-            self._tree = cKDTree(P.detach().cpu().double().numpy())
+            self._tree = PointTree(P.detach().cpu().double().numpy())
             self._P, self._version = P, P._version
-        return torch.as_tensor(self._tree.query(x.detach().cpu().double().numpy(), k=1)[1], dtype=torch.int64)
+        return torch.as_tensor(self._tree.nearest(x.detach().cpu().double().numpy())[1])
 
     def __deepcopy__(self, memo):
         return _NearestIndex()
@@ -70,7 +71,7 @@ class EigenmodeField(nn.Module):
         self.register_buffer("dir_points", None)  # Dirichlet gate (see set_dirichlet)
         self.register_buffer("dir_free", None)
         self.register_buffer("dir_ramp", None)
-        self._nearest = {}  # per gate point set ("all" / "fixed"): a cached k-d tree (_NearestIndex)
+        self._nearest_index = _NearestIndex()  # the gate's nearest-point search (cached k-d tree)
 
     def set_dirichlet(self, points, fixed, ramp: float = 0.0) -> None:
         """Make the learned columns exactly 0 on fixed points: w_j(x) = g(x) f_j(x).
@@ -104,10 +105,10 @@ class EigenmodeField(nn.Module):
         P = self.dir_points.to(x.dtype)
         ramp = float(self.dir_ramp) if self.dir_ramp is not None else 0.0
         if ramp <= 0:
-            g = self.dir_free.to(x.dtype)[self._nearest_index("all", x, P)].unsqueeze(-1)
+            g = self.dir_free.to(x.dtype)[self._nearest_index(x, P)].unsqueeze(-1)
             return (g, torch.zeros_like(x)) if with_grad else g
         Pf = P[self.dir_free < 0.5]
-        diff = x - Pf[self._nearest_index("fixed", x, Pf)]
+        diff = x - Pf[self._nearest_index(x, Pf)]
         d = diff.norm(dim=-1, keepdim=True)
         # d below 1e-6 ramp: the point is a fixed point (stored at float32 it is ~1e-9 m away)
         u = torch.where(d < 1e-6 * ramp, torch.zeros_like(d), (d / ramp).clamp(max=1.0))
@@ -116,9 +117,6 @@ class EigenmodeField(nn.Module):
             return g
         dg = (6 * u * (1 - u) / ramp) * diff / d.clamp_min(1e-30)
         return g, dg
-
-    def _nearest_index(self, which: str, x: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
-        return self._nearest.setdefault(which, _NearestIndex())(x, P)
 
     @torch.no_grad()
     def data_init(self, x: torch.Tensor, std: float = 1.0) -> None:
